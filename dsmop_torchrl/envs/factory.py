@@ -1,0 +1,72 @@
+"""``make_merge_env``: the ready TorchRL merge-ramp environment."""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from dsmop_torchrl.envs.merge_ramp import DENSITY_LEVELS
+
+EPISODE_KEYS = {"reward": "episode_reward", "objectives": "episode_objectives", "cost": "episode_cost"}
+
+
+def resolve_density(density: str | Sequence[float]) -> tuple[float, float]:
+    """A density level name (``DENSITY_LEVELS``) or an explicit ``(lo, hi)`` pair."""
+    if isinstance(density, str):
+        try:
+            return DENSITY_LEVELS[density]
+        except KeyError:
+            raise ValueError(
+                f"unknown density level {density!r}; valid: {sorted(DENSITY_LEVELS)} or a (lo, hi) pair"
+            ) from None
+    lo, hi = density
+    return float(lo), float(hi)
+
+
+def make_merge_env(
+    density: str | Sequence[float] = "medium",
+    config: Mapping[str, Any] | None = None,
+    reward: Mapping[str, Any] | None = None,
+    seed: int | None = None,
+    device: str = "cpu",
+    render_mode: str | None = None,
+):
+    """The merge-ramp scenario as a TorchRL env: GymEnv + ScalarInfoReader + MultiObjectiveReward +
+    StepCounter + RewardSum over reward, objectives and cost (``episode_*`` keys).
+
+    Args:
+        density: a ``DENSITY_LEVELS`` name or a ``(lo, hi)`` pair (``config["density_range"]`` wins).
+        config: ``MergeRampEnv`` config overrides (e.g. ``{"action": {"type": "ContinuousAction"}}``).
+        reward: ``MultiObjectiveReward`` keyword arguments (w_steer, lambda_c, xi, crash_penalty, ...).
+        seed: seeds the env when given.
+        render_mode: ``"rgb_array"`` to render frames offscreen.
+
+    Picklable through ``functools.partial(make_merge_env, ...)``, so it works as a
+    ``ParallelEnv``/collector ``create_env_fn`` under spawn.
+
+    Example:
+        >>> env = make_merge_env("high", seed=0)
+        >>> td = env.rollout(5)
+        >>> sorted(k for k in td["next"].keys() if k in ("cost", "objectives", "reward"))
+        ['cost', 'objectives', 'reward']
+    """
+    import dsmop_torchrl  # noqa: F401  (registers the gymnasium id inside spawned workers)
+    from torchrl.envs import Compose, GymEnv, RewardSum, StepCounter, TransformedEnv
+
+    from dsmop_torchrl.envs import ENV_ID
+    from dsmop_torchrl.transforms import MultiObjectiveReward, ScalarInfoReader
+
+    env_config = {"density_range": resolve_density(density)}
+    env_config.update(dict(config or {}))
+    base = GymEnv(ENV_ID, config=env_config, device=device, render_mode=render_mode)
+    base.set_info_dict_reader(ScalarInfoReader())
+    env = TransformedEnv(
+        base,
+        Compose(
+            MultiObjectiveReward(**dict(reward or {})),
+            StepCounter(),
+            RewardSum(in_keys=list(EPISODE_KEYS), out_keys=list(EPISODE_KEYS.values())),
+        ),
+    )
+    if seed is not None:
+        env.set_seed(seed)
+    return env

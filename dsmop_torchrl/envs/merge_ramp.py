@@ -1,0 +1,456 @@
+"""The DSMOP-Drive on-ramp merge scenario (paper Sec. III-A reward design, Sec. IV-A setup).
+
+``MergeRampEnv`` keeps highway-env's merge road (two main-road lanes, an on-ramp ``j -> k -> b -> c``
+with an acceleration lane ``("b","c",2)`` closed by an obstacle at x = 310 m) and changes what the
+paper's task needs:
+
+* the ego starts on the on-ramp lane ``("j","k",0)`` and must merge into main-road traffic;
+* main-road traffic density ``rho ~ U(density_range)`` per episode, vehicles placed with highway-env's
+  ``Vehicle.create_random`` spacing rule scaled by ``1/rho`` (higher density, smaller gaps);
+* termination on crash, off-road or success, truncation at ``time_limit`` seconds;
+* ``info`` carries every raw quantity of Eq. 11-14 for one decision step (see ``INFO_KEYS``);
+* ``ContinuousAction`` works (stock merge-v0 raises in ``_rewards``);
+* the default observation is the numpy ``FastKinematics`` (identical to highway-env's Kinematics).
+
+Restricted zones and prohibited actions (the ``C_action`` term of Eq. 14) are defined in
+:func:`MergeRampEnv.zone` and :func:`MergeRampEnv.is_prohibited`; ``docs/environment.md`` has the table.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+from highway_env import utils
+from highway_env.envs.common.action import ContinuousAction, DiscreteMetaAction
+from highway_env.envs.merge_env import MergeEnv
+from highway_env.road.lane import LineType, SineLane, StraightLane
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.objects import Obstacle
+
+from dsmop_torchrl import rewards
+
+DENSITY_LEVELS: dict[str, tuple[float, float]] = {
+    "low": (0.5, 0.7),
+    "medium": (0.5, 0.9),
+    "high": (0.8, 1.0),
+}
+
+# Lane edges of the road network.
+MAIN_ROAD_EDGES = (("a", "b"), ("b", "c"), ("c", "d"))
+RAMP_EDGES = (("j", "k"), ("k", "b"))
+ACCEL_LANE = ("b", "c", 2)
+
+#: Restricted zones S_zone (Eq. 14).  "ramp": the on-ramp before the merge section (barriers on both
+#: sides); "accel_lane": the acceleration lane (barrier on its right); "accel_lane_end": the last
+#: ``end_zone_length`` metres of the acceleration lane before the obstacle.
+ZONES = ("none", "ramp", "accel_lane", "accel_lane_end")
+
+#: The info keys written on every ``step``/``reset``; types are Python float/bool/int.
+INFO_KEYS = (
+    "ego_x",  # longitudinal position x_t at the end of the decision step [m]
+    "ego_x_prev",  # longitudinal position x_{t-1} at its start [m]
+    "ego_vx",  # longitudinal velocity v_x of the ego [m/s]
+    "dt",  # decision interval 1 / policy_frequency [s]
+    "abs_accel",  # mean over simulation frames of |a| / a_max (realized, after clipping) in [0, 1]
+    "abs_steering",  # mean over simulation frames of |delta| / delta_max in [0, 1]
+    "neighbour_vx",  # mean v_x of the neighbours (see neighbour_mean_vx) [m/s]
+    "n_neighbours",  # how many neighbours that mean is over
+    "crashed",  # the ego is crashed
+    "other_crashes",  # how many other vehicles became crashed during this step
+    "in_zone",  # the ego was in a restricted zone when the action was chosen
+    "invalid_action",  # the chosen action is prohibited in that zone
+    "offroad",  # the ego left the road
+    "is_success",  # merged: on a main-road lane past goal_x, not crashed, before the time limit
+    "density",  # the traffic density rho of this episode
+    "speed",  # ego speed [m/s]
+)
+
+
+def _check_config(config: dict) -> None:
+    """Fail early, naming the field, on configurations that would otherwise break mid-episode."""
+    lo_hi = config["density_range"]
+    try:
+        lo, hi = (float(v) for v in lo_hi)
+    except (TypeError, ValueError):
+        raise ValueError(f"density_range must be a pair (lo, hi), got {lo_hi!r}") from None
+    if not (0.0 <= lo <= 1.0 and 0.0 <= hi <= 1.0):
+        raise ValueError(f"density_range values must lie in [0, 1], got {lo_hi!r}")
+    if lo > hi:
+        raise ValueError(f"density_range must have lo <= hi, got {lo_hi!r}")
+    if lo == 0.0:
+        raise ValueError("density_range lo must be > 0 (spacing is proportional to 1/density)")
+    time_limit = config["time_limit"]
+    if not isinstance(time_limit, (int, float)) or not time_limit > 0:
+        raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
+    action_type = config["action"].get("type")
+    if action_type not in ("DiscreteMetaAction", "ContinuousAction"):
+        raise ValueError(
+            f"action.type must be 'DiscreteMetaAction' or 'ContinuousAction', got {action_type!r}"
+        )
+    for key in ("simulation_frequency", "policy_frequency"):
+        if not config[key] > 0:
+            raise ValueError(f"{key} must be positive, got {config[key]!r}")
+    if config["simulation_frequency"] % config["policy_frequency"]:
+        raise ValueError("simulation_frequency must be a multiple of policy_frequency")
+    if config["vehicles_count"] is not None and config["vehicles_count"] < 0:
+        raise ValueError(f"vehicles_count must be >= 0 or None, got {config['vehicles_count']!r}")
+
+
+class MergeRampEnv(MergeEnv):
+    """On-ramp merge with traffic density levels, the DSMOP-Drive raw objectives in ``info``.
+
+    Example:
+        >>> import gymnasium as gym, dsmop_torchrl
+        >>> env = gym.make("dsmop/MergeRamp-v0", config={"density_range": (0.8, 1.0)})
+        >>> obs, info = env.reset(seed=0)
+        >>> obs, r, terminated, truncated, info = env.step(1)
+        >>> sorted(k for k in ("ego_x", "crashed", "density") if k in info)
+        ['crashed', 'density', 'ego_x']
+    """
+
+    @classmethod
+    def default_config(cls) -> dict:
+        cfg = super().default_config()
+        cfg.update(
+            {
+                "observation": {"type": "FastKinematics"},
+                "action": {"type": "DiscreteMetaAction"},
+                "simulation_frequency": 15,
+                "policy_frequency": 5,
+                "time_limit": 30.0,  # [s] truncation
+                "density_range": DENSITY_LEVELS["medium"],
+                "vehicles_count": None,  # None: fill the main road at the sampled density
+                "traffic_start": -100.0,  # [m] first main-road vehicle (upstream of the road start)
+                "traffic_end": 440.0,  # [m] no vehicle placed beyond this
+                "main_road_speed": (21.0, 25.0),  # [m/s] initial speeds of main-road traffic
+                "ego_start": 30.0,  # [m] along the on-ramp lane ("j","k",0)
+                "ego_speed": 25.0,  # [m/s]
+                "goal_x": 370.0,  # [m] success line on the main road (stock merge terminates there)
+                "end_zone_length": 30.0,  # [m] of the acceleration lane before the obstacle
+                "neighbour_range": 50.0,  # [m] longitudinal window defining "neighbours"
+                "invalid_steering": 0.25,  # normalized steering towards a barrier that is prohibited
+                "offroad_terminal": True,
+                "fast_simulation": False,  # TODO(lead): True once FastRoad lands
+                # Eq. 11-14 parameters used for the env's own scalar reward (the TorchRL transform
+                # has its own copy of these settings).
+                "w_steer": 0.5,
+                "lambda_c": 1.0,
+                "xi": (1.0, 1.0, 1.0),
+                "v_max": 30.0,
+                "flow_scale": 10.0,
+            }
+        )
+        return cfg
+
+    def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+        # Validate before highway-env builds spaces, so bad fields are named instead of failing deep.
+        full = self.default_config()
+        if config:
+            full.update(config)
+        _check_config(full)
+        self._frame_accel: list[float] = []
+        self._frame_steer: list[float] = []
+        self.density = float(np.mean(full["density_range"]))
+        super().__init__(config=config, render_mode=render_mode)
+
+    def configure(self, config: dict) -> None:
+        super().configure(config)
+        if config:
+            _check_config(self.config)
+
+    # ----------------------------------------------------------------------------------- spaces
+    def define_spaces(self) -> None:
+        from dsmop_torchrl.envs.observation import make_observation
+        from highway_env.envs.common.action import action_factory
+
+        self.observation_type = make_observation(self, self.config["observation"])
+        self.action_type = action_factory(self, self.config["action"])
+        self.observation_space = self.observation_type.space()
+        self.action_space = self.action_type.space()
+
+    # ------------------------------------------------------------------------------------- scene
+    def _reset(self) -> None:
+        lo, hi = self.config["density_range"]
+        self.density = float(self.np_random.uniform(lo, hi))
+        self._make_road()
+        self._make_vehicles()
+        self._last_info_x = float(self.vehicle.position[0])
+
+    def _make_road(self) -> None:
+        # Same network as MergeEnv._make_road; only the Road class differs (fast_simulation).
+        net = RoadNetwork()
+        ends = [150, 80, 80, 150]
+        c, s, n = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
+        y = [0, StraightLane.DEFAULT_WIDTH]
+        line_type = [[c, s], [n, c]]
+        line_type_merge = [[c, s], [n, s]]
+        for i in range(2):
+            net.add_lane("a", "b", StraightLane([0, y[i]], [sum(ends[:2]), y[i]], line_types=line_type[i]))
+            net.add_lane(
+                "b", "c",
+                StraightLane([sum(ends[:2]), y[i]], [sum(ends[:3]), y[i]], line_types=line_type_merge[i]),
+            )
+            net.add_lane("c", "d", StraightLane([sum(ends[:3]), y[i]], [sum(ends), y[i]], line_types=line_type[i]))
+        amplitude = 3.25
+        ljk = StraightLane([0, 6.5 + 4 + 4], [ends[0], 6.5 + 4 + 4], line_types=[c, c], forbidden=True)
+        lkb = SineLane(
+            ljk.position(ends[0], -amplitude), ljk.position(sum(ends[:2]), -amplitude), amplitude,
+            2 * np.pi / (2 * ends[1]), np.pi / 2, line_types=[c, c], forbidden=True,
+        )
+        lbc = StraightLane(
+            lkb.position(ends[1], 0), lkb.position(ends[1], 0) + [ends[2], 0], line_types=[n, c], forbidden=True
+        )
+        net.add_lane("j", "k", ljk)
+        net.add_lane("k", "b", lkb)
+        net.add_lane("b", "c", lbc)
+        road_cls = Road
+        if self.config["fast_simulation"]:
+            from dsmop_torchrl.envs.fast_road import FastRoad
+
+            road_cls = FastRoad
+        road = road_cls(
+            network=net,
+            np_random=self.np_random,
+            record_history=self.config["show_trajectories"],
+            neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
+        )
+        road.objects.append(Obstacle(road, lbc.position(ends[2], 0)))
+        self.road = road
+
+    def _make_vehicles(self) -> None:
+        road = self.road
+        ramp = road.network.get_lane(("j", "k", 0))
+        ego = self.action_type.vehicle_class(
+            road, ramp.position(self.config["ego_start"], 0.0), ramp.heading_at(self.config["ego_start"]),
+            self.config["ego_speed"],
+        )
+        road.vehicles.append(ego)
+        self.vehicle = ego
+
+        other_cls = utils.class_from_path(self.config["other_vehicles_type"])
+        n_lanes = len(road.network.graph["a"]["b"])
+        lo_v, hi_v = self.config["main_road_speed"]
+        x = float(self.config["traffic_start"])
+        count = 0
+        limit = self.config["vehicles_count"]
+        while limit is None or count < limit:
+            # The spacing rule of highway-env's Vehicle.create_random, with spacing = 1 / density.
+            lane_id = int(self.np_random.integers(n_lanes))
+            speed = float(self.np_random.uniform(lo_v, hi_v))
+            offset = (1.0 / self.density) * (12 + 1.0 * speed) * np.exp(-5 / 40 * n_lanes)
+            x += offset * self.np_random.uniform(0.9, 1.1)
+            if x > self.config["traffic_end"]:
+                break
+            edge = ("a", "b") if x < 230 else ("b", "c") if x < 310 else ("c", "d")
+            lane = road.network.get_lane((*edge, lane_id))
+            s = x - lane.start[0]
+            vehicle = other_cls(road, lane.position(s, 0.0), lane.heading_at(s), speed)
+            road.vehicles.append(vehicle)
+            count += 1
+
+    # ------------------------------------------------------------------------------- simulation
+    def _simulate(self, action=None) -> None:
+        """Stock frame loop, recording the ego's realized acceleration and steering every frame."""
+        frames = int(self.config["simulation_frequency"] // self.config["policy_frequency"])
+        self._frame_accel, self._frame_steer = [], []
+        for frame in range(frames):
+            if action is not None and not self.config["manual_control"] and self.steps % frames == 0:
+                self.action_type.act(action)
+            self.road.act()
+            self.road.step(1 / self.config["simulation_frequency"])
+            self.steps += 1
+            # Vehicle.clip_actions rewrote ego.action in place during step(): this is what was applied.
+            self._frame_accel.append(float(self.vehicle.action["acceleration"]))
+            self._frame_steer.append(float(self.vehicle.action["steering"]))
+            if frame < frames - 1:
+                self._automatic_rendering()
+        self.enable_auto_render = False
+
+    def step(self, action):
+        """AbstractEnv.step, with the pre-step quantities of Eq. 11-14 recorded and info built once."""
+        if self.road is None or self.vehicle is None:
+            raise RuntimeError("call reset() before step()")
+        self._x_prev = float(self.vehicle.position[0])
+        self._zone = self.zone()
+        self._invalid = self.is_prohibited(self._zone, action)
+        self._vehicles_before = list(self.road.vehicles)
+        self._crashed_before = [v.crashed for v in self._vehicles_before]
+        self.time += 1 / self.config["policy_frequency"]
+        self._simulate(action)
+        obs = self.observation_type.observe()
+        info = self._info(obs, action)
+        reward = self._utility(info["rewards"])
+        terminated = self._is_terminated()
+        truncated = self._is_truncated() and not terminated
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, terminated, truncated, info
+
+    def reset(self, *, seed=None, options=None):
+        self._x_prev = None
+        self._zone, self._invalid = "none", False
+        self._vehicles_before, self._crashed_before = [], []
+        self._frame_accel, self._frame_steer = [], []
+        return super().reset(seed=seed, options=options)
+
+    # ------------------------------------------------------------------------------------ zones
+    def zone(self) -> str:
+        """The restricted zone (one of ``ZONES``) the ego is in now."""
+        lane_index = self.vehicle.lane_index
+        edge = lane_index[:2]
+        if edge in RAMP_EDGES:
+            return "ramp"
+        if lane_index == ACCEL_LANE:
+            lane = self.road.network.get_lane(ACCEL_LANE)
+            s, _ = lane.local_coordinates(self.vehicle.position)
+            return "accel_lane_end" if s >= lane.length - self.config["end_zone_length"] else "accel_lane"
+        return "none"
+
+    def is_prohibited(self, zone: str, action) -> bool:
+        """Whether ``action`` is a prohibited maneuver a_invalid in ``zone`` (Eq. 14)."""
+        if zone == "none":
+            return False
+        if isinstance(self.action_type, DiscreteMetaAction):
+            name = self.action_type.actions[int(np.asarray(action).reshape(-1)[0])]
+            if zone == "ramp":  # barriers on both sides: any lane change aims at one
+                return name in ("LANE_LEFT", "LANE_RIGHT")
+            if zone == "accel_lane":  # barrier on the right
+                return name == "LANE_RIGHT"
+            # accel_lane_end: holding or gaining speed towards the dead end, or turning into the barrier
+            return name in ("IDLE", "FASTER", "LANE_RIGHT")
+        if isinstance(self.action_type, ContinuousAction):
+            a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+            accel = a[0] if self.action_type.longitudinal else 0.0
+            steer = a[-1] if self.action_type.lateral else 0.0
+            thr = self.config["invalid_steering"]
+            if zone == "ramp":
+                return bool(abs(steer) >= thr)
+            if zone == "accel_lane":  # +steering turns towards +y, the right barrier
+                return bool(steer >= thr)
+            return bool(accel > 0.0 and steer > -thr or steer >= thr)
+        return False
+
+    # ------------------------------------------------------------------------------------- info
+    def neighbour_mean_vx(self) -> tuple[float, int]:
+        """Mean longitudinal speed of the neighbours: every other vehicle within ``neighbour_range``
+        metres of the ego along x, whatever its lane (the traffic the ego merges into).  With no
+        neighbour, the ego's own v_x (so r_flow = 0)."""
+        ego = self.vehicle
+        ex = ego.position[0]
+        rng = self.config["neighbour_range"]
+        vxs = [
+            v.speed * math.cos(v.heading)
+            for v in self.road.vehicles
+            if v is not ego and abs(v.position[0] - ex) <= rng
+        ]
+        if not vxs:
+            return float(ego.speed * math.cos(ego.heading)), 0
+        return float(np.mean(vxs)), len(vxs)
+
+    def _accel_steer_scales(self) -> tuple[float, float]:
+        if isinstance(self.action_type, ContinuousAction):
+            return float(max(map(abs, self.action_type.acceleration_range))), float(
+                max(map(abs, self.action_type.steering_range))
+            )
+        # ControlledVehicle: steering clipped to MAX_STEERING_ANGLE; ContinuousAction's 5 m/s^2 scale.
+        return float(ContinuousAction.ACCELERATION_RANGE[1]), float(self.vehicle.MAX_STEERING_ANGLE)
+
+    def _raw_info(self) -> dict:
+        ego = self.vehicle
+        a_max, d_max = self._accel_steer_scales()
+        if self._frame_accel:
+            abs_accel = float(np.mean(np.minimum(np.abs(self._frame_accel) / a_max, 1.0)))
+            abs_steer = float(np.mean(np.minimum(np.abs(self._frame_steer) / d_max, 1.0)))
+        else:
+            abs_accel = abs_steer = 0.0
+        other_crashes = sum(
+            1
+            for v, was in zip(self._vehicles_before, self._crashed_before)
+            if v is not ego and v.crashed and not was
+        )
+        neighbour_vx, n_neigh = self.neighbour_mean_vx()
+        x = float(ego.position[0])
+        return {
+            "ego_x": x,
+            "ego_x_prev": x if self._x_prev is None else self._x_prev,
+            "ego_vx": float(ego.speed * math.cos(ego.heading)),
+            "dt": 1.0 / self.config["policy_frequency"],
+            "abs_accel": abs_accel,
+            "abs_steering": abs_steer,
+            "neighbour_vx": neighbour_vx,
+            "n_neighbours": n_neigh,
+            "crashed": bool(ego.crashed),
+            "other_crashes": int(other_crashes),
+            "in_zone": self._zone != "none",
+            "invalid_action": bool(self._invalid),
+            "offroad": not ego.on_road,
+            "is_success": self._is_success(),
+            "density": self.density,
+            "speed": float(ego.speed),
+        }
+
+    def _info(self, obs, action=None) -> dict:
+        info = self._raw_info()
+        info["zone"] = self._zone
+        info["rewards"] = self._objectives(info)
+        return info
+
+    def _objectives(self, info: dict) -> dict:
+        eff, flow, comf = rewards.objectives(
+            info["ego_x"], info["ego_x_prev"], info["dt"], info["ego_vx"], info["neighbour_vx"],
+            info["abs_accel"], info["abs_steering"], self.config["w_steer"],
+        )
+        cost = rewards.safety_cost(
+            info["crashed"], info["other_crashes"], info["in_zone"] and info["invalid_action"],
+            self.config["lambda_c"],
+        )
+        return {"efficiency": eff, "flow": flow, "comfort": comf, "cost": cost}
+
+    def _rewards(self, action) -> dict[str, float]:
+        return self._objectives(self._raw_info())
+
+    def _utility(self, objectives: dict) -> float:
+        o = objectives
+        return float(
+            rewards.utility(
+                np.array([o["efficiency"], o["flow"], o["comfort"]]), self.config["xi"],
+                self.config["v_max"], self.config["flow_scale"], self.config["w_steer"],
+            )
+        )
+
+    def _reward(self, action) -> float:
+        """The xi-weighted [0, 1] utility (the paper's "average step reward"), same as the transform."""
+        return self._utility(self._rewards(action))
+
+    # ------------------------------------------------------------------------------ termination
+    def _on_main_road(self) -> bool:
+        return self.vehicle.lane_index[:2] in MAIN_ROAD_EDGES and self.vehicle.lane_index != ACCEL_LANE
+
+    def _is_success(self) -> bool:
+        ego = self.vehicle
+        return bool(
+            not ego.crashed
+            and self._on_main_road()
+            and ego.position[0] > self.config["goal_x"]
+            and self.time <= self.config["time_limit"] + 1e-9
+        )
+
+    def _is_terminated(self) -> bool:
+        ego = self.vehicle
+        offroad = self.config["offroad_terminal"] and not ego.on_road
+        return bool(ego.crashed or offroad or self._is_success())
+
+    def _is_truncated(self) -> bool:
+        return bool(self.time >= self.config["time_limit"] - 1e-9)
+
+    def __deepcopy__(self, memo):
+        cls = self.__class__
+        result = cls.__new__(cls)
+        memo[id(self)] = result
+        for k, v in self.__dict__.items():
+            if k not in ("viewer", "_record_video_wrapper"):
+                setattr(result, k, copy.deepcopy(v, memo))
+            else:
+                setattr(result, k, None)
+        return result

@@ -1,0 +1,195 @@
+"""``ConstraintCheck``: J_cost per constraint from a collected batch, violations and j* (Eq. 10)."""
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.trainers import TrainerHookBase
+
+
+@dataclass
+class ConstraintReport:
+    """What one check found.  ``most_violated`` is j* = argmax_j (J_j - d_j) over the violated
+    constraints, ``None`` when every constraint holds within its tolerance."""
+
+    j_cost: torch.Tensor  # [k] estimated expected episodic cost per constraint
+    limits: torch.Tensor  # [k] d_j
+    violation: torch.Tensor  # [k] J_j - d_j
+    violated: torch.Tensor  # [k] bool, J_j > d_j + tolerance_j
+    most_violated: int | None
+    n_episodes: int  # finished episodes the estimate is from (0: the fallback estimate)
+    estimate: str = field(default="episodes")  # "episodes" or "per_step_rate"
+
+    @property
+    def any_violated(self) -> bool:
+        return bool(self.violated.any())
+
+    def to_dict(self) -> dict[str, float]:
+        """Flat scalars for a logger."""
+        out: dict[str, float] = {"constraint/any_violated": float(self.any_violated),
+                                 "constraint/n_episodes": float(self.n_episodes)}
+        for j in range(self.j_cost.numel()):
+            out[f"constraint/j_cost_{j}"] = float(self.j_cost[j])
+            out[f"constraint/violation_{j}"] = float(self.violation[j])
+        out["constraint/most_violated"] = -1.0 if self.most_violated is None else float(self.most_violated)
+        return out
+
+
+class ConstraintCheck(TrainerHookBase):
+    """Estimates each constraint's J_cost = E[sum_t c_t] from a batch and names the most violated.
+
+    J_j is the mean, over the episodes that *finished* in the batch, of their episodic cost (read
+    from ``episode_cost_key`` — RewardSum's running sum, so episodes that began in an earlier batch
+    count whole — or, when that key is absent, summed from ``cost_key`` within the batch).  When no
+    episode finished, J_j is estimated as (mean per-step cost in the batch) x ``horizon``, where
+    ``horizon`` is the mean length of the finished episodes seen so far (or ``default_horizon``
+    before any); ``report.estimate`` says which estimate was used.
+
+    Usable as a plain callable (``report = check(batch)``) or as a TorchRL trainer hook
+    (``check.register(trainer)`` runs it at ``batch_process``; the last report is ``check.last``).
+
+    Args:
+        cost_limits: d_j per constraint (a float for one constraint).
+        tolerance: slack per constraint: violated iff J_j > d_j + tolerance_j.
+        cost_key, done_key, episode_cost_key, step_count_key: batch keys.
+        history: how many past reports ``history`` keeps.
+        default_horizon: episode length (steps) assumed before any episode finished.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> batch = TensorDict({"next": {"cost": torch.tensor([[0.], [1.], [0.], [2.]]),
+        ...                              "done": torch.tensor([[False], [True], [False], [True]])}}, [4])
+        >>> check = ConstraintCheck(cost_limits=1.0, tolerance=0.1)
+        >>> report = check(batch)   # episodes with cost 1 and 2: J = 1.5 > 1.1
+        >>> report.j_cost.tolist(), report.most_violated
+        ([1.5], 0)
+    """
+
+    def __init__(
+        self,
+        cost_limits: float | Sequence[float],
+        tolerance: float | Sequence[float] = 0.0,
+        cost_key: Any = ("next", "cost"),
+        done_key: Any = ("next", "done"),
+        episode_cost_key: Any = ("next", "episode_cost"),
+        step_count_key: Any = ("next", "step_count"),
+        history: int = 100,
+        default_horizon: float = 100.0,
+    ) -> None:
+        limits = torch.as_tensor(cost_limits, dtype=torch.float64).reshape(-1)
+        tol = torch.as_tensor(tolerance, dtype=torch.float64).reshape(-1).expand_as(limits).clone()
+        if not torch.isfinite(limits).all() or (limits < 0).any():
+            raise ValueError(f"cost_limits must be finite and >= 0, got {cost_limits!r}")
+        if not torch.isfinite(tol).all() or (tol < 0).any():
+            raise ValueError(f"tolerance must be finite and >= 0, got {tolerance!r}")
+        if default_horizon <= 0:
+            raise ValueError(f"default_horizon must be positive, got {default_horizon!r}")
+        self.limits, self.tolerance = limits, tol
+        self.cost_key, self.done_key = cost_key, done_key
+        self.episode_cost_key, self.step_count_key = episode_cost_key, step_count_key
+        self.default_horizon = float(default_horizon)
+        self.history: deque[ConstraintReport] = deque(maxlen=history)
+        self._finished_steps = 0.0  # sum of finished episode lengths, for the fallback horizon
+        self._finished_count = 0
+
+    @property
+    def num_constraints(self) -> int:
+        return self.limits.numel()
+
+    @property
+    def last(self) -> ConstraintReport | None:
+        return self.history[-1] if self.history else None
+
+    @property
+    def horizon(self) -> float:
+        if self._finished_count:
+            return self._finished_steps / self._finished_count
+        return self.default_horizon
+
+    def _get(self, batch: TensorDictBase, key):
+        value = batch.get(key, None)
+        if value is None:
+            raise KeyError(f"ConstraintCheck needs {key!r} in the batch")
+        return value
+
+    def estimate(self, batch: TensorDictBase) -> tuple[torch.Tensor, int, str]:
+        """(J [k], number of finished episodes, estimate kind) for ``batch`` ([*, T] or flat [T])."""
+        cost = self._get(batch, self.cost_key).to(torch.float64)
+        done = self._get(batch, self.done_key).reshape(cost.shape[:-1])
+        k = self.num_constraints
+        if cost.shape[-1] != k:
+            raise ValueError(
+                f"{self.cost_key!r} has {cost.shape[-1]} constraints in its last dim, "
+                f"cost_limits has {k}"
+            )
+        cost = cost.reshape(-1, *cost.shape[-2:]) if cost.dim() > 2 else cost.unsqueeze(0)
+        done = done.reshape(-1, done.shape[-1]) if done.dim() > 1 else done.unsqueeze(0)
+        episode_cost = batch.get(self.episode_cost_key, None)
+        if episode_cost is not None:
+            episode_cost = episode_cost.to(torch.float64).reshape(cost.shape)
+        else:  # sum the cost of each finished episode within its row (episodes cut at row start are partial)
+            episode_cost = torch.zeros_like(cost)
+            running = torch.zeros_like(cost[:, 0])
+            for t in range(cost.shape[1]):
+                running = running + cost[:, t]
+                episode_cost[:, t] = running
+                running = torch.where(done[:, t, None], torch.zeros_like(running), running)
+        n = int(done.sum())
+        if n:
+            steps = batch.get(self.step_count_key, None)
+            if steps is not None:
+                steps = steps.reshape(done.shape)
+                self._finished_steps += float(steps[done].sum())
+                self._finished_count += n
+            return episode_cost[done].mean(0), n, "episodes"
+        return cost.reshape(-1, k).mean(0) * self.horizon, 0, "per_step_rate"
+
+    def __call__(self, batch: TensorDictBase) -> ConstraintReport:
+        j_cost, n, kind = self.estimate(batch)
+        violation = j_cost - self.limits
+        violated = violation > self.tolerance
+        most = int(torch.where(violated, violation, torch.full_like(violation, -torch.inf)).argmax()) \
+            if violated.any() else None
+        report = ConstraintReport(j_cost.float(), self.limits.float(), violation.float(), violated, most, n, kind)
+        self.history.append(report)
+        return report
+
+    # ------------------------------------------------------------------ TorchRL trainer hook API
+    def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        self(batch)
+        return batch
+
+    def register(self, trainer, name: str = "constraint_check"):
+        trainer.register_op("batch_process", self.process_batch)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "limits": self.limits.clone(),
+            "tolerance": self.tolerance.clone(),
+            "finished_steps": self._finished_steps,
+            "finished_count": self._finished_count,
+            "history": [
+                {k: getattr(r, k) for k in ("j_cost", "limits", "violation", "violated", "most_violated",
+                                             "n_episodes", "estimate")}
+                for r in self.history
+            ],
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if state_dict["limits"].shape != self.limits.shape:
+            raise ValueError(
+                f"checkpoint has {state_dict['limits'].numel()} constraints, this check has {self.num_constraints}"
+            )
+        self.limits = state_dict["limits"].clone()
+        self.tolerance = state_dict["tolerance"].clone()
+        self._finished_steps = float(state_dict["finished_steps"])
+        self._finished_count = int(state_dict["finished_count"])
+        self.history.clear()
+        for r in state_dict["history"]:
+            self.history.append(ConstraintReport(**r))
