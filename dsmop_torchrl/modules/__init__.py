@@ -1,0 +1,20 @@
+"""Networks: shared state encoder, multi-head value, actors, DC-JEPA action encoder and predictor."""
+from dsmop_torchrl.modules.networks import (
+    ActionEncoder,
+    LatentPredictor,
+    MultiHeadValue,
+    ObservationFlatten,
+    SharedStateEncoder,
+    make_actor,
+    make_value_module,
+)
+
+__all__ = [
+    "ActionEncoder",
+    "LatentPredictor",
+    "MultiHeadValue",
+    "ObservationFlatten",
+    "SharedStateEncoder",
+    "make_actor",
+    "make_value_module",
+]

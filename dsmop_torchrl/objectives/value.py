@@ -1,0 +1,303 @@
+"""MultiHeadValueLoss: per-head GAE with a lagged target value network and the summed MSE of Eq. 1-2."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
+
+DEFAULT_HEAD_NAMES = ("eff", "flow", "comf", "cost")
+
+
+def _next(key: NestedKey) -> tuple:
+    return ("next", *key) if isinstance(key, tuple) else ("next", key)
+
+
+def _check_key_names(loss: LossModule, names) -> None:
+    """Refuse unknown ``set_keys`` names with a readable list of the accepted ones."""
+    accepted = list(loss._AcceptedKeys.__dataclass_fields__)
+    unknown = sorted(set(names) - set(accepted))
+    if unknown:
+        raise ValueError(
+            f"{type(loss).__name__}.set_keys: unknown key name(s) {unknown}; accepted names: {accepted}"
+        )
+
+
+class MissingKeyError(KeyError):
+    """KeyError whose message prints as written (KeyError's default str() is the repr of the message)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+def _get_entry(loss: LossModule, tensordict: TensorDictBase, key: NestedKey, hint: str = "") -> torch.Tensor:
+    value = tensordict.get(key, None)
+    if value is None:
+        present = sorted(str(k) for k in tensordict.keys(include_nested=True, leaves_only=True))
+        raise MissingKeyError(
+            f"{type(loss).__name__}: the input tensordict has no entry {key!r}{hint}. Present entries: {present}"
+        )
+    return value
+
+
+def _loss_mask(loss: LossModule, tensordict: TensorDictBase, shape: torch.Size) -> torch.Tensor | None:
+    """AND of the validity masks that ``loss.loss_mask_key`` names (TorchRL's padding masks), as ``shape`` bools."""
+    mask = None
+    for key in loss._loss_mask_keys():
+        entry = tensordict.get(key, None)
+        if entry is None:
+            continue
+        while entry.ndim > len(shape) and entry.shape[-1] == 1:
+            entry = entry.squeeze(-1)
+        if entry.dtype is not torch.bool or entry.shape != shape:
+            raise ValueError(
+                f"mask {key!r} must be a bool tensor of shape {tuple(shape)}[+1], got {entry.dtype} {tuple(entry.shape)}"
+            )
+        mask = entry if mask is None else mask & entry
+    return mask
+
+
+class MultiHeadValueLoss(LossModule):
+    r"""Regression of a multi-head value network on per-head GAE targets (paper Eq. 1-2).
+
+    The per-head reward is ``cat([("next","objectives"), ("next","cost")], -1) * reward_scale`` (H = 3 + k).
+    :meth:`compute_advantage` runs TorchRL's :class:`~torchrl.objectives.value.GAE` on it with the
+    *lagged target* parameters φ_targ and writes ``"advantage"`` Â and ``"value_target"``
+    :math:`\hat R^i_t = \hat A^i_t + V_i(s_t; \phi_{targ})` ``[*, H]``. :meth:`forward` then returns
+    ``loss_value`` :math:`= \sum_i \mathrm{mean}_t (V_i(s_t;\phi) - \hat R^i_t)^2` (Eq. 2) plus per-head
+    diagnostics ``value_loss_<head>`` and ``explained_variance_<head>`` (detached, not losses).
+
+    The target params move only through a TorchRL updater: ``HardUpdate(loss, value_network_update_interval=N)``
+    or ``SoftUpdate(loss, eps=...)`` (``eps`` is the weight kept on the target). After the K_v regression
+    iterations, ``compute_advantage(td, use_target=False)`` recomputes the advantages with the refined
+    online values V̄ for the policy update.
+
+    Bootstrapping follows TorchRL: ``("next","terminated")`` zeroes the bootstrap value (true end of
+    episode), ``("next","done")`` cuts the GAE recursion (end of trajectory, incl. truncation, where
+    ``("next","observation")`` still holds the true next state and is bootstrapped). Both are broadcast to
+    the H heads here. The batch must be time-ordered ``[*B, T]`` (time = dim named ``"time"``, else the last).
+    Advantages are not standardised (TorchRL's ``average_gae`` would mix the heads, so it is refused).
+
+    Args:
+        value_network: TensorDict module writing ``"state_value"`` ``[*, H]`` (e.g. ``make_value_module``).
+
+    Keyword Args:
+        head_names: one name per head, used for the diagnostic entries; its length is H.
+        reward_scale: per-head multiplier of the reward fed to GAE, shape ``[H]`` (raw r_eff is ~25 per
+            step and would dominate the summed MSE). Defaults to ones.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives import HardUpdate
+        >>> from dsmop_torchrl.modules import make_value_module
+        >>> loss = MultiHeadValueLoss(make_value_module(6, latent_dim=8, encoder_hidden=(16,)))
+        >>> loss = loss.make_value_estimator(gamma=0.9, lmbda=0.95)
+        >>> updater = HardUpdate(loss, value_network_update_interval=10)
+        >>> n, t = 2, 5
+        >>> td = TensorDict({"observation": torch.randn(n, t, 6), "next": {
+        ...     "observation": torch.randn(n, t, 6), "objectives": torch.randn(n, t, 3),
+        ...     "cost": torch.rand(n, t, 1), "done": torch.zeros(n, t, 1, dtype=torch.bool),
+        ...     "terminated": torch.zeros(n, t, 1, dtype=torch.bool)}}, [n, t])
+        >>> td = loss.compute_advantage(td)
+        >>> td["advantage"].shape
+        torch.Size([2, 5, 4])
+        >>> out = loss(td)
+        >>> out["loss_value"].backward()
+        >>> updater.step()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read or written by the loss (full paths, ``"next"`` included).
+
+        Attributes:
+            state_value: output of the value network, ``[*, H]``. Defaults to ``"state_value"``.
+            advantage: per-head advantage written by :meth:`compute_advantage`. Defaults to ``"advantage"``.
+            value_target: per-head regression target R̂, written by :meth:`compute_advantage` and read
+                by :meth:`forward`. Defaults to ``"value_target"``.
+            objectives: raw (r_eff, r_flow, r_comf) ``[*, 3]``. Defaults to ``("next", "objectives")``.
+            cost: safety costs ``[*, k]``. Defaults to ``("next", "cost")``.
+            done: end of trajectory (termination or truncation) ``[*, 1]``. Defaults to ``("next", "done")``.
+            terminated: end of episode, no bootstrap ``[*, 1]``. Defaults to ``("next", "terminated")``.
+        """
+
+        state_value: NestedKey = "state_value"
+        advantage: NestedKey = "advantage"
+        value_target: NestedKey = "value_target"
+        objectives: NestedKey = ("next", "objectives")
+        cost: NestedKey = ("next", "cost")
+        done: NestedKey = ("next", "done")
+        terminated: NestedKey = ("next", "terminated")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    default_value_estimator = ValueEstimators.GAE
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.GAE,)
+
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        value_network: TensorDictModuleBase,
+        *,
+        head_names: Sequence[str] = DEFAULT_HEAD_NAMES,
+        reward_scale: Sequence[float] | torch.Tensor | None = None,
+    ):
+        super().__init__()
+        if not isinstance(value_network, TensorDictModuleBase):
+            raise TypeError(
+                "value_network must be a TensorDict module (e.g. make_value_module(...)), "
+                f"got {type(value_network).__name__}"
+            )
+        self.head_names = tuple(head_names)
+        if len(set(self.head_names)) != len(self.head_names) or not self.head_names:
+            raise ValueError(f"head_names must be non-empty and unique, got {self.head_names}")
+        num_heads = len(self.head_names)
+        scale = torch.ones(num_heads) if reward_scale is None else torch.as_tensor(reward_scale, dtype=torch.float32)
+        if scale.shape != (num_heads,):
+            raise ValueError(
+                f"reward_scale must have shape [{num_heads}] (one per head {self.head_names}), got {tuple(scale.shape)}"
+            )
+        self.convert_to_functional(value_network, "value_network", create_target_params=True)
+        self.register_buffer("reward_scale", scale)
+
+    @property
+    def num_heads(self) -> int:
+        return len(self.head_names)
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        obs = list(self.value_network.in_keys)
+        k = self.tensor_keys
+        return [*obs, *(_next(key) for key in obs), k.objectives, k.cost, k.done, k.terminated, k.value_target]
+
+    @property
+    def out_keys(self) -> list[str]:
+        return [
+            "loss_value",
+            *(f"value_loss_{name}" for name in self.head_names),
+            *(f"explained_variance_{name}" for name in self.head_names),
+        ]
+
+    def set_keys(self, **kwargs) -> None:
+        _check_key_names(self, kwargs)
+        super().set_keys(**kwargs)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        # compute_advantage hands the estimator a private tensordict laid out with the estimator's
+        # own key names, so the loss keys never need forwarding.
+        pass
+
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
+        """Builds the advantage estimator (GAE only; ``gamma``, ``lmbda`` and other GAE kwargs) and returns ``self``."""
+        if hyperparams.get("average_gae"):
+            raise ValueError("average_gae=True would standardise all heads together; standardise per head downstream")
+        value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
+        if value_type is not None:
+            dispatch_value_estimator(self, value_type, supported=self.SUPPORTED_VALUE_ESTIMATORS, **hp)
+        return self
+
+    def head_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The scaled per-head reward ``cat([objectives, cost], -1) * reward_scale`` ``[*, H]`` fed to GAE."""
+        objectives = _get_entry(self, tensordict, self.tensor_keys.objectives)
+        cost = _get_entry(self, tensordict, self.tensor_keys.cost)
+        if objectives.ndim == 0 or objectives.shape[:-1] != cost.shape[:-1]:
+            raise ValueError(
+                f"{self.tensor_keys.objectives!r} {tuple(objectives.shape)} and {self.tensor_keys.cost!r} "
+                f"{tuple(cost.shape)} must be [*, 3] and [*, k] with the same leading dims"
+            )
+        reward = torch.cat([objectives, cost], dim=-1)
+        if reward.shape[-1] != self.num_heads:
+            raise ValueError(
+                f"{self.tensor_keys.objectives!r} {tuple(objectives.shape)} and {self.tensor_keys.cost!r} "
+                f"{tuple(cost.shape)} give {reward.shape[-1]} heads, "
+                f"but head_names has {self.num_heads}: {self.head_names}"
+            )
+        return reward * self.reward_scale.to(reward.dtype)
+
+    @torch.no_grad()
+    def compute_advantage(self, tensordict: TensorDictBase, *, use_target: bool = True) -> TensorDictBase:
+        """Writes per-head ``"advantage"`` and ``"value_target"`` ``[*, H]`` into ``tensordict`` in place; returns it.
+
+        Args:
+            tensordict: time-ordered batch ``[*B, T]`` (e.g. a collector batch).
+            use_target: ``True`` (default) evaluates V with the lagged target params φ_targ (the
+                regression target of Eq. 2); ``False`` uses the current online params (refined V̄).
+        """
+        estimator = self.value_estimator
+        if getattr(estimator, "value_network", None) is None:
+            raise ValueError("the value estimator must hold the value network (value_network=None is not supported)")
+        if getattr(estimator, "average_gae", False):
+            raise ValueError("average_gae=True would standardise all heads together; standardise per head downstream")
+        reward = self.head_reward(tensordict)
+        flags = {}
+        for name in ("done", "terminated"):
+            flag = _get_entry(self, tensordict, getattr(self.tensor_keys, name))
+            if flag.shape == reward.shape[:-1]:
+                flag = flag.unsqueeze(-1)
+            if flag.shape[:-1] != reward.shape[:-1] or flag.shape[-1] not in (1, self.num_heads):
+                raise ValueError(
+                    f"{getattr(self.tensor_keys, name)!r} has shape {tuple(flag.shape)}, "
+                    f"expected {tuple(reward.shape[:-1])} + [1]"
+                )
+            # TorchRL's GAE needs done/terminated of the reward's shape for a vector reward
+            flags[name] = flag.bool().expand(reward.shape)
+        obs_keys = list(self.value_network.in_keys)
+        for key in (*obs_keys, *(_next(k) for k in obs_keys)):
+            _get_entry(self, tensordict, key)
+        # A private view: GAE writes value and reward entries there, not into the user's batch
+        # (which would otherwise get the target values under "state_value").
+        work = tensordict.select(*obs_keys, *(_next(k) for k in obs_keys))
+        keys = estimator.tensor_keys
+        work.set(_next(keys.reward), reward)
+        work.set(_next(keys.done), flags["done"])
+        work.set(_next(keys.terminated), flags["terminated"])
+        params = (self.target_value_network_params if use_target else self.value_network_params).detach()
+        estimator(work, params=params, target_params=params)
+        tensordict.set(self.tensor_keys.advantage, work.get(keys.advantage))
+        tensordict.set(self.tensor_keys.value_target, work.get(keys.value_target))
+        return tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        target = _get_entry(self, tensordict, self.tensor_keys.value_target, " (call compute_advantage(td) first)")
+        obs_keys = list(self.value_network.in_keys)
+        for key in obs_keys:
+            _get_entry(self, tensordict, key)
+        with self.value_network_params.to_module(self.value_network):
+            out = self.value_network(tensordict.select(*obs_keys))
+        value = out.get(self.tensor_keys.state_value, None)
+        if value is None:
+            raise MissingKeyError(
+                f"the value network wrote {self.value_network.out_keys}, not the state_value key "
+                f"{self.tensor_keys.state_value!r}; use set_keys(state_value=...)"
+            )
+        if value.shape != target.shape or value.shape[-1] != self.num_heads:
+            raise ValueError(
+                f"{self.tensor_keys.state_value!r} {tuple(value.shape)} and {self.tensor_keys.value_target!r} "
+                f"{tuple(target.shape)} must both be [*, {self.num_heads}] (heads {self.head_names})"
+            )
+        target = target.detach()
+        mask = _loss_mask(self, tensordict, value.shape[:-1])
+        if mask is None:
+            value_rows, target_rows = value.reshape(-1, self.num_heads), target.reshape(-1, self.num_heads)
+        else:
+            value_rows, target_rows = value[mask], target[mask]
+        count = max(value_rows.shape[0], 1)
+        per_head = (value_rows - target_rows).pow(2).sum(0) / count  # Eq. 2, mean over samples per head
+        with torch.no_grad():
+            # 1 - Var[R̂ - V] / Var[R̂] per head (nan when a head's target is constant)
+            explained = 1 - (target_rows - value_rows).var(0, unbiased=False) / target_rows.var(0, unbiased=False)
+        result = {"loss_value": per_head.sum()}
+        for i, name in enumerate(self.head_names):
+            result[f"value_loss_{name}"] = per_head[i].detach()
+        for i, name in enumerate(self.head_names):
+            result[f"explained_variance_{name}"] = explained[i]
+        return TensorDict(result, batch_size=[])

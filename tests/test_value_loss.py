@@ -1,0 +1,244 @@
+"""MultiHeadValueLoss (Eq. 1-2): per-head GAE with target params, summed MSE, diagnostics, updaters, keys."""
+import copy
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import HardUpdate, SoftUpdate
+
+from dsmop_torchrl.modules import make_value_module
+from dsmop_torchrl.objectives.value import MultiHeadValueLoss
+
+OBS_SHAPE = (3, 2)
+GAMMA, LMBDA = 0.9, 0.8
+
+
+def make_value(seed=0):
+    torch.manual_seed(seed)
+    return make_value_module(OBS_SHAPE, latent_dim=8, encoder_hidden=(16,), head_hidden=(8,))
+
+
+def make_trajectories(n=3, t=9, seed=1, cost_dim=1):
+    """Time-ordered batch [n, t] with a termination, truncations (done & ~terminated) and auto-resets inside.
+
+    next obs of step s is the true successor; after a done step the root obs is a fresh reset obs.
+    """
+    g = torch.Generator().manual_seed(seed)
+    terminated = torch.zeros(n, t, dtype=torch.bool)
+    truncated = torch.zeros(n, t, dtype=torch.bool)
+    terminated[0, 3] = True
+    truncated[1, 4] = True
+    truncated[2, 2] = True
+    terminated[2, 6] = True
+    done = terminated | truncated
+    obs = torch.empty(n, t, *OBS_SHAPE)
+    next_obs = torch.randn(n, t, *OBS_SHAPE, generator=g)
+    obs[:, 0] = torch.randn(n, *OBS_SHAPE, generator=g)
+    for s in range(1, t):
+        reset = torch.randn(n, *OBS_SHAPE, generator=g)
+        obs[:, s] = torch.where(done[:, s - 1, None, None], reset, next_obs[:, s - 1])
+    return TensorDict(
+        {
+            "observation": obs,
+            "next": {
+                "observation": next_obs,
+                "objectives": torch.randn(n, t, 3, generator=g) * torch.tensor([25.0, 3.0, 1.0]),
+                "cost": torch.rand(n, t, cost_dim, generator=g),
+                "reward": torch.rand(n, t, 1, generator=g),
+                "done": done[..., None],
+                "terminated": terminated[..., None],
+                "truncated": truncated[..., None],
+            },
+        },
+        batch_size=[n, t],
+        names=[None, "time"],
+    )
+
+
+def reference_gae(values, next_values, rewards, done, terminated, gamma, lmbda):
+    """Plain python GAE, one trajectory row and one head at a time. Arrays [n, t, H]; flags [n, t]."""
+    n, t, heads = rewards.shape
+    adv = np.zeros_like(rewards)
+    for i in range(n):
+        for h in range(heads):
+            running = 0.0
+            for s in reversed(range(t)):
+                delta = rewards[i, s, h] + gamma * (1 - terminated[i, s]) * next_values[i, s, h] - values[i, s, h]
+                running = delta + gamma * lmbda * (1 - done[i, s]) * running
+                adv[i, s, h] = running
+    return adv, adv + values
+
+
+def values_of(module, obs):
+    with torch.no_grad():
+        return module.module(obs).double().numpy()
+
+
+def perturb_(module, scale=0.5, seed=3):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=g))
+
+
+def max_diff(a, b):
+    return max((a.get(k) - b.get(k)).abs().max().item() for k in a.keys(True, True))
+
+
+def expected_gae(module, td, scale):
+    if td.ndim == 1:  # the reference loops over [n, t]
+        adv, target = expected_gae(module, td.unsqueeze(0), scale)
+        return adv[0], target[0]
+    rewards = (torch.cat([td["next", "objectives"], td["next", "cost"]], -1) * scale).double().numpy()
+    return reference_gae(
+        values_of(module, td["observation"]),
+        values_of(module, td["next", "observation"]),
+        rewards,
+        td["next", "done"][..., 0].double().numpy(),
+        td["next", "terminated"][..., 0].double().numpy(),
+        GAMMA,
+        LMBDA,
+    )
+
+
+@pytest.mark.parametrize("one_trajectory", [False, True])
+def test_gae_per_head_matches_python_loop_with_target_params(one_trajectory):
+    value = make_value()
+    scale = torch.tensor([0.04, 1.0, 2.0, 10.0])
+    loss = MultiHeadValueLoss(value, reward_scale=scale).make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
+    HardUpdate(loss, value_network_update_interval=1000)  # target params = a copy of the current online ones
+    target_snapshot = copy.deepcopy(value)
+    perturb_(value)  # online params move; the target ones must be the ones GAE uses
+    td = make_trajectories()
+    if one_trajectory:
+        td = td[2].clone()  # a single [t] trajectory: time is the last (only) dim
+    reward_before = td["next", "reward"].clone()
+
+    loss.compute_advantage(td)
+    adv, target = expected_gae(target_snapshot, td, scale)
+    np.testing.assert_allclose(td["advantage"].double().numpy(), adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(td["value_target"].double().numpy(), target, rtol=1e-5, atol=1e-5)
+    # value_target = advantage + V(s; target params)
+    np.testing.assert_allclose(
+        (td["value_target"] - td["advantage"]).double().numpy(), values_of(target_snapshot, td["observation"]), atol=1e-5
+    )
+    online_adv, _ = expected_gae(value, td, scale)
+    assert not np.allclose(online_adv, adv, atol=1e-3), "perturbation too small to tell target from online params"
+    # the user's batch gets only advantage/value_target: no target values under state_value, reward untouched
+    assert "state_value" not in td.keys()
+    assert torch.equal(td["next", "reward"], reward_before)
+
+    loss.compute_advantage(td, use_target=False)  # refined values V̄ for the policy's advantages
+    np.testing.assert_allclose(td["advantage"].double().numpy(), online_adv, rtol=1e-5, atol=1e-5)
+
+
+def test_loss_value_is_summed_per_head_mse_and_explained_variance_matches_numpy():
+    value = make_value()
+    loss = MultiHeadValueLoss(value)
+    HardUpdate(loss, value_network_update_interval=10)
+    g = torch.Generator().manual_seed(5)
+    obs = torch.randn(8, *OBS_SHAPE, generator=g)
+    value_target = torch.randn(8, 4, generator=g) * torch.tensor([3.0, 1.0, 0.5, 0.1])
+    td = TensorDict({"observation": obs, "value_target": value_target}, [8])
+    out = loss(td)
+
+    v = values_of(value, obs)
+    r = value_target.double().numpy()
+    per_head = ((v - r) ** 2).mean(0)
+    np.testing.assert_allclose(out["loss_value"].item(), per_head.sum(), rtol=1e-5)
+    heads = ["eff", "flow", "comf", "cost"]
+    np.testing.assert_allclose([out[f"value_loss_{h}"].item() for h in heads], per_head, rtol=1e-5)
+    np.testing.assert_allclose(sum(out[f"value_loss_{h}"] for h in heads).item(), out["loss_value"].item(), rtol=1e-6)
+    explained = 1 - np.var(r - v, axis=0) / np.var(r, axis=0)
+    np.testing.assert_allclose([out[f"explained_variance_{h}"].item() for h in heads], explained, rtol=1e-4, atol=1e-6)
+    assert set(out.keys()) == set(loss.out_keys)
+    assert all(not out[k].requires_grad for k in out.keys() if not k.startswith("loss_"))
+
+    out["loss_value"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in value.parameters())
+
+
+def test_padding_mask_excludes_rows():
+    loss = MultiHeadValueLoss(make_value())
+    HardUpdate(loss, value_network_update_interval=10)
+    g = torch.Generator().manual_seed(6)
+    td = TensorDict({"observation": torch.randn(6, *OBS_SHAPE, generator=g), "value_target": torch.randn(6, 4, generator=g)}, [6])
+    valid = torch.tensor([True, True, False, True, False, True])
+    masked = td.clone()
+    masked["value_target"][~valid] = 1e6
+    masked["collector", "mask"] = valid
+    np.testing.assert_allclose(loss(masked)["loss_value"].item(), loss(td[valid])["loss_value"].item(), rtol=1e-6)
+
+
+def test_hard_update_copies_after_interval_and_soft_update_moves_by_eps():
+    value = make_value()
+    loss = MultiHeadValueLoss(value)
+    hard = HardUpdate(loss, value_network_update_interval=3)
+    initial = loss.target_value_network_params.clone()
+    perturb_(value)
+    online = loss.value_network_params.detach().clone()
+    assert max_diff(online, initial) > 0.1
+    hard.step()
+    hard.step()
+    assert max_diff(loss.target_value_network_params, initial) == 0
+    hard.step()
+    assert max_diff(loss.target_value_network_params, online) == 0
+
+    value = make_value()
+    loss = MultiHeadValueLoss(value)
+    soft = SoftUpdate(loss, eps=0.9)
+    old = loss.target_value_network_params.clone()
+    perturb_(value)
+    online = loss.value_network_params.detach().clone()
+    soft.step()
+    expected = old.apply(lambda t, s: 0.9 * t + 0.1 * s, online)
+    assert max_diff(loss.target_value_network_params, expected) < 1e-6
+    assert max_diff(loss.target_value_network_params, online) > 0.01
+
+
+def test_key_errors_and_set_keys():
+    loss = MultiHeadValueLoss(make_value()).make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
+    HardUpdate(loss, value_network_update_interval=10)
+    with pytest.raises(ValueError, match=r"unknown key name\(s\) \['reward'\].*state_value.*terminated"):
+        loss.set_keys(reward="r")
+    td = make_trajectories()
+    with pytest.raises(KeyError, match="value_target.*compute_advantage"):
+        loss(td)
+    del td["next", "cost"]
+    with pytest.raises(KeyError, match=r"\('next', 'cost'\)"):
+        loss.compute_advantage(td)
+
+    td = make_trajectories()
+    td["next", "my_cost"] = td["next", "cost"].clone()
+    del td["next", "cost"]
+    loss.set_keys(cost=("next", "my_cost"), advantage="adv_heads")
+    loss.compute_advantage(td)
+    assert td["adv_heads"].shape == (3, 9, 4)
+
+
+def test_head_count_mismatch_and_average_gae_are_refused():
+    loss = MultiHeadValueLoss(make_value())
+    HardUpdate(loss, value_network_update_interval=10)
+    with pytest.raises(ValueError, match="give 5 heads, but head_names has 4"):
+        loss.compute_advantage(make_trajectories(cost_dim=2))
+    td = make_trajectories()
+    td["next", "cost"] = td["next", "cost"][..., 0]
+    with pytest.raises(ValueError, match=r"\('next', 'cost'\) \(3, 9\)"):
+        loss.compute_advantage(td)
+    with pytest.raises(ValueError, match="average_gae"):
+        loss.make_value_estimator(gamma=0.9, lmbda=0.9, average_gae=True)
+    with pytest.raises(ValueError, match="reward_scale must have shape"):
+        MultiHeadValueLoss(make_value(), reward_scale=[1.0, 2.0])
+
+
+def test_k_constraints_need_head_names():
+    torch.manual_seed(0)
+    value = make_value_module(OBS_SHAPE, num_heads=5, latent_dim=8, encoder_hidden=(16,))
+    names = ("eff", "flow", "comf", "cost_crash", "cost_action")
+    loss = MultiHeadValueLoss(value, head_names=names).make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
+    HardUpdate(loss, value_network_update_interval=10)
+    td = loss.compute_advantage(make_trajectories(cost_dim=2))
+    out = loss(td)
+    assert td["value_target"].shape == (3, 9, 5)
+    assert "explained_variance_cost_action" in out.keys()
