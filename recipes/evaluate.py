@@ -1,0 +1,131 @@
+"""Evaluate a checkpoint with the Table I protocol, or aggregate evaluations over training seeds.
+
+    python recipes/evaluate.py runs/dsmop/seed0/checkpoint.pt                 # 400 episodes x 3 levels
+    python recipes/evaluate.py runs/dsmop/seed0 --episodes 50 --levels high --workers 2
+    python recipes/evaluate.py --aggregate runs/dsmop/seed*/results.json --name DSMOP --out runs/dsmop
+
+Evaluation writes ``results.json`` (levels -> metrics, plus the checkpoint path, algo, epoch,
+frames, the seeds and episodes) and ``results.md`` (a markdown table row) into ``--out`` (default:
+the checkpoint's directory).  The env config is the checkpoint's training env config (with the
+utility settings of its reward config, see ``dsmop_torchrl.eval.env_config_from_checkpoint``);
+each level's density range replaces the training one.  Seeds: ``dsmop_torchrl.eval.protocol``.
+
+``--aggregate`` reads several ``results.json`` (one per training seed) and writes the
+mean ± std over them to ``results.json`` / ``results.md`` in ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from dsmop_torchrl.envs import DENSITY_LEVELS
+from dsmop_torchrl.eval import (
+    DEFAULT_EPISODES,
+    CheckpointPolicy,
+    aggregate_runs,
+    env_config_from_checkpoint,
+    evaluate,
+    format_markdown_table,
+    load_checkpoint,
+    write_results,
+)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", nargs="?", help="checkpoint file, or a run directory holding checkpoint.pt")
+    parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="episodes per level (default 400)")
+    parser.add_argument("--levels", nargs="+", default=list(DENSITY_LEVELS), choices=list(DENSITY_LEVELS))
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    parser.add_argument("--max-steps", type=int, default=None, help="cap on the steps of an episode")
+    parser.add_argument("--out", default=None, help="output directory (default: the checkpoint's directory)")
+    parser.add_argument("--name", default=None, help="row name in results.md (default: the checkpoint's algo)")
+    parser.add_argument("--env-override", default=None, metavar="JSON",
+                        help='JSON dict of env config keys to override, e.g. \'{"xi": [1, 1, 1]}\'')
+    parser.add_argument("--weights-only", action="store_true",
+                        help="refuse checkpoints that a weights-only torch.load cannot read (untrusted files)")
+    parser.add_argument("--aggregate", nargs="+", default=None, metavar="RESULTS_JSON",
+                        help="aggregate these results.json files (mean ± std) instead of evaluating")
+    args = parser.parse_args(argv)
+    if (args.checkpoint is None) == (args.aggregate is None):
+        parser.error("give either a checkpoint or --aggregate RESULTS_JSON ...")
+    if args.aggregate is not None and args.out is None:
+        parser.error("--aggregate needs --out")
+    if args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    return args
+
+
+def _read_results(path: str) -> dict:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"results file not found: {p}")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: not valid JSON: {exc}") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("levels"), dict):
+        raise ValueError(f"{p}: no 'levels' mapping; is it a results.json of recipes/evaluate.py?")
+    return data
+
+
+def run_aggregate(args: argparse.Namespace) -> dict:
+    runs = [_read_results(p) for p in args.aggregate]
+    agg = aggregate_runs(runs)
+    name = args.name or runs[0].get("name", "method")
+    agg["runs"] = [{"results": str(Path(p).resolve()), "checkpoint": r.get("checkpoint"), "seed": r.get("seed"),
+                    "algo": r.get("algo")} for p, r in zip(args.aggregate, runs)]
+    json_path, md_path = write_results(agg, args.out, name)
+    print(format_markdown_table([(name, agg)]), end="")
+    print(f"wrote {json_path} and {md_path}")
+    return agg
+
+
+def run_evaluate(args: argparse.Namespace) -> dict:
+    ckpt_path = Path(args.checkpoint)
+    if ckpt_path.is_dir():
+        ckpt_path = ckpt_path / "checkpoint.pt"
+    ckpt = load_checkpoint(ckpt_path, trusted=not args.weights_only)
+    env_config = env_config_from_checkpoint(ckpt)
+    if args.env_override:
+        try:
+            override = json.loads(args.env_override)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--env-override is not valid JSON: {exc}") from exc
+        if not isinstance(override, dict):
+            raise ValueError(f"--env-override must be a JSON object, got {args.env_override!r}")
+        env_config.update(override)
+    config = ckpt["config"]
+    name = args.name or str(ckpt["algo"])
+    out = Path(args.out) if args.out else ckpt_path.parent
+    t0 = time.perf_counter()
+    results = evaluate(CheckpointPolicy(str(ckpt_path), trusted=not args.weights_only), env_config,
+                       levels=tuple(args.levels), episodes=args.episodes, workers=args.workers,
+                       max_steps=args.max_steps)
+    wall = time.perf_counter() - t0
+    json_path, md_path = write_results(
+        results, out, name, checkpoint=ckpt_path, algo=ckpt["algo"], epoch=ckpt.get("epoch"),
+        frames=ckpt.get("frames"), seed=config.get("seed"), episodes=args.episodes,
+        seeds={level: m["seeds"] for level, m in results["levels"].items()},
+        workers=args.workers, wall_s=round(wall, 2),
+    )
+    print(format_markdown_table([(name, results)]), end="")
+    print(f"wrote {json_path} and {md_path} ({wall:.1f} s)")
+    return results
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    try:
+        return run_aggregate(args) if args.aggregate is not None else run_evaluate(args)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

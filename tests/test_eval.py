@@ -1,0 +1,372 @@
+"""The evaluation protocol, checkpoint loading, tables, and the evaluate / plot recipes."""
+import importlib.util
+import json
+import pickle
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import dsmop_torchrl  # noqa: F401
+from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID
+from dsmop_torchrl.eval import (
+    EVAL_SEED_BASE,
+    CheckpointPolicy,
+    aggregate_runs,
+    check_training_seed,
+    env_config_from_checkpoint,
+    eval_seed,
+    eval_seeds,
+    evaluate,
+    format_markdown_row,
+    format_markdown_table,
+    format_table_i,
+    policy_from_checkpoint,
+    write_results,
+)
+from dsmop_torchrl.eval.policies import IDLE, LANE_LEFT, ConstantPolicy, ScriptedMergePolicy, make_linear_actor
+
+ROOT = Path(__file__).resolve().parents[1]
+EMPTY = {"vehicles_count": 0}
+EMPTY_RAW_OBS = {"vehicles_count": 0, "observation": {"type": "FastKinematics", "normalize": False}}
+
+
+def _load_recipe(name):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# ------------------------------------------------------------------------------------------ seeds
+def test_eval_seeds_layout_and_training_seed_check():
+    assert eval_seed("low", 0) == EVAL_SEED_BASE == 1_000_000_000
+    assert eval_seed("medium", 3) == EVAL_SEED_BASE + 100_000 + 3
+    assert eval_seed("high", 399) == EVAL_SEED_BASE + 200_399
+    assert eval_seeds("high", 3) == [EVAL_SEED_BASE + 200_000 + i for i in range(3)]
+    all_seeds = [s for lv in DENSITY_LEVELS for s in eval_seeds(lv, 400)]
+    assert len(set(all_seeds)) == 1200 and min(all_seeds) >= EVAL_SEED_BASE
+    assert check_training_seed(0) == 0 and check_training_seed(EVAL_SEED_BASE - 1) == EVAL_SEED_BASE - 1
+    for bad in (EVAL_SEED_BASE, EVAL_SEED_BASE + 5, -1, 1.5, "3"):
+        with pytest.raises(ValueError, match="training seed"):
+            check_training_seed(bad)
+    with pytest.raises(ValueError, match="unknown density level 'extreme'"):
+        eval_seed("extreme", 0)
+    with pytest.raises(ValueError, match="episode index"):
+        eval_seed("low", 100_000)
+
+
+# ---------------------------------------------------------------------------------------- evaluate
+def test_idle_drives_into_ramp_end():
+    r = evaluate(ConstantPolicy(IDLE), EMPTY, levels=("low",), episodes=2)
+    m = r["levels"]["low"]
+    assert m["n_episodes"] == 2 and m["seeds"] == {"first": EVAL_SEED_BASE, "last": EVAL_SEED_BASE + 1}
+    assert m["success_rate"] == 0.0 and m["crash_rate"] == 1.0 and m["timeout_rate"] == 0.0
+    # the crash (1) plus IDLE in the acceleration-lane end zone, prohibited (lambda_c each step)
+    assert m["avg_cost"] > 1.0
+    assert 0.0 < m["avg_step_reward"] < 1.0
+    assert m["mean_speed"] == pytest.approx(25.0, abs=0.5)
+    assert DENSITY_LEVELS["low"][0] <= m["mean_density"] <= DENSITY_LEVELS["low"][1]
+    assert m["std"]["crash_rate"] == 0.0 and m["se"]["success_rate"] == 0.0
+    assert r["protocol"]["seed_base"] == EVAL_SEED_BASE and r["protocol"]["episodes"] == 2
+
+
+def test_scripted_merge_succeeds_on_empty_road():
+    r = evaluate(ScriptedMergePolicy(), EMPTY_RAW_OBS, levels=("low", "high"), episodes=2)
+    for level in ("low", "high"):
+        m = r["levels"][level]
+        assert m["success_rate"] == 1.0 and m["crash_rate"] == 0.0 and m["avg_cost"] == 0.0
+        assert 0.9 < m["avg_step_reward"] <= 1.0
+        assert m["density_range"] == list(DENSITY_LEVELS[level])
+        assert m["objectives"]["efficiency"] == pytest.approx(25.0, abs=1.0)
+    assert r["levels"]["high"]["seeds"]["first"] == EVAL_SEED_BASE + 200_000
+
+
+def _manual_episode(env, seed, action):
+    obs, info = env.reset(seed=seed)
+    rewards, costs, speeds = [], [], []
+    while True:
+        obs, reward, terminated, truncated, info = env.step(action)
+        rewards.append(reward)
+        costs.append(info["rewards"]["cost"])
+        speeds.append(info["speed"])
+        if terminated or truncated:
+            return rewards, costs, speeds, info, terminated
+
+
+def test_metrics_match_a_manual_rollout_per_episode_mean():
+    """avg_step_reward is the mean over episodes of each episode's mean utility; mean_speed is
+    pooled over all steps; the seeds are the documented ones."""
+    cfg = {"time_limit": 6.0}  # with traffic; some episodes time out, so lengths differ
+    r = evaluate(ConstantPolicy(IDLE), cfg, levels=("high",), episodes=3, return_episodes=True)
+    env = gym.make(ENV_ID, config={**cfg, "density_range": DENSITY_LEVELS["high"]})
+    eps = [_manual_episode(env, EVAL_SEED_BASE + 200_000 + i, IDLE) for i in range(3)]
+    m = r["levels"]["high"]
+    assert m["avg_step_reward"] == pytest.approx(np.mean([np.mean(e[0]) for e in eps]), rel=1e-12)
+    assert m["avg_cost"] == pytest.approx(np.mean([np.sum(e[1]) for e in eps]), rel=1e-12)
+    assert m["mean_speed"] == pytest.approx(np.mean(np.concatenate([e[2] for e in eps])), rel=1e-12)
+    assert m["episode_length"] == pytest.approx(np.mean([len(e[0]) for e in eps]))
+    assert m["success_rate"] == np.mean([bool(e[3]["is_success"]) for e in eps])
+    assert m["timeout_rate"] == np.mean([not e[4] for e in eps])
+    assert m["std"]["avg_cost"] == pytest.approx(np.std([np.sum(e[1]) for e in eps], ddof=1), abs=1e-12)
+    assert [rec["seed"] for rec in r["episodes"]["high"]] == eval_seeds("high", 3)
+    # max_steps caps episodes (counted as timeouts)
+    capped = evaluate(ConstantPolicy(IDLE), cfg, levels=("high",), episodes=2, max_steps=3)["levels"]["high"]
+    assert capped["episode_length"] == 3 and capped["timeout_rate"] == 1.0
+
+
+def test_results_do_not_depend_on_workers_or_history():
+    kwargs = dict(env_config={}, levels=("low", "high"), episodes=3)
+    one = evaluate(ConstantPolicy(IDLE), workers=1, return_episodes=True, **kwargs)
+    two = evaluate(ConstantPolicy(IDLE), workers=2, return_episodes=True, **kwargs)
+    assert one == two
+    # episode i's record is the same whatever ran before it in the same env
+    alone = evaluate(ConstantPolicy(IDLE), {}, levels=("high",), episodes=1, return_episodes=True)
+    assert alone["episodes"]["high"][0] == one["episodes"]["high"][0]
+    # different levels, different scenes
+    assert one["episodes"]["low"][0]["density"] != one["episodes"]["high"][0]["density"]
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(levels=("extreme",)), ValueError, "unknown density level 'extreme'"),
+        (dict(levels=()), ValueError, "levels"),
+        (dict(levels=("low", "low")), ValueError, "duplicates"),
+        (dict(episodes=0), ValueError, "episodes"),
+        (dict(episodes=100_001), ValueError, "episodes"),
+        (dict(workers=0), ValueError, "workers"),
+        (dict(max_steps=0), ValueError, "max_steps"),
+        (dict(env_config=[("vehicles_count", 0)]), TypeError, "env_config"),
+        (dict(env_config={"time_limit": -1}), ValueError, "time_limit"),
+    ],
+)
+def test_evaluate_rejects_bad_input(kwargs, error, match):
+    kwargs = {"env_config": EMPTY, "levels": ("low",), "episodes": 1, **kwargs}
+    with pytest.raises(error, match=match):
+        evaluate(ConstantPolicy(IDLE), **kwargs)
+
+
+def test_unpicklable_factory_with_workers_is_refused():
+    with pytest.raises(TypeError, match="picklable"):
+        evaluate(lambda: (lambda obs: IDLE), EMPTY, levels=("low",), episodes=2, workers=2)
+
+
+# ------------------------------------------------------------------------------------- checkpoints
+def _save_ckpt(path, actor, builder, kwargs, env=None, **extra):
+    ckpt = {
+        "format": "dsmop-torchrl/1", "algo": "test", "config": {"env": env or {}, "model": {}, "seed": 3},
+        "actor": actor.state_dict(), "actor_builder": builder, "actor_kwargs": kwargs, "epoch": 7, "frames": 1234,
+    }
+    ckpt.update(extra)
+    torch.save(ckpt, path)
+    return path
+
+
+def test_checkpoint_policy_round_trip(tmp_path):
+    kwargs = {"obs_shape": [5, 5], "n_actions": 5, "preferred_action": LANE_LEFT}
+    actor = make_linear_actor(**kwargs)
+    path = _save_ckpt(tmp_path / "ckpt.pt", actor, "dsmop_torchrl.eval.policies:make_linear_actor", kwargs)
+    factory = pickle.loads(pickle.dumps(CheckpointPolicy(path)))
+    policy = factory()
+    obs = np.random.default_rng(0).normal(size=(5, 5)).astype(np.float32)
+    assert policy(obs) == LANE_LEFT and isinstance(policy(obs), int)
+    # deterministic: the mode, every time (a sampled OneHotCategorical would vary)
+    assert {policy(obs) for _ in range(20)} == {LANE_LEFT}
+    # a trained-like actor: argmax of its logits
+    kwargs2 = {"obs_shape": [5, 5], "n_actions": 5}
+    actor2 = make_linear_actor(**kwargs2)
+    path2 = _save_ckpt(tmp_path / "ckpt2.pt", actor2, "dsmop_torchrl.eval.policies:make_linear_actor", kwargs2)
+    logits = actor2.module[0].module(torch.as_tensor(obs)[None])[0]
+    assert CheckpointPolicy(path2)()(obs) == int(torch.argmax(logits))
+    # and evaluate() takes it: always LANE_LEFT merges on an empty road, but every LANE_LEFT on the
+    # ramp (barriers both sides) is a prohibited action (lambda_c = 1 each)
+    m = evaluate(policy_from_checkpoint(path), EMPTY, levels=("low",), episodes=1)["levels"]["low"]
+    same = evaluate(ConstantPolicy(LANE_LEFT), EMPTY, levels=("low",), episodes=1)["levels"]["low"]
+    assert m == same
+    assert m["success_rate"] == 1.0 and m["crash_rate"] == 0.0 and m["avg_cost"] > 10
+
+
+def test_checkpoint_policy_continuous(tmp_path):
+    kwargs = {"obs_shape": [5, 5], "action_dim": 2}
+    actor = make_linear_actor(**kwargs)
+    env = {"action": {"type": "ContinuousAction"}}
+    path = _save_ckpt(tmp_path / "c.pt", actor, "dsmop_torchrl.eval.policies:make_linear_actor", kwargs, env=env)
+    obs = np.ones((5, 5), np.float32)
+    action = CheckpointPolicy(path)()(obs)
+    expected = actor.module[0].module.body(torch.as_tensor(obs)[None])[0].detach().numpy()
+    assert isinstance(action, np.ndarray) and action.dtype == np.float32
+    np.testing.assert_allclose(action, expected, rtol=1e-6)
+
+
+def test_checkpoint_with_make_actor_and_recipe_layout(tmp_path):
+    """The recipes' layout: make_actor with a OneHot spec in actor_kwargs (needs the full unpickle),
+    config.env = {"density", "config"}, utility settings in config.reward."""
+    from torchrl.data import OneHot
+
+    from dsmop_torchrl.modules import make_actor
+
+    kwargs = {"obs_shape": (5, 5), "action_spec": OneHot(5), "hidden": (8,)}
+    actor = make_actor(**kwargs)
+    env = {"density": "medium", "config": {"vehicles_count": 0}}
+    path = _save_ckpt(tmp_path / "m.pt", actor, "dsmop_torchrl.modules:make_actor", kwargs, env=env)
+    ckpt = torch.load(path, weights_only=False)
+    ckpt["config"]["reward"] = {"xi": [1.0, 0.0, 0.0], "crash_penalty": 1.0}
+    torch.save(ckpt, path)
+    obs = np.zeros((5, 5), np.float32)
+    assert 0 <= CheckpointPolicy(path)()(obs) < 5
+    assert env_config_from_checkpoint(torch.load(path, weights_only=False)) == {"vehicles_count": 0, "xi": [1.0, 0.0, 0.0]}
+    with pytest.raises(ValueError, match="weights-only"):
+        CheckpointPolicy(path, trusted=False)()
+
+
+def test_checkpoint_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        CheckpointPolicy(tmp_path / "missing.pt")()
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        policy_from_checkpoint(tmp_path / "missing.pt")
+    kwargs = {"obs_shape": 25, "n_actions": 5}
+    actor = make_linear_actor(**kwargs)
+    builder = "dsmop_torchrl.eval.policies:make_linear_actor"
+    bad = _save_ckpt(tmp_path / "bad.pt", actor, builder, kwargs, format="other/0")
+    with pytest.raises(ValueError, match="format"):
+        CheckpointPolicy(bad)()
+    no_builder = tmp_path / "nb.pt"
+    ckpt = torch.load(_save_ckpt(no_builder, actor, builder, kwargs))
+    del ckpt["actor_builder"]
+    torch.save(ckpt, no_builder)
+    with pytest.raises(ValueError, match="actor_builder"):
+        CheckpointPolicy(no_builder)()
+    for spec, match in (("nocolon", "module.path:function"), ("no_such_mod_xyz:f", "cannot import"),
+                        ("dsmop_torchrl.eval.policies:nope", "no attribute")):
+        with pytest.raises(ValueError, match=match):
+            CheckpointPolicy(_save_ckpt(tmp_path / "s.pt", actor, spec, kwargs))()
+    wrong_shape = _save_ckpt(tmp_path / "w.pt", actor, builder, {"obs_shape": 30, "n_actions": 5})
+    with pytest.raises(ValueError, match="state dict"):
+        CheckpointPolicy(wrong_shape)()
+    garbage = tmp_path / "g.pt"
+    garbage.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="g.pt"):
+        CheckpointPolicy(garbage)()
+
+
+# ------------------------------------------------------------------------------------------ tables
+def _fake_results(sr, cost, rew):
+    return {"levels": {lv: {"n_episodes": 400, "success_rate": sr, "crash_rate": 1 - sr, "avg_cost": cost,
+                            "avg_step_reward": rew, "mean_speed": 22.5, "episode_length": 70.0,
+                            "objectives": {"efficiency": 20.0, "flow": -1.0, "comfort": -0.1}}
+                       for lv in DENSITY_LEVELS}}
+
+
+def test_markdown_tables_and_aggregation():
+    a, b = _fake_results(0.9675, 0.232, 0.689), _fake_results(0.9525, 0.300, 0.665)
+    row = format_markdown_row("DSMOP", a)
+    assert row.startswith("| DSMOP | 96.75% | 0.232 | 0.689 | 3.25% | 22.50 | 70.0 |")
+    assert row.count("|") == 2 + 3 * 6
+    table = format_markdown_table([("DSMOP", a), format_markdown_row("NPG", b)])
+    lines = table.strip().splitlines()
+    assert len(lines) == 4 and "Low (0.5–0.7) Success Rate" in lines[0] and "High (0.8–1.0)" in lines[0]
+    assert all(line.count("|") == lines[0].count("|") for line in lines)
+    only_high = format_markdown_row("x", a, levels=("high",))
+    assert only_high.count("|") == 2 + 6
+    with pytest.raises(ValueError, match="columns"):
+        format_markdown_table([only_high])
+    t1 = format_table_i({"DSMOP": a, "NPG": b})
+    assert "| Low (0.5–0.7) | Success Rate ↑ | 96.75% | 95.25% |" in t1
+    assert "|  | Average Step Reward ↑ | 0.689 | 0.665 |" in t1
+
+    agg = aggregate_runs([a, b])
+    sr = agg["levels"]["medium"]["success_rate"]
+    assert sr["mean"] == pytest.approx(0.96) and sr["n"] == 2
+    assert sr["std"] == pytest.approx(np.std([0.9675, 0.9525], ddof=1))
+    assert agg["levels"]["low"]["objectives"]["flow"]["mean"] == -1.0
+    assert format_markdown_row("mean", agg).startswith("| mean | 96.00 ± 1.06% | 0.266 ± 0.048 |")
+    b["levels"]["low"]["n_episodes"] = 100
+    with pytest.raises(ValueError, match="n_episodes"):
+        aggregate_runs([a, b])
+    with pytest.raises(ValueError, match="unknown density level"):
+        format_markdown_row("x", {"levels": {"extreme": {}}})
+
+
+# ----------------------------------------------------------------------------------------- recipes
+def test_evaluate_recipe_writes_results(tmp_path, capsys):
+    kwargs = {"obs_shape": [5, 5], "n_actions": 5, "preferred_action": IDLE}
+    run = tmp_path / "run"
+    run.mkdir()
+    path = _save_ckpt(run / "checkpoint.pt", make_linear_actor(**kwargs),
+                      "dsmop_torchrl.eval.policies:make_linear_actor", kwargs,
+                      env={"density": "high", "config": {"vehicles_count": 0}})
+    recipe = _load_recipe("evaluate")
+    recipe.main([str(run), "--episodes", "2", "--levels", "low", "--workers", "1", "--name", "idle"])
+    data = json.loads((run / "results.json").read_text())
+    assert data["name"] == "idle" and data["algo"] == "test" and data["epoch"] == 7 and data["frames"] == 1234
+    assert data["checkpoint"] == str(path.resolve()) and data["episodes"] == 2
+    assert data["seeds"] == {"low": {"first": EVAL_SEED_BASE, "last": EVAL_SEED_BASE + 1}}
+    assert data["levels"]["low"]["crash_rate"] == 1.0 and data["env_config"] == {"vehicles_count": 0}
+    md = (run / "results.md").read_text()
+    assert "| idle | 0.00% |" in md
+    # aggregation over "seeds"
+    out = tmp_path / "agg"
+    recipe.main(["--aggregate", str(run / "results.json"), str(run / "results.json"), "--out", str(out)])
+    agg = json.loads((out / "results.json").read_text())
+    assert agg["n_runs"] == 2 and agg["levels"]["low"]["crash_rate"] == {"mean": 1.0, "std": 0.0, "n": 2}
+    assert "| idle | 0.00 ± 0.00% |" in (out / "results.md").read_text()
+    with pytest.raises(SystemExit):
+        recipe.main([str(tmp_path / "nothing.pt"), "--workers", "1"])
+    assert "checkpoint not found" in capsys.readouterr().err
+
+
+def _write_run(directory, algo, seed, rewards, crashes=None, extra_lines=()):
+    directory.mkdir(parents=True)
+    with (directory / "metrics.jsonl").open("w") as f:
+        for epoch, r in enumerate(rewards):
+            rec = {"epoch": epoch, "frames": 100 * (epoch + 1), "algo": algo, "seed": seed,
+                   "train/avg_step_reward": r, "train/crash_ratio": (crashes or rewards)[epoch] / 2,
+                   "train/episode_cost": 1.0 - r, "train/success_rate": r}
+            f.write(json.dumps(rec) + "\n")
+        for line in extra_lines:
+            f.write(json.dumps(line) + "\n")
+
+
+def test_plot_curves_grouping_and_png(tmp_path):
+    plot = _load_recipe("plot")
+    _write_run(tmp_path / "a0", "dsmop", 0, [0.1, 0.2, 0.3],
+               extra_lines=[{"epoch": 2, "frames": 300, "eval/low/success_rate": 1.0}])  # merged, not replacing
+    _write_run(tmp_path / "a1", "dsmop", 1, [0.3, 0.4, float("nan")])  # NaN: no finished episode
+    _write_run(tmp_path / "b0", "ppo_lag", 0, [0.5, 0.5])
+    runs = [plot.load_run(tmp_path / d) for d in ("a0", "a1", "b0")]
+    groups = plot.group_runs(runs)
+    assert list(groups) == ["dsmop", "ppo_lag"] and len(groups["dsmop"]) == 2
+    curve = plot.compute_curve(groups["dsmop"], "train/avg_step_reward")
+    np.testing.assert_allclose(curve["x"], [0, 1, 2])
+    np.testing.assert_allclose(curve["mean"], [0.2, 0.3, 0.3])
+    np.testing.assert_allclose(curve["std"], [np.std([0.1, 0.3], ddof=1), np.std([0.2, 0.4], ddof=1), 0.0])
+    np.testing.assert_array_equal(curve["n"], [2, 2, 1])
+    frames = plot.compute_curve(groups["dsmop"], "train/avg_step_reward", x="frames")
+    np.testing.assert_allclose(frames["x"], [100, 200, 300])
+    np.testing.assert_allclose(plot.smooth_curve(curve, 2)["mean"], [0.2, 0.25, 0.3])
+    by_seed = plot.group_runs(runs, "seed")
+    assert sorted(by_seed) == ["0", "1"] and len(by_seed["0"]) == 2
+
+    out = tmp_path / "fig" / "fig2.png"
+    curves = plot.main([str(tmp_path / d) for d in ("a0", "a1", "b0")] + ["--out", str(out)])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    assert set(curves) == {"train/avg_step_reward", "train/crash_ratio", "train/episode_cost"}
+    np.testing.assert_allclose(curves["train/episode_cost"]["ppo_lag"]["mean"], [0.5, 0.5])
+
+    with pytest.raises(FileNotFoundError, match="metrics.jsonl"):
+        plot.load_run(tmp_path / "nowhere")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "metrics.jsonl").write_text('{"epoch": 0}\n{oops\n')
+    with pytest.raises(ValueError, match=r"metrics.jsonl:2"):
+        plot.load_run(tmp_path / "bad")
+    (tmp_path / "bad" / "metrics.jsonl").write_text('{"epoch": 0, "train/crash_ratio": 0.5}\n')
+    with pytest.raises(ValueError, match="'algo'"):
+        plot.group_runs([plot.load_run(tmp_path / "bad" / "metrics.jsonl")])
+    (tmp_path / "bad" / "metrics.jsonl").write_text('{"epoch": 0, "algo": "a"}\n{"epoch": 1, "algo": "b"}\n')
+    with pytest.raises(ValueError, match="changes within the run"):
+        plot.load_run(tmp_path / "bad")
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path / "a0"), "--out", str(out), "--metrics", "train/nothing"])
