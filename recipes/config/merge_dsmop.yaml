@@ -1,0 +1,87 @@
+# DSMOP-Drive on the merge ramp (recipes/merge_dsmop.py).  Values the paper gives are marked
+# [paper]; the others are this project's choices, with the reason beside them.
+defaults:
+  - _self_
+  - override hydra/job_logging: disabled
+  - override hydra/hydra_logging: disabled
+
+# dsmop | dsmop_no_jepa (w/o DC-JEPA: lambda_JEPA = 0) | dsmop_no_dsrmopo (w/o DSR-MOPO: same critic
+# and JEPA, a linear-scalarized advantage with a cost penalty, a plain natural-gradient step)
+algo: dsmop
+seed: 0                      # training seeds must stay below 1e6 (evaluation seeds start at 1e9)
+output_dir: runs/${algo}/seed${seed}
+resume: null                 # path of a checkpoint (or a run directory) to continue
+epochs: 250                  # [paper]
+device: cpu
+
+env:
+  density: medium            # training density level (low | medium | high); medium spans 0.5-0.9
+  config:                    # MergeRampEnv overrides (validated against MergeRampEnv.default_config)
+    fast_simulation: true
+reward:                      # MultiObjectiveReward
+  w_steer: 0.5               # Eq. 13 steering weight: steering is rarer than acceleration, half weight
+  lambda_c: 1.0              # Eq. 14: a prohibited action costs as much as one crash indicator
+  xi: [1.0, 1.0, 1.0]        # equal weights of (eff, flow, comf) in the utility and in NCR-PG
+  v_max: 30.0                # utility: progress at the road's top speed -> 1
+  flow_scale: 10.0           # utility: a 10 m/s mismatch with the neighbours -> 0
+  crash_penalty: 0.0         # DSMOP sees crashes through the cost only
+
+collector:
+  workers: auto              # one worker process per core
+  frames_per_epoch: 2048     # ~30 episodes per epoch; 250 epochs = 512k frames, fits a 2-core machine
+
+model:
+  actor_hidden: [64, 64]
+  critic_hidden: [256, 256]
+  latent_dim: 128
+  head_hidden: [64]
+  action_embed: 32
+  predictor_hidden: [256]
+
+critic:                      # policy evaluation (Eq. 1-2) + DC-JEPA (Eq. 15-18)
+  lr: 1.0e-3                 # [paper]
+  k_v: 10                    # K_v passes over the batch per epoch
+  minibatch: 256
+  gamma: 0.99
+  lmbda: 0.95
+  target_keep: 0.8           # lagged target: phi_targ <- 0.8 phi_targ + 0.2 phi after each pass
+  reward_scale: [0.0333, 0.1, 1.0, 1.0]   # eff / 30 m/s, flow / 10 m/s: heads on comparable scales
+  max_grad_norm: 1.0
+jepa:
+  coef: 1.0                  # lambda_JEPA of Eq. 18
+  tau: 0.99                  # Eq. 16 EMA of the target encoder, per minibatch step
+
+updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq. 10)
+  max_kl: 0.01               # eps0 of Eq. 3 (TRPO's usual bound)
+  psi1: 1.0
+  psi2: 0.1                  # pull towards the consensus gradient v0
+  cg_iters: 10
+  cg_damping: 0.1
+  fisher: score              # Eq. 5
+  line_search_steps: 10
+  scalarized_cost_weight: 1.0  # only for dsmop_no_dsrmopo: A = sum xi_i A_i - w A_cost
+
+constraint:
+  cost_limit: 0.5            # expected episodic C_total d; one crash costs >= 2
+  tolerance: 0.1
+
+logger:
+  backend: wandb             # wandb | csv | tensorboard | none
+  wandb_mode: offline        # offline: `wandb sync <output_dir>/wandb/offline-run-*` later
+  project: dsmop-torchrl
+  video: true                # a GIF of one evaluation episode at the end
+
+checkpoint:
+  every: 10                  # epochs
+
+eval:
+  episodes: 400              # [paper] per density level
+  levels: [low, medium, high]
+  workers: auto
+  run: true                  # evaluate the final policy at the end of training
+
+progress: true
+hydra:
+  run:
+    dir: .
+  output_subdir: null

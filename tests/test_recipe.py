@@ -1,0 +1,117 @@
+"""recipes/merge_dsmop.py end to end: outputs, resume, signals, config errors (tiny budgets)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "merge_dsmop.py"
+TINY = ["epochs=2", "collector.frames_per_epoch=128", "collector.workers=1", "logger.backend=none",
+        "logger.video=false", "progress=false", "model.critic_hidden=[64]", "model.latent_dim=32",
+        "critic.k_v=2", "eval.run=false"]
+
+
+def run(args, timeout=300, check=True):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_SILENT": "true"}
+    proc = subprocess.run([sys.executable, str(RECIPE), *args], capture_output=True, text=True, timeout=timeout,
+                          env=env, cwd=ROOT)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"recipe failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def metrics(run_dir):
+    return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
+    out = tmp_path / "run"
+    run([*TINY, f"output_dir={out}", "logger.backend=csv", "logger.video=true",
+         "eval.run=true", "eval.episodes=2", "eval.workers=1"])
+    rows = metrics(out)
+    assert [r["epoch"] for r in rows] == [0, 1, 1] and rows[1]["frames"] == 256
+    assert "eval/high/success_rate" in rows[2]  # the final evaluation's summary line
+    rows = rows[:2]
+    for key in ("train/success_rate", "train/crash_ratio", "train/episode_cost", "train/avg_step_reward",
+                "critic/loss_value", "critic/loss_jepa", "policy/kl", "policy/branch", "policy/lambda_0",
+                "constraint/j_cost_0", "time/frames_per_s", "time/collect_s", "time/update_s"):
+        assert key in rows[-1], key
+    assert rows[-1]["policy/kl"] <= 0.01 + 1e-6
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert ckpt["format"] == "dsmop-torchrl/1" and ckpt["epoch"] == 1 and ckpt["frames"] == 256
+    assert set(ckpt["state"]) == {"actor", "value_loss", "jepa_loss", "optimizer", "updater", "check"}
+    assert (out / "eval_episode.gif").stat().st_size > 1000
+    assert any((out / "csv").rglob("*.csv"))
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["levels"]) == {"low", "medium", "high"}
+    for level in results["levels"].values():
+        assert level["n_episodes"] == 2 and 0.0 <= level["success_rate"] <= 1.0
+        assert level["avg_cost"] >= 0 and 0.0 <= level["avg_step_reward"] <= 1.0
+    assert "|" in (out / "results.md").read_text()
+
+
+def test_resume_reproduces_uninterrupted_run(tmp_path):
+    full, split = tmp_path / "full", tmp_path / "split"
+    run([*TINY, "epochs=3", f"output_dir={full}"])
+    run([*TINY, "epochs=1", f"output_dir={split}"])
+    run([*TINY, "epochs=3", f"output_dir={split}", f"resume={split}"])
+    a, b = metrics(full), metrics(split)
+    assert [r["epoch"] for r in b] == [0, 1, 2]
+    for ra, rb in zip(a, b):
+        for key, value in ra.items():
+            if key.startswith("time/") or (isinstance(value, float) and value != value):
+                continue
+            assert rb[key] == value, (ra["epoch"], key)
+
+
+def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, str(RECIPE), *TINY, "epochs=500", f"output_dir={out}"],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not ((out / "metrics.jsonl").exists() and len(metrics(out)) >= 1):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
+    assert "resume=" in err
+    done = len(metrics(out))
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert ckpt["epoch"] == done - 1
+    run([*TINY, f"epochs={done + 1}", f"output_dir={out}", f"resume={out}"])
+    assert [r["epoch"] for r in metrics(out)] == list(range(done + 1))
+
+
+@pytest.mark.parametrize("args, message", [
+    (["+bogus=1"], "unknown config key 'bogus'"),
+    (["+critic.bogus=1"], "unknown config key 'critic.bogus'"),
+    (["algo=ppo2"], "unknown algo 'ppo2'"),
+    (["+env.config.lanes=3"], "env.config.lanes"),
+    (["env.density=extreme"], "density level"),
+    (["reward.xi=[1,1]"], "xi"),
+    (["collector.workers=0"], "collector.workers"),
+    (["seed=-1"], "seed"),
+    (["resume=/nonexistent/ckpt.pt"], "checkpoint not found"),
+    (["output_dir=/proc/forbidden"], "not writable"),
+])
+def test_invalid_config_fails_before_training(tmp_path, args, message):
+    args = [*TINY, f"output_dir={tmp_path / 'run'}", *args]
+    proc = run(args, timeout=120, check=False)
+    assert proc.returncode != 0
+    assert message in proc.stderr, proc.stderr[-2000:]
+    assert not (tmp_path / "run" / "metrics.jsonl").exists()
+
+
+def test_incompatible_checkpoint_is_refused(tmp_path):
+    out = tmp_path / "run"
+    run([*TINY, "epochs=1", f"output_dir={out}"])
+    proc = run([*TINY, "epochs=2", f"output_dir={out}", f"resume={out}", "model.actor_hidden=[32]"], check=False)
+    assert proc.returncode == 2 and "incompatible config" in proc.stderr and "model.actor_hidden" in proc.stderr
+    assert [r["epoch"] for r in metrics(out)] == [0]
