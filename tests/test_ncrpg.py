@@ -1,0 +1,423 @@
+"""Tests of NCRPGUpdater / NaturalGradientUpdater on real TorchRL actors.
+
+Independent references: the per-sample score of a linear-softmax policy in closed form
+(``d log pi(a|s) = (e_a - p) s^T``), dense Fisher matrices, scipy SLSQP on the simplex, and
+``torch.distributions.kl_divergence`` on the actor's distributions before and after a step.
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import minimize
+from tensordict import TensorDict
+from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+
+from dsmop_torchrl.objectives.ncrpg import NCRPGUpdater
+from dsmop_torchrl.objectives.trpo import NaturalGradientUpdater, SkipReason
+
+torch.set_num_threads(1)
+OBS, ACTIONS = 3, 4
+
+
+def _linear_actor(seed=0, obs_dim=OBS, num_actions=ACTIONS):
+    torch.manual_seed(seed)
+    net = TensorDictModule(torch.nn.Linear(obs_dim, num_actions), in_keys=["observation"], out_keys=["logits"])
+    return ProbabilisticActor(
+        net,
+        in_keys=["logits"],
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+        default_interaction_type=InteractionType.RANDOM,  # sample actions, as a collector does
+    )
+
+
+def _gaussian_actor(seed=0, distribution_class=torch.distributions.Normal, distribution_kwargs=None):
+    torch.manual_seed(seed)
+    net = TensorDictModule(
+        torch.nn.Sequential(MLP(in_features=OBS, out_features=4, num_cells=[16]), NormalParamExtractor()),
+        in_keys=["observation"],
+        out_keys=["loc", "scale"],
+    )
+    return ProbabilisticActor(
+        net,
+        in_keys=["loc", "scale"],
+        distribution_class=distribution_class,
+        distribution_kwargs=distribution_kwargs,
+        return_log_prob=True,
+        default_interaction_type=InteractionType.RANDOM,
+    )
+
+
+def _batch(actor, n=512, seed=1, heads=4):
+    """Samples actions from the actor; advantages: head h rewards action h (last head = cost of action 3)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        batch = actor(TensorDict({"observation": torch.randn(n, OBS, generator=g)}, [n]))
+    a = batch["action"]
+    if a.dtype == torch.long:
+        adv = torch.stack([(a == h % ACTIONS).float() for h in range(heads - 1)] + [(a == 3).float()], -1)
+    else:  # continuous: objective heads like large first / second action coordinates, cost dislikes the sum
+        adv = torch.stack([a[:, 0], a[:, 1], -a.abs().sum(-1), a.sum(-1)], -1)
+    batch["advantage"] = adv + 0.1 * torch.randn(adv.shape, generator=g)
+    return batch
+
+
+def _params(actor):
+    return torch.cat([p.detach().reshape(-1).clone() for p in actor.parameters()])
+
+
+def _mean_kl(old_dist, actor, batch):
+    with torch.no_grad():
+        new = actor.get_dist(batch.select("observation").copy())
+        kl = torch.distributions.kl_divergence(old_dist, new)
+    return float(kl.reshape(batch.shape[0], -1).sum(-1).mean())
+
+
+def _dist(actor, batch):
+    with torch.no_grad():
+        return actor.get_dist(batch.select("observation").copy())
+
+
+def _linear_softmax_reference(actor, batch, damping):
+    """Closed-form per-sample scores J [N, n] and the damped empirical Fisher of Eq. 5."""
+    linear = actor.module[0].module
+    obs, a = batch["observation"], batch["action"]
+    with torch.no_grad():
+        p = torch.softmax(linear(obs), -1)
+    e = torch.nn.functional.one_hot(a, ACTIONS).float() - p  # d log pi / d logits
+    J = torch.cat([(e[:, :, None] * obs[:, None, :]).reshape(len(a), -1), e], 1).double()  # weight then bias
+    F = J.T @ J / len(a) + damping * torch.eye(J.shape[1], dtype=torch.float64)
+    return J, F
+
+
+def _slsqp_simplex(K, b):
+    m = len(b)
+    res = minimize(
+        lambda x: 0.5 * x @ K @ x + b @ x,
+        np.full(m, 1.0 / m),
+        jac=lambda x: K @ x + b,
+        bounds=[(0, 1)] * m,
+        constraints=[{"type": "eq", "fun": lambda x: x.sum() - 1}],
+        method="SLSQP",
+        options={"ftol": 1e-15},
+    )
+    return torch.tensor(res.x)
+
+
+def _assert_parallel(delta, direction, cos=0.9999):
+    c = float(torch.nn.functional.cosine_similarity(delta.double(), direction.double(), dim=0))
+    assert c > cos, f"applied step not along the reference direction (cosine {c:.6f})"
+
+
+# ---------------------------------------------------------------------------------------------
+def test_ncr_step_equals_dense_reference_on_linear_softmax_policy():
+    actor = _linear_actor()
+    batch = _batch(actor)
+    max_kl, damping, psi1, psi2 = 0.01, 0.01, 1.0, 0.2
+    xi = torch.tensor([1.0, 0.5, 2.0])
+    updater = NCRPGUpdater(
+        actor, xi=xi, psi1=psi1, psi2=psi2, max_kl=max_kl, cg_damping=damping, cg_iters=60, normalize_advantage=False
+    )
+    J, F = _linear_softmax_reference(actor, batch, damping)
+    G = (batch["advantage"][:, :3].double().T @ J) / len(J)  # ratio = 1 at the behaviour policy
+    XG = xi.double()[:, None] * G
+    M = psi1 * F + psi2 * torch.eye(F.shape[0], dtype=torch.float64)
+    v0 = (xi.double() / xi.sum()) @ G
+    minv = torch.linalg.solve(M, XG.T)
+    lam_ref = _slsqp_simplex((XG @ minv).numpy(), (psi2 * v0 @ minv).numpy())
+    d_ref = torch.linalg.solve(M, lam_ref @ XG + psi2 * v0)
+    beta_ref = math.sqrt(2 * max_kl / float(d_ref @ F @ d_ref))
+
+    before, old = _params(actor), _dist(actor, batch)
+    info = updater(batch)
+    assert int(info["skip_reason"]) == 0 and bool(info["accepted"]) and int(info["branch"]) == 0
+    torch.testing.assert_close(info["lambda"].double(), lam_ref, atol=1e-4, rtol=0)
+    delta = _params(actor) - before
+    _assert_parallel(delta, d_ref)
+    fraction = updater.line_search_decay ** (int(info["line_search_steps"]) - 1)
+    assert float(delta.norm()) == pytest.approx(fraction * beta_ref * float(d_ref.norm()), rel=1e-3)
+    assert float(info["step_size"]) == pytest.approx(fraction * beta_ref, rel=1e-3)
+    kl = _mean_kl(old, actor, batch)
+    assert kl <= max_kl and float(info["kl"]) == pytest.approx(kl, rel=1e-4)
+    # reported diagnostics are consistent with the reference quantities
+    torch.testing.assert_close(info["weighted_gain"].double(), xi.double() * (G @ d_ref), rtol=1e-3, atol=1e-6)
+    cos = torch.nn.functional.cosine_similarity(G[:, None], G[None], dim=-1)
+    torch.testing.assert_close(info["grad_cosine"].double(), cos, atol=1e-5, rtol=0)
+    assert int(info["num_fvp"]) == int(info["cg_iterations"]) + 1  # 3 CG solves + one for d^T F d
+    # the line search target is the lambda*-weighted surrogate (raw = scaled here: no normalisation)
+    weights = info["lambda"] * xi
+    assert float(info["target_improvement"]) == pytest.approx(float(weights @ info["objective_improvement"]), rel=1e-4)
+    assert float(info["expected_improvement"]) == pytest.approx(
+        float(fraction**-1 * (weights.double() @ (G @ delta.double()))), rel=1e-3
+    )
+
+
+def test_rectification_step_is_natural_cost_descent_and_lowers_cost_surrogate():
+    actor = _linear_actor(seed=2)
+    batch = _batch(actor, seed=3)
+    damping = 0.01
+    updater = NCRPGUpdater(actor, max_kl=0.005, cg_damping=damping, cg_iters=60, normalize_advantage=False)
+    J, F = _linear_softmax_reference(actor, batch, damping)
+    cost_grad = (batch["advantage"][:, 3].double() @ J) / len(J)
+    before = _params(actor)
+    info = updater(batch, rectify=0)
+    assert int(info["branch"]) == 1 and int(info["rectified_index"]) == 0 and bool(info["accepted"])
+    assert info["lambda"].abs().sum() == 0
+    _assert_parallel(_params(actor) - before, -torch.linalg.solve(F, cost_grad))
+    # independent measurement of the cost surrogate E[ratio * A_cost] before (= mean A) and after
+    with torch.no_grad():
+        new_log_prob = actor.get_dist(batch.select("observation").copy()).log_prob(batch["action"])
+    ratio = torch.exp(new_log_prob - batch["action_log_prob"])
+    change = float((ratio * batch["advantage"][:, 3]).mean() - batch["advantage"][:, 3].mean())
+    assert change < 0
+    assert float(info["cost_improvement"][0]) == pytest.approx(change, rel=1e-4)
+    assert updater.state_dict()["num_rectified"] == 1
+
+
+@pytest.mark.parametrize("fisher", ["score", "kl"])
+@pytest.mark.parametrize("actor_kind", ["categorical", "gaussian"])
+@pytest.mark.parametrize("rectify", [None, 0])
+def test_applied_step_keeps_measured_kl_within_bound(fisher, actor_kind, rectify):
+    actor = _linear_actor(seed=4) if actor_kind == "categorical" else _gaussian_actor(seed=4)
+    batch = _batch(actor, seed=5)
+    updater = NCRPGUpdater(actor, max_kl=0.003, fisher=fisher, psi2=0.05)
+    old = _dist(actor, batch)
+    info = updater(batch, rectify=rectify)
+    assert bool(info["accepted"])
+    kl = _mean_kl(old, actor, batch)
+    assert 0 < kl <= 0.003
+    assert float(info["kl"]) == pytest.approx(kl, rel=1e-4)
+    assert torch.isfinite(info["objective_improvement"]).all()
+
+
+def test_surrogate_gradients_use_the_importance_ratio_off_policy():
+    """After one step the batch is off-policy (ratio != 1): gradients must be those of E[ratio * A_i]."""
+    actor = _linear_actor(seed=20)
+    batch = _batch(actor, seed=21)
+    updater = NCRPGUpdater(actor, normalize_advantage=False, max_kl=0.05)
+    assert bool(updater(batch)["accepted"])
+    ctx = updater._prepare(batch, updater.objective_heads + updater.cost_heads)
+    params = list(actor.parameters())
+    log_prob = actor.get_dist(batch.select("observation").copy()).log_prob(batch["action"])
+    ratio = torch.exp(log_prob - batch["action_log_prob"])
+    assert (ratio.detach() - 1).abs().max() > 0.05
+    for head in range(4):
+        surrogate = (ratio * batch["advantage"][:, head]).mean()
+        expected = torch.cat([g.reshape(-1) for g in torch.autograd.grad(surrogate, params, retain_graph=True)])
+        torch.testing.assert_close(ctx.grads[head], expected, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(ctx.surrogate0, (ratio.detach()[:, None] * batch["advantage"]).mean(0))
+
+
+def test_natural_gradient_updater_matches_dense_npg_and_sign():
+    damping = 0.01
+    for maximize in (True, False):
+        actor = _linear_actor(seed=6)
+        batch = _batch(actor, seed=7)
+        batch["reward_advantage"] = batch["advantage"][:, 1:2]  # [N, 1] scalar advantage
+        updater = NaturalGradientUpdater(
+            actor, maximize=maximize, max_kl=0.01, cg_damping=damping, cg_iters=60, normalize_advantage=False
+        )
+        updater.set_keys(advantage="reward_advantage")
+        J, F = _linear_softmax_reference(actor, batch, damping)
+        grad = (batch["reward_advantage"][:, 0].double() @ J) / len(J)
+        before, old = _params(actor), _dist(actor, batch)
+        info = updater(batch)
+        assert bool(info["accepted"]) and _mean_kl(old, actor, batch) <= 0.01
+        sign = 1.0 if maximize else -1.0
+        _assert_parallel(_params(actor) - before, sign * torch.linalg.solve(F, grad))
+        assert sign * float(info["head_improvement"][0]) > 0
+        assert int(info["num_fvp"]) == int(info["cg_iterations"]) + 1
+    # a head index into a [N, H] advantage gives the same step as the scalar column
+    a1, a2 = _linear_actor(seed=8), _linear_actor(seed=8)
+    batch = _batch(a1, seed=9)
+    batch["scalar"] = batch["advantage"][:, 2]
+    NaturalGradientUpdater(a1, advantage_head=2)(batch)
+    scalar = NaturalGradientUpdater(a2)
+    scalar.set_keys(advantage="scalar")
+    scalar(batch)
+    torch.testing.assert_close(_params(a1), _params(a2))
+
+
+# ---------------------------------------------------------------------------------------------
+# safety: bad input never corrupts the policy
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("rectify", [None, 0])
+@pytest.mark.parametrize("where", ["advantage", "action_log_prob"])
+def test_non_finite_input_skips_step_and_keeps_params(rectify, where):
+    actor = _linear_actor(seed=10)
+    batch = _batch(actor, seed=11)
+    batch[where][7] = float("nan") if where == "action_log_prob" else batch[where][7] * float("inf")
+    before = [p.detach().clone() for p in actor.parameters()]
+    info = NCRPGUpdater(actor)(batch, rectify=rectify)
+    assert int(info["skip_reason"]) == SkipReason.NON_FINITE and not bool(info["accepted"])
+    assert float(info["kl"]) == 0 and float(info["step_size"]) == 0
+    assert all(torch.equal(p, q) for p, q in zip(actor.parameters(), before))
+    info = NaturalGradientUpdater(actor, advantage_head=3, maximize=False)(batch)
+    assert int(info["skip_reason"]) == SkipReason.NON_FINITE and not bool(info["accepted"])
+    assert all(torch.equal(p, q) for p, q in zip(actor.parameters(), before))
+
+
+def test_failed_line_search_zero_gradient_and_degenerate_fisher_keep_params(monkeypatch):
+    actor = _linear_actor(seed=12)
+    batch = _batch(actor, seed=13)
+    before = _params(actor)
+    # demanding 100x the linear-model improvement can never be met
+    info = NCRPGUpdater(actor, accept_ratio=100.0, line_search_steps=4)(batch)
+    assert int(info["skip_reason"]) == SkipReason.LINE_SEARCH_FAILED and int(info["line_search_steps"]) == 4
+    assert torch.equal(_params(actor), before)
+    # constant advantages: zero gradients after normalisation
+    flat = batch.clone()
+    flat["advantage"] = torch.ones_like(flat["advantage"])  # standardised to zero
+    for rectify in (None, 0):
+        info = NCRPGUpdater(actor)(flat, rectify=rectify)
+        assert int(info["skip_reason"]) == SkipReason.ZERO_GRADIENT
+    assert torch.equal(_params(actor), before)
+    # a Fisher product that returns nan (degenerate curvature)
+    updater = NCRPGUpdater(actor)
+    prepare = updater._prepare
+
+    def broken_prepare(*args, **kwargs):
+        ctx = prepare(*args, **kwargs)
+        ctx.mvp = lambda v: torch.full_like(v, float("nan"))
+        return ctx
+
+    monkeypatch.setattr(updater, "_prepare", broken_prepare)
+    for rectify in (None, 0):
+        assert int(updater(batch, rectify=rectify)["skip_reason"]) == SkipReason.DEGENERATE_FISHER
+    assert torch.equal(_params(actor), before)
+    assert updater.state_dict() == {"num_calls": 2, "num_accepted": 0, "num_rectified": 0}
+
+
+# ---------------------------------------------------------------------------------------------
+# keys, shapes, state
+# ---------------------------------------------------------------------------------------------
+def test_keys_defaults_renaming_and_errors():
+    actor = _linear_actor()
+    updater = NCRPGUpdater(actor)
+    assert actor.log_prob_key == "action_log_prob"
+    assert updater.tensor_keys.sample_log_prob == "action_log_prob"
+    with pytest.raises(ValueError, match="Accepted keys are: \\['advantage', 'action', 'sample_log_prob'\\]"):
+        updater.set_keys(advantages="adv")
+    batch = _batch(actor)
+    renamed = batch.clone().rename_key_("advantage", ("multi", "adv")).rename_key_("action_log_prob", "behaviour_lp")
+    with pytest.raises(KeyError, match="'sample_log_prob' entry at key 'action_log_prob'"):
+        updater(renamed)
+    updater.set_keys(sample_log_prob="behaviour_lp")
+    with pytest.raises(KeyError, match="'advantage' entry at key 'advantage'"):
+        updater(renamed)
+    updater.set_keys(advantage=("multi", "adv"), sample_log_prob="behaviour_lp")
+    assert bool(updater(renamed)["accepted"])
+    updater.set_keys(sample_log_prob=None)
+    assert updater.tensor_keys.sample_log_prob == "action_log_prob"
+    with pytest.raises(KeyError, match="in_keys"):
+        updater(batch.exclude("observation"))
+    with pytest.raises(ValueError, match="out of range"):
+        NCRPGUpdater(actor, cost_heads=(7,))(batch)
+    with pytest.raises(ValueError, match="rectify"):
+        updater(renamed, rectify=1)
+    with pytest.raises(ValueError, match="xi"):
+        NCRPGUpdater(actor, xi=[1.0, 1.0])
+    with pytest.raises(ValueError, match="distinct"):
+        NCRPGUpdater(actor, objective_heads=(0, 1), cost_heads=(1,))
+    with pytest.raises(ValueError, match="scalar"):
+        NaturalGradientUpdater(actor)(batch)
+    student = _gaussian_actor(distribution_class=torch.distributions.StudentT, distribution_kwargs={"df": 5.0})
+    with pytest.raises(ValueError, match="fisher='kl' needs"):  # no closed-form KL for StudentT
+        NCRPGUpdater(student, fisher="kl")(_batch(student))
+
+
+def test_time_dimension_batches_and_state_dict_round_trip():
+    actor = _linear_actor(seed=14)
+    batch = _batch(actor, n=512, seed=15).reshape(16, 32)  # [N, T] like a collector batch
+    updater = NCRPGUpdater(actor)
+    batch["logits"] = torch.zeros(16, 32, ACTIONS)  # stale entry: the updater must neither read nor overwrite it
+    keys_before = set(batch.keys(True))
+    info = updater(batch)
+    assert bool(info["accepted"]) and info.batch_size == torch.Size([])
+    assert set(batch.keys(True)) == keys_before and not batch["logits"].any()
+    state = updater.state_dict()
+    assert state == {"num_calls": 1, "num_accepted": 1, "num_rectified": 0}
+    other = NCRPGUpdater(actor)
+    other.load_state_dict(state)
+    assert other.state_dict() == state
+    with pytest.raises(KeyError):
+        other.load_state_dict({"num_calls": 1})
+
+
+def test_tanh_normal_actor_uses_closed_form_kl():
+    actor = _gaussian_actor(seed=16, distribution_class=TanhNormal)
+    batch = _batch(actor, seed=17)
+    old = _dist(actor, batch)
+    info = NCRPGUpdater(actor, max_kl=0.005)(batch)
+    assert bool(info["accepted"]) and float(info["kl"]) == pytest.approx(_mean_kl(old, actor, batch), rel=1e-4)
+
+
+def test_monte_carlo_kl_for_distribution_without_closed_form():
+    actor = _gaussian_actor(seed=18, distribution_class=torch.distributions.StudentT, distribution_kwargs={"df": 5.0})
+    batch = _batch(actor, seed=19)
+    old = _dist(actor, batch)
+    info = NCRPGUpdater(actor, max_kl=0.005)(batch)
+    assert bool(info["accepted"]) and 0 < float(info["kl"]) <= 0.005
+    # independent estimate with 400 fresh samples per state
+    new = _dist(actor, batch)
+    a = old.sample((400,))
+    kl = float((old.log_prob(a) - new.log_prob(a)).sum(-1).mean())
+    assert kl == pytest.approx(float(info["kl"]), rel=0.2) and kl <= 0.006
+
+
+# ---------------------------------------------------------------------------------------------
+# integration: a constrained contextual bandit with conflicting reward and cost
+# ---------------------------------------------------------------------------------------------
+# five actions, rows: (eff, flow, comf), cost. Action 0 is best on every objective but costly;
+# action 1 is safe and good; 2 is safe and poor; 3, 4 are costly and trade flow against comfort.
+REWARDS = torch.tensor([[1.0, 1.0, 1.0], [0.8, 0.7, 0.9], [0.2, 0.1, 0.3], [0.0, 0.2, 0.0], [0.5, 0.9, 0.1]])
+COSTS = torch.tensor([1.0, 0.0, 0.0, 0.5, 0.8])
+
+
+def test_constrained_bandit_ends_feasible_with_improved_objectives():
+    torch.manual_seed(0)
+    contexts = torch.eye(4)
+    perms = torch.stack([torch.randperm(5) for _ in range(4)])  # context c shows action k as perms[c, k]
+    mlp = MLP(in_features=4, out_features=5, num_cells=[16])
+    net = TensorDictModule(mlp, in_keys=["observation"], out_keys=["logits"])
+    actor = ProbabilisticActor(
+        net,
+        in_keys=["logits"],
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+        default_interaction_type=InteractionType.RANDOM,
+    )
+    limit, margin, max_kl = 0.2, 0.05, 0.005  # per step |dJ_cost| <= sqrt(max_kl / 2) = margin
+
+    def expected():
+        with torch.no_grad():
+            p = actor.get_dist(TensorDict({"observation": contexts}, [4])).probs  # [4, 5]
+        rewards, costs = REWARDS[perms], COSTS[perms]  # [4, 5, 3], [4, 5]
+        return (p[..., None] * rewards).sum(1).mean(0), (p * costs).sum(1).mean()
+
+    objectives_start, cost_start = expected()
+    assert cost_start > limit  # starts infeasible
+    updater = NCRPGUpdater(actor, max_kl=max_kl, psi2=0.05)
+    branches, kls = [], []
+    for it in range(40):
+        obs_index = torch.randint(0, 4, (1024,))
+        batch = actor(TensorDict({"observation": contexts[obs_index]}, [1024]))
+        with torch.no_grad():
+            probs = actor.get_dist(batch.select("observation").copy()).probs
+        a = batch["action"]
+        rewards, costs = REWARDS[perms[obs_index]], COSTS[perms[obs_index]]  # [N, 5, 3], [N, 5]
+        baseline = torch.cat([(probs[..., None] * rewards).sum(1), (probs * costs).sum(1, keepdim=True)], -1)
+        taken = torch.cat([rewards[torch.arange(1024), a], costs[torch.arange(1024), a, None]], -1)
+        batch["advantage"] = taken - baseline
+        _, cost_now = expected()
+        violated = bool(cost_now > limit - margin)  # inline constraint check with a safety margin
+        info = updater(batch, rectify=0 if violated else None)
+        branches.append(int(info["branch"]))
+        kls.append(float(info["kl"]))
+    objectives_end, cost_end = expected()
+    assert cost_end <= limit, f"expected cost {cost_end:.3f} above the limit {limit}"
+    assert (objectives_end > objectives_start).all(), (objectives_start, objectives_end)
+    assert 1 in branches and 0 in branches  # both the rectification and the NCR-PG branch ran
+    assert max(kls) <= max_kl
