@@ -131,7 +131,7 @@ class MergeRampEnv(MergeEnv):
                 "neighbour_range": 50.0,  # [m] longitudinal window defining "neighbours"
                 "invalid_steering": 0.25,  # normalized steering towards a barrier that is prohibited
                 "offroad_terminal": True,
-                "fast_simulation": False,  # TODO(lead): True once FastRoad lands
+                "fast_simulation": True,  # FastRoad: identical trajectories, ~7-9x faster (docs/performance.md)
                 # Eq. 11-14 parameters used for the env's own scalar reward (the TorchRL transform
                 # has its own copy of these settings).
                 "w_steer": 0.5,
@@ -204,16 +204,18 @@ class MergeRampEnv(MergeEnv):
         net.add_lane("j", "k", ljk)
         net.add_lane("k", "b", lkb)
         net.add_lane("b", "c", lbc)
-        road_cls = Road
+        road_cls, extra = Road, {}
         if self.config["fast_simulation"]:
             from dsmop_torchrl.envs.fast_road import FastRoad
 
-            road_cls = FastRoad
+            # time_limit lets FastRoad drop vehicles that provably cannot interact any more
+            road_cls, extra = FastRoad, {"time_limit": float(self.config["time_limit"])}
         road = road_cls(
             network=net,
             np_random=self.np_random,
             record_history=self.config["show_trajectories"],
             neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
+            **extra,
         )
         road.objects.append(Obstacle(road, lbc.position(ends[2], 0)))
         self.road = road
