@@ -16,8 +16,8 @@ device: cpu
 
 env:
   density: medium            # training density level (low | medium | high); medium spans 0.5-0.9
-  config:                    # MergeRampEnv overrides (validated against MergeRampEnv.default_config)
-    fast_simulation: true
+  config: {}                 # MergeRampEnv overrides (validated against MergeRampEnv.default_config);
+                             # its default fast_simulation=true gives stock-identical trajectories
 reward:                      # MultiObjectiveReward
   w_steer: 0.5               # Eq. 13 steering weight: steering is rarer than acceleration, half weight
   lambda_c: 1.0              # Eq. 14: a prohibited action costs as much as one crash indicator
@@ -62,8 +62,11 @@ updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq
   scalarized_cost_weight: 1.0  # only for dsmop_no_dsrmopo: A = sum xi_i A_i - w A_cost
 
 constraint:
-  cost_limit: 0.5            # expected episodic C_total d; one crash costs >= 2
-  tolerance: 0.1
+  # expected episodic C_total d.  An ego crash costs 2 (the ego's and the other vehicle's indicator),
+  # so d = 0.2 allows at most ~10% crashed episodes; a first run with d = 0.5 settled at a ~30%
+  # crash ratio on the constraint boundary (docs/results.md).
+  cost_limit: 0.2
+  tolerance: 0.05
 
 logger:
   backend: wandb             # wandb | csv | tensorboard | none
