@@ -93,30 +93,12 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         xi: Sequence[float] | torch.Tensor | None = None,
         psi1: float = 1.0,
         psi2: float = 0.01,
-        max_kl: float = 0.01,
-        cg_iters: int = 10,
-        cg_tol: float = 1e-10,
-        cg_damping: float = 1e-2,
-        fisher: str = "score",
-        line_search_steps: int = 10,
-        line_search_decay: float = 0.5,
-        accept_ratio: float = 0.0,
         objective_heads: Sequence[int] = (0, 1, 2),
         cost_heads: Sequence[int] = (3,),
-        normalize_advantage: bool = True,
+        **trust_region,
     ):
-        super().__init__(
-            actor,
-            max_kl=max_kl,
-            cg_iters=cg_iters,
-            cg_tol=cg_tol,
-            cg_damping=cg_damping,
-            fisher=fisher,
-            line_search_steps=line_search_steps,
-            line_search_decay=line_search_decay,
-            accept_ratio=accept_ratio,
-            normalize_advantage=normalize_advantage,
-        )
+        # max_kl, cg_*, fisher, line_search_*, accept_ratio, normalize_advantage: TrustRegionUpdaterBase
+        super().__init__(actor, **trust_region)
         self.objective_heads = tuple(int(h) for h in objective_heads)
         self.cost_heads = tuple(int(h) for h in cost_heads)
         if not self.objective_heads:
