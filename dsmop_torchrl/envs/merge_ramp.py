@@ -17,7 +17,6 @@ Restricted zones and prohibited actions (the ``C_action`` term of Eq. 14) are de
 """
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
@@ -445,14 +444,3 @@ class MergeRampEnv(MergeEnv):
 
     def _is_truncated(self) -> bool:
         return bool(self.time >= self.config["time_limit"] - 1e-9)
-
-    def __deepcopy__(self, memo):
-        cls = self.__class__
-        result = cls.__new__(cls)
-        memo[id(self)] = result
-        for k, v in self.__dict__.items():
-            if k not in ("viewer", "_record_video_wrapper"):
-                setattr(result, k, copy.deepcopy(v, memo))
-            else:
-                setattr(result, k, None)
-        return result
