@@ -5,12 +5,11 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 import torch
+from recipe_helpers import ROOT, assert_same_metrics, metrics, run_recipe
 
-ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "merge_dsmop.py"
 TINY = ["epochs=2", "collector.frames_per_epoch=128", "collector.workers=1", "logger.backend=none",
         "logger.video=false", "progress=false", "model.critic_hidden=[64]", "model.latent_dim=32",
@@ -18,16 +17,7 @@ TINY = ["epochs=2", "collector.frames_per_epoch=128", "collector.workers=1", "lo
 
 
 def run(args, timeout=300, check=True):
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_SILENT": "true"}
-    proc = subprocess.run([sys.executable, str(RECIPE), *args], capture_output=True, text=True, timeout=timeout,
-                          env=env, cwd=ROOT)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"recipe failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    return proc
-
-
-def metrics(run_dir):
-    return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+    return run_recipe(RECIPE, args, timeout=timeout, check=check)
 
 
 def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
@@ -61,13 +51,8 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     run([*TINY, "epochs=3", f"output_dir={full}"])
     run([*TINY, "epochs=1", f"output_dir={split}"])
     run([*TINY, "epochs=3", f"output_dir={split}", f"resume={split}"])
-    a, b = metrics(full), metrics(split)
-    assert [r["epoch"] for r in b] == [0, 1, 2]
-    for ra, rb in zip(a, b):
-        for key, value in ra.items():
-            if key.startswith("time/") or (isinstance(value, float) and value != value):
-                continue
-            assert rb[key] == value, (ra["epoch"], key)
+    assert [r["epoch"] for r in metrics(split)] == [0, 1, 2]
+    assert_same_metrics(metrics(full), metrics(split))
 
 
 def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):

@@ -61,3 +61,37 @@ def resolve_workers(value) -> int:
     if n < 1:
         raise ConfigError(f"collector.workers must be >= 1, got {n}")
     return n
+
+
+#: training seeds stay below this: epoch seeds are seed * 1e6 + epoch * 100 < 1e9 (the evaluation seeds' base)
+MAX_TRAIN_SEED = 1000
+
+
+def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> None:
+    """The checks every training recipe shares: unknown keys (against the recipe's own YAML
+    ``reference``), ``algo``, ``seed``, ``epochs``, the env and reward settings, the collector,
+    the constraint and the checkpoint interval. Raises ``ConfigError`` naming the key."""
+    from dsmop_torchrl.envs.factory import resolve_density
+    from dsmop_torchrl.transforms import MultiObjectiveReward
+
+    reference = {k: v for k, v in reference.items() if k != "defaults"}
+    check_unknown_keys(c, reference, open_keys=("env.config",))
+    if c["algo"] not in algos:
+        raise ConfigError(f"unknown algo {c['algo']!r}; valid: {', '.join(algos)}")
+    if not (isinstance(c["seed"], int) and 0 <= c["seed"] < MAX_TRAIN_SEED):
+        raise ConfigError(f"seed must be an integer in [0, {MAX_TRAIN_SEED}), got {c['seed']!r}")
+    if not (isinstance(c["epochs"], int) and c["epochs"] >= 1):
+        raise ConfigError(f"epochs must be an integer >= 1, got {c['epochs']!r}")
+    check_env_config(c["env"]["config"])
+    try:
+        resolve_density(c["env"]["density"])
+        MultiObjectiveReward(**c["reward"])
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"env.density / reward: {err}") from None
+    workers = resolve_workers(c["collector"]["workers"])
+    if c["collector"]["frames_per_epoch"] < 2 * workers:
+        raise ConfigError(f"collector.frames_per_epoch must be >= 2 per worker ({workers} workers)")
+    if c["constraint"]["cost_limit"] < 0 or c["constraint"]["tolerance"] < 0:
+        raise ConfigError("constraint.cost_limit and constraint.tolerance must be >= 0")
+    if c["checkpoint"]["every"] < 1:
+        raise ConfigError(f"checkpoint.every must be >= 1, got {c['checkpoint']['every']!r}")

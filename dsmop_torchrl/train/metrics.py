@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDictBase
 
 
-def episode_metrics(batch: TensorDictBase, prefix: str = "train/") -> dict[str, float]:
+def episode_metrics(batch: TensorDictBase, prefix: str = "train/", crash_penalty: float = 0.0) -> dict[str, float]:
     """Means over the episodes that finished in ``batch`` (read at their last step).
 
     ``avg_step_reward`` is each episode's mean per-step utility (episode_reward / length), averaged
@@ -13,16 +13,26 @@ def episode_metrics(batch: TensorDictBase, prefix: str = "train/") -> dict[str, 
     ``episode_cost`` the mean episodic C_total.  With no finished episode the episode metrics are
     NaN (so a plot shows a gap instead of a fake zero) and ``n_episodes`` is 0; ``step_cost`` and
     ``step_reward`` (per-step means over the whole batch) are always defined.
+
+    ``crash_penalty``: the env's ``MultiObjectiveReward.crash_penalty``, subtracted from ``reward`` on
+    the ego's crash step (which ends the episode). It is added back, so ``step_reward`` and
+    ``avg_step_reward`` stay the [0, 1] utility whatever the run trained on; with a penalty > 0,
+    ``avg_step_reward_penalized`` reports the penalised signal the agent optimised.
     """
     nxt = batch.get("next")
     done = nxt.get("done").squeeze(-1)
+    reward, episode_reward = nxt.get("reward"), nxt.get("episode_reward")
+    if crash_penalty:
+        penalty = crash_penalty * nxt.get("crashed").reshape(reward.shape).to(reward.dtype)
+        reward, penalized_reward = reward + penalty, episode_reward
+        episode_reward = episode_reward + penalty  # the crash step is the episode's last
     out = {
         f"{prefix}n_episodes": float(done.sum()),
         f"{prefix}step_cost": float(nxt.get("cost").sum(-1).mean()),
-        f"{prefix}step_reward": float(nxt.get("reward").mean()),
+        f"{prefix}step_reward": float(reward.mean()),
     }
     names = ("success_rate", "crash_ratio", "episode_cost", "avg_step_reward", "episode_length",
-             "return_eff", "return_flow", "return_comf")
+             "return_eff", "return_flow", "return_comf") + (("avg_step_reward_penalized",) if crash_penalty else ())
     if not bool(done.any()):
         out.update({f"{prefix}{n}": float("nan") for n in names})
         return out
@@ -32,10 +42,24 @@ def episode_metrics(batch: TensorDictBase, prefix: str = "train/") -> dict[str, 
         f"{prefix}success_rate": float(nxt.get("is_success")[done].double().mean()),
         f"{prefix}crash_ratio": float(nxt.get("crashed")[done].double().mean()),
         f"{prefix}episode_cost": float(nxt.get("episode_cost")[done].sum(-1).double().mean()),
-        f"{prefix}avg_step_reward": float((nxt.get("episode_reward")[done].squeeze(-1) / length).mean()),
+        f"{prefix}avg_step_reward": float((episode_reward[done].squeeze(-1) / length).mean()),
         f"{prefix}episode_length": float(length.mean()),
         f"{prefix}return_eff": float(objectives[:, 0].mean()),
         f"{prefix}return_flow": float(objectives[:, 1].mean()),
         f"{prefix}return_comf": float(objectives[:, 2].mean()),
     })
+    if crash_penalty:
+        out[f"{prefix}avg_step_reward_penalized"] = float((penalized_reward[done].squeeze(-1) / length).mean())
+    return out
+
+
+def diagnostics_metrics(diagnostics, prefix: str = "policy/") -> dict[str, float]:
+    """An updater's diagnostics TensorDict as flat scalars: ``prefix + key``, vectors as ``key_i``."""
+    out: dict[str, float] = {}
+    for key, value in diagnostics.items():
+        value = value.reshape(-1)
+        if value.numel() == 1:
+            out[f"{prefix}{key}"] = float(value)
+        else:
+            out.update({f"{prefix}{key}_{i}": float(v) for i, v in enumerate(value)})
     return out

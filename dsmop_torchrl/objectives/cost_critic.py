@@ -1,0 +1,107 @@
+"""``CostQValueLoss``: the cost Q-critic of SAC-Lagrangian and the actor's cost penalty."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import distance_loss
+
+__all__ = ["CostQValueLoss"]
+
+
+class CostQValueLoss(LossModule):
+    r"""TD(0) regression of a cost critic :math:`Q_c` under the current policy, and the penalty
+    :math:`\mathbb{E}_{a \sim \pi}[Q_c(s, a)]` that SAC-Lag adds (times :math:`\lambda`) to the actor loss.
+
+    * discrete (one-hot actions): the network maps the observation to :math:`Q_c(s, \cdot)` ``[*, n]``;
+      target :math:`y = c + \gamma (1 - \text{terminated}) \sum_{a'} \pi(a'|s') \bar Q_c(s', a')`;
+      penalty :math:`\sum_a \pi(a|s) Q_c(s, a)` (exact expectation, as TorchRL's ``DiscreteSACLoss``).
+    * continuous: the network maps (observation, action) to :math:`Q_c(s, a)` ``[*, 1]``;
+      target :math:`y = c + \gamma (1 - \text{terminated}) \bar Q_c(s', a')`, :math:`a' \sim \pi(s')`;
+      penalty :math:`Q_c(s, \tilde a)` with a reparameterised :math:`\tilde a \sim \pi(s)`.
+
+    :math:`\bar Q_c` is the target network (``target_cost_qvalue_network_params``; move it with
+    ``SoftUpdate(loss, tau=...)``). No entropy term (the cost is not soft) and one network (the min
+    over an ensemble, right for the reward, would *under*-estimate the cost). The cost column is
+    ``cost_index`` of ``("next", "cost")``: the critic never sees the reward.
+
+    Args:
+        actor_network: the ``ProbabilisticActor`` (its ``get_dist``; it is not trained by ``forward``).
+        cost_qvalue_network: TensorDict module writing ``"cost_action_value"`` ``[*, n]`` (discrete,
+            reading the observation) or ``"cost_state_action_value"`` ``[*, 1]`` (continuous, reading
+            the observation and ``"action"``).
+        discrete: which of the two.
+        gamma: discount. cost_index: the constraint's column. loss_function: ``"l2"``, ``"smooth_l1"``, ...
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys: ``action``, ``cost`` (under "next"), ``terminated`` (under "next"), ``value`` (the network's output)."""
+
+        action: NestedKey = "action"
+        cost: NestedKey = "cost"
+        terminated: NestedKey = "terminated"
+        value: NestedKey | None = None  # "cost_action_value" (discrete) / "cost_state_action_value"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    cost_qvalue_network: TensorDictModule
+    cost_qvalue_network_params: TensorDictParams
+    target_cost_qvalue_network_params: TensorDictParams
+
+    def __init__(self, actor_network, cost_qvalue_network: TensorDictModule, *, discrete: bool,
+                 gamma: float = 0.99, cost_index: int = 0, loss_function: str = "l2") -> None:
+        super().__init__()
+        self.discrete = bool(discrete)
+        self.actor_network = actor_network
+        self.convert_to_functional(cost_qvalue_network, "cost_qvalue_network", create_target_params=True)
+        if self.tensor_keys.value is None:
+            self.tensor_keys.value = "cost_action_value" if self.discrete else "cost_state_action_value"
+        if self.tensor_keys.value not in cost_qvalue_network.out_keys:
+            raise ValueError(f"cost_qvalue_network must write {self.tensor_keys.value!r}, it writes "
+                             f"{cost_qvalue_network.out_keys}")
+        self.obs_keys = [k for k in cost_qvalue_network.in_keys if k != self.tensor_keys.action]
+        self.gamma, self.cost_index, self.loss_function = float(gamma), int(cost_index), loss_function
+
+    def _q(self, td: TensorDictBase, params, action: Tensor | None = None) -> Tensor:
+        """Q_c(s, .) ``[*, n]`` (discrete) or Q_c(s, action) ``[*, 1]`` (continuous) at ``params``."""
+        sub = td.select(*self.obs_keys)
+        if not self.discrete:
+            sub.set(self.tensor_keys.action, action)
+        with params.to_module(self.cost_qvalue_network):
+            return self.cost_qvalue_network(sub).get(self.tensor_keys.value)
+
+    def _expected_q(self, td: TensorDictBase, params, reparameterize: bool) -> Tensor:
+        dist = self.actor_network.get_dist(td.select(*self.actor_network.in_keys))
+        if self.discrete:
+            return (dist.probs * self._q(td, params)).sum(-1, keepdim=True)
+        action = dist.rsample() if reparameterize else dist.sample()
+        return self._q(td, params, action)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_cost_qvalue``: MSE (``loss_function``) of Q_c(s, a) on its TD(0) target."""
+        nxt = tensordict.get("next")
+        cost = nxt.get(self.tensor_keys.cost, None)
+        if cost is None:
+            raise KeyError(f"CostQValueLoss needs {('next', self.tensor_keys.cost)!r} in the batch")
+        cost = cost[..., self.cost_index : self.cost_index + 1]
+        terminated = nxt.get(self.tensor_keys.terminated).reshape(cost.shape)
+        with torch.no_grad():
+            next_value = self._expected_q(nxt, self.target_cost_qvalue_network_params.detach(), False)
+            target = cost + self.gamma * (~terminated).to(cost.dtype) * next_value
+        action = tensordict.get(self.tensor_keys.action)
+        if self.discrete:
+            q = (self._q(tensordict, self.cost_qvalue_network_params) * action.to(cost.dtype)).sum(-1, keepdim=True)
+        else:
+            q = self._q(tensordict, self.cost_qvalue_network_params, action)
+        loss = distance_loss(q, target, loss_function=self.loss_function).mean()
+        return TensorDict({"loss_cost_qvalue": loss, "cost_qvalue": q.detach().mean()}, batch_size=[])
+
+    def penalty(self, tensordict: TensorDictBase) -> Tensor:
+        """``E_{a~pi}[Q_c(s, a)]`` averaged over the batch; its gradient reaches the actor only."""
+        return self._expected_q(tensordict, self.cost_qvalue_network_params.detach(), True).mean()

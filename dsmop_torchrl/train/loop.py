@@ -1,0 +1,314 @@
+"""Everything around a recipe's epoch loop, shared by the recipes: setup (config errors -> exit 2
+before anything runs), the collector, per-epoch seeding, SIGINT/SIGTERM, checkpoints and resume, the
+progress bar, logging, and the end of the run (video, final evaluation). A recipe's ``main`` reads::
+
+    c, out, ckpt = prepare(cfg, validate)
+    torch.manual_seed(c["seed"])
+    make_env, obs_shape, action_spec = env_factory(c)
+    parts = build(c, obs_shape, action_spec)
+    run = TrainingRun(c, out, ckpt, make_env, parts["actor"], parts["actor_kwargs"], stateful(parts))
+    with run:
+        for epoch, batch in run.epochs():
+            metrics = run.epoch_metrics(batch)
+            metrics.update(<the algorithm's update of this batch>)
+            run.end_epoch(metrics)
+    run.finish()
+"""
+from __future__ import annotations
+
+import functools
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from dsmop_torchrl.train.checkpoint import (
+    check_resume_compatible, load_checkpoint, rng_state, save_checkpoint, set_rng_state,
+)
+from dsmop_torchrl.train.config import ConfigError, check_output_dir, resolve_workers
+from dsmop_torchrl.train.metrics import episode_metrics
+from dsmop_torchrl.train.run_logger import RunLogger
+
+ACTOR_BUILDER = "dsmop_torchrl.modules:make_actor"
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def prepare(cfg, validate: Callable) -> tuple[dict, Path, dict | None]:
+    """``(config dict, output dir, checkpoint to resume or None)``; a config error exits with status 2."""
+    try:
+        c = validate(cfg)
+        out = check_output_dir(c["output_dir"])
+        ckpt = load_checkpoint(c["resume"]) if c["resume"] else None
+        if ckpt is not None:
+            check_resume_compatible(ckpt["config"], c)
+    except (ConfigError, FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    return c, out, ckpt
+
+
+def env_factory(c: dict):
+    """``(make_env, observation shape, action spec)``: a picklable env constructor and the specs it gives."""
+    from dsmop_torchrl.envs import make_merge_env
+
+    make_env = functools.partial(make_merge_env, c["env"]["density"], config=c["env"]["config"], reward=c["reward"])
+    proto = make_env()
+    obs_shape, action_spec = proto.observation_spec["observation"].shape, proto.action_spec
+    proto.close()
+    return make_env, obs_shape, action_spec
+
+
+def make_collector(c: dict, make_env, actor):
+    """``Collector`` for one worker, ``MultiSyncCollector`` with an atomic weight sync for more."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    workers = resolve_workers(c["collector"]["workers"])
+    common = dict(policy=actor, frames_per_batch=c["collector"]["frames_per_epoch"], total_frames=-1,
+                  reset_at_each_iter=True)
+    if workers == 1:
+        return Collector(make_env, **common)
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    # atomic: workers act with a private copy refreshed by update_policy_weights_() only
+    return MultiSyncCollector([make_env] * workers, **common,
+                              weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+
+
+def epoch_seed(c: dict, epoch: int) -> int:
+    return c["seed"] * 1_000_000 + epoch * 100
+
+
+def seed_epoch(collector, c: dict, epoch: int) -> None:
+    """Every epoch starts fresh episodes from its own seed: a resumed run collects the same data."""
+    seed = epoch_seed(c, epoch)
+    collector.set_seed(seed)
+    torch.manual_seed(seed)
+
+
+def restore(ckpt: Mapping | None, stateful: Mapping[str, Any]) -> tuple[int, int]:
+    """Loads the checkpoint's state into ``stateful`` objects and the RNGs; ``(start epoch, frames)``."""
+    if ckpt is None:
+        return 0, 0
+    for name, obj in stateful.items():
+        obj.load_state_dict(ckpt["state"][name])
+    set_rng_state(ckpt["rng"])
+    return ckpt["epoch"] + 1, ckpt["frames"]
+
+
+def make_logger(c: dict, out: Path, ckpt: Mapping | None) -> RunLogger:
+    return RunLogger(out, backend=c["logger"]["backend"], exp_name=f"{c['algo']}-seed{c['seed']}",
+                     project=c["logger"]["project"], wandb_mode=c["logger"]["wandb_mode"],
+                     run_id=ckpt.get("logger_run_id") if ckpt else None, config=c,
+                     truncate_after_epoch=ckpt["epoch"] if ckpt else None)
+
+
+def save_run_checkpoint(path: Path, c: dict, epoch: int, frames: int, actor, actor_kwargs: dict,
+                        logger: RunLogger, stateful: Mapping[str, Any]) -> None:
+    """The checkpoint format of :mod:`dsmop_torchrl.eval.protocol` plus the recipe's state and the RNGs."""
+    save_checkpoint(path, {
+        "algo": c["algo"], "config": c, "epoch": epoch, "frames": frames,
+        "actor": actor.state_dict(), "actor_builder": ACTOR_BUILDER,
+        "actor_kwargs": actor_kwargs, "rng": rng_state(), "logger_run_id": logger.run_id,
+        "state": {name: obj.state_dict() for name, obj in stateful.items()},
+    })
+
+
+class StopSignal:
+    """Within ``with StopSignal() as stop:``, SIGINT/SIGTERM only set ``stop.signum``: the epoch loop
+    finishes its epoch, checkpoints and leaves; the previous handlers come back on exit."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def _handler(self, signum, _frame) -> None:
+        self.signum = signum
+
+    def __enter__(self) -> "StopSignal":
+        self._old = {s: signal.signal(s, self._handler) for s in SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def exit_if_interrupted(self, epoch: int, ckpt_path: Path, out: Path, logger: RunLogger) -> None:
+        """After a signal: say where the checkpoint is and exit with 128 + the signal number."""
+        if self.signum is None:
+            return
+        print(f"interrupted by signal {self.signum}: checkpoint of epoch {epoch} in {ckpt_path}; "
+              f"continue with resume={out}", file=sys.stderr)
+        logger.close()
+        sys.exit(128 + int(self.signum))
+
+
+def next_batch(iterator, stop: StopSignal):
+    """The collector's next batch, or ``None`` when a signal interrupted the collection (a Ctrl-C also
+    reaches the workers, whose failure then surfaces here)."""
+    try:
+        return next(iterator)
+    except Exception:
+        if stop.requested:
+            return None
+        raise
+
+
+def shutdown(collector) -> None:
+    if hasattr(collector, "shutdown"):
+        collector.shutdown(raise_on_error=False)
+
+
+class Progress:
+    """A tqdm bar over epochs (``progress: true``) showing success, cost, utility and frames/s; else silent."""
+
+    def __init__(self, c: dict, start_epoch: int) -> None:
+        self.bar = None
+        if c["progress"]:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=c["epochs"], initial=start_epoch, desc=c["algo"], unit="epoch", dynamic_ncols=True)
+
+    def update(self, metrics: Mapping[str, Any]) -> None:
+        if self.bar is None:
+            return
+        self.bar.update(1)
+        self.bar.set_postfix(succ=f"{metrics['train/success_rate']:.2f}", cost=f"{metrics['train/episode_cost']:.2f}",
+                             util=f"{metrics['train/avg_step_reward']:.3f}", fps=f"{metrics['time/frames_per_s']:.0f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def record_video(actor, c: dict, logger: RunLogger, out: Path) -> None:
+    """One deterministic episode at high density rendered offscreen (render_mode="rgb_array")."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from dsmop_torchrl.envs import make_merge_env
+
+    env = make_merge_env("high", config=c["env"]["config"], reward=c["reward"], seed=123_456, render_mode="rgb_array")
+    frames = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        for _ in range(200):
+            frames.append(env.render())
+            td = env.step(actor(td))
+            if td["next", "done"].item():
+                break
+            td = env.step_mdp(td)
+    env.close()
+    logger.log_gif("eval/video", frames, out / "eval_episode.gif")
+
+
+def run_evaluation(c: dict, ckpt_path: Path, out: Path) -> dict:
+    """The Table I protocol on the saved checkpoint (deterministic policy, fixed evaluation seeds)."""
+    from dsmop_torchrl.eval import CheckpointPolicy, env_config_from_checkpoint, evaluate, write_results
+
+    e = c["eval"]
+    results = evaluate(CheckpointPolicy(str(ckpt_path)), env_config_from_checkpoint(c), levels=tuple(e["levels"]),
+                       episodes=e["episodes"], workers=resolve_workers(e["workers"]))
+    write_results(results, out, name=c["algo"], checkpoint=str(ckpt_path))
+    return results
+
+
+def finish(c: dict, actor, logger: RunLogger, out: Path, ckpt_path: Path, epoch: int, frames: int) -> None:
+    """End of a completed run: the video, the final evaluation (its summary as a last metrics line), close."""
+    if c["logger"]["video"]:
+        record_video(actor, c, logger, out)
+    if c["eval"]["run"]:
+        results = run_evaluation(c, ckpt_path, out)
+        summary = {f"eval/{level}/{k}": v for level, r in results["levels"].items() for k, v in r.items()
+                   if isinstance(v, (int, float)) and math.isfinite(v)}
+        logger.log({"epoch": epoch, "frames": frames, "algo": c["algo"], "seed": c["seed"], **summary}, step=frames)
+    logger.close()
+
+
+class TrainingRun:
+    """A training run around the recipe's epoch loop (see the module docstring).
+
+    ``TrainingRun(...)`` restores a checkpoint's state into ``stateful`` (and the RNGs) and opens the
+    logger; ``with run:`` installs the signal handlers and starts the collector. ``run.epochs()``
+    yields ``(epoch, batch)``: each epoch seeded (:func:`seed_epoch`), none after the epoch in which
+    SIGINT/SIGTERM arrived (or when it arrived during the collection). ``run.end_epoch(metrics)``
+    sends the new weights to the workers, adds ``time/*``, logs, checkpoints every
+    ``checkpoint.every`` epochs and moves the progress bar. Leaving the ``with`` block normally
+    checkpoints the last completed epoch; an exception leaves the last checkpoint as it was (the
+    state may be half updated). ``run.finish()`` exits with ``128 + signal`` after a signal, else
+    records the video and runs the final evaluation.
+    """
+
+    def __init__(self, c: dict, out: Path, ckpt: Mapping | None, make_env, actor, actor_kwargs: dict,
+                 stateful: Mapping[str, Any]) -> None:
+        self.c, self.out, self.make_env, self.actor, self.actor_kwargs = c, out, make_env, actor, actor_kwargs
+        self.stateful = stateful
+        self.start_epoch, self.frames = restore(ckpt, stateful)
+        self.epoch = self.start_epoch - 1  # the last completed epoch
+        self.logger = make_logger(c, out, ckpt)
+        self.ckpt_path = out / "checkpoint.pt"
+        self.stop = StopSignal()
+        self._times = (0.0, 0.0)
+
+    def __enter__(self) -> "TrainingRun":
+        self.stop.__enter__()
+        self.collector = make_collector(self.c, self.make_env, self.actor)
+        self.progress = Progress(self.c, self.start_epoch)
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self.progress.close()
+            shutdown(self.collector)
+            if exc_type is None and self.epoch >= self.start_epoch:  # an epoch completed since the last checkpoint
+                self.save()
+        finally:
+            self.stop.__exit__(exc_type, exc, tb)
+
+    def epochs(self):
+        iterator = iter(self.collector)
+        for epoch in range(self.start_epoch, self.c["epochs"]):
+            if self.stop.requested:
+                return
+            seed_epoch(self.collector, self.c, epoch)
+            t0 = time.perf_counter()
+            batch = next_batch(iterator, self.stop)
+            if batch is None:  # interrupted while collecting: this epoch did not happen
+                return
+            self._times = (t0, time.perf_counter())
+            self.frames += batch.numel()
+            self._current, self._batch_frames = epoch, batch.numel()
+            yield epoch, batch
+
+    def epoch_metrics(self, batch, crash_penalty: float = 0.0) -> dict[str, Any]:
+        """``epoch``, ``frames``, ``algo``, ``seed`` and the batch's ``train/*`` episode metrics."""
+        c = self.c
+        return {"epoch": self._current, "frames": self.frames, "algo": c["algo"], "seed": c["seed"],
+                **episode_metrics(batch, crash_penalty=crash_penalty)}
+
+    def end_epoch(self, metrics: dict[str, Any]) -> None:
+        self.collector.update_policy_weights_()
+        t0, t1 = self._times
+        t2 = time.perf_counter()
+        metrics.update({"time/collect_s": t1 - t0, "time/update_s": t2 - t1,
+                        "time/frames_per_s": self._batch_frames / (t2 - t0)})
+        self.logger.log(metrics, step=self.frames)
+        self.epoch = self._current
+        if (self.epoch + 1) % self.c["checkpoint"]["every"] == 0:
+            self.save()
+        self.progress.update(metrics)
+
+    def save(self) -> None:
+        save_run_checkpoint(self.ckpt_path, self.c, self.epoch, self.frames, self.actor, self.actor_kwargs,
+                            self.logger, self.stateful)
+
+    def finish(self) -> None:
+        self.stop.exit_if_interrupted(self.epoch, self.ckpt_path, self.out, self.logger)
+        finish(self.c, self.actor, self.logger, self.out, self.ckpt_path, self.epoch, self.frames)

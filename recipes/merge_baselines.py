@@ -1,0 +1,128 @@
+"""The paper's baselines on the merge ramp: train, log, checkpoint, resume, evaluate (docs/baselines.md).
+
+    python recipes/merge_baselines.py algo=ppo          # PPO, utility with a crash penalty
+    python recipes/merge_baselines.py algo=sac          # SAC (discrete SAC on the meta-actions)
+    python recipes/merge_baselines.py algo=ppo_lag      # PPO-Lagrangian
+    python recipes/merge_baselines.py algo=sac_lag      # SAC-Lagrangian
+    python recipes/merge_baselines.py algo=crpo         # CRPO
+    python recipes/merge_baselines.py algo=npg          # NPG (TRPO), Table II's "Baseline (NPG)"
+    python recipes/merge_baselines.py algo=ppo_lag resume=runs/ppo_lag/seed0   # continue a killed run
+
+Same env, transform, frames per epoch, epochs, collectors, per-epoch seeding, metric names,
+checkpoint format and final evaluation as recipes/merge_dsmop.py. One epoch: collect -> the agent's
+``update(batch)`` (dsmop_torchrl.train.baselines): advantages / replay -> ConstraintCheck (and the
+multiplier's update, before the policy update) -> the policy and critic updates.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from dsmop_torchrl.hooks import ConstraintCheck
+from dsmop_torchrl.modules import make_actor, make_value_module
+from dsmop_torchrl.objectives import NaturalGradientUpdater
+from dsmop_torchrl.objectives.crpo import CRPOUpdater
+from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
+from dsmop_torchrl.train import ConfigError
+from dsmop_torchrl.train.baselines import PPOAgent, SACAgent, TrustRegionAgent, ValueCritics, make_qvalue_module
+from dsmop_torchrl.train.config import check_run_config
+from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
+
+ALGOS = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")
+UNCONSTRAINED = ("ppo", "sac", "npg")  # crash_penalty=auto -> 1.0 for these, 0.0 for the others
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
+#: (section, keys that must be > 0)
+POSITIVE = {
+    "critic": ("lr", "gamma", "lmbda", "epochs", "minibatch"),
+    "ppo": ("lr", "epochs", "minibatch", "clip_epsilon"),
+    "trpo": ("max_kl", "cg_iters", "line_search_steps"),
+    "sac": ("lr", "gamma", "batch_size", "buffer_size", "utd_ratio", "tau", "num_qvalue_nets", "alpha_init"),
+}
+
+
+def validate(cfg: DictConfig) -> dict:
+    """The resolved config as a dict; raises ConfigError naming the key before anything runs."""
+    c = OmegaConf.to_container(cfg, resolve=True)
+    c.pop("hydra", None)
+    if c.get("reward", {}).get("crash_penalty") == "auto":
+        c["reward"]["crash_penalty"] = 1.0 if c.get("algo") in UNCONSTRAINED else 0.0
+    check_run_config(c, OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "merge_baselines.yaml")), ALGOS)
+    for section, keys in POSITIVE.items():
+        for key in keys:
+            value = c[section][key]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ConfigError(f"{section}.{key} must be positive, got {value!r}")
+    for key in ("gamma", "lmbda"):
+        if c["critic"][key] > 1:
+            raise ConfigError(f"critic.{key} must lie in (0, 1], got {c['critic'][key]!r}")
+    if c["sac"]["gamma"] >= 1 or c["sac"]["tau"] > 1:
+        raise ConfigError("sac.gamma must lie in (0, 1) and sac.tau in (0, 1]")
+    if c["sac"]["buffer_size"] < c["sac"]["batch_size"]:
+        raise ConfigError("sac.buffer_size must be >= sac.batch_size")
+    if c["ppo"]["entropy_coeff"] < 0 or c["sac"]["target_entropy_weight"] < 0:
+        raise ConfigError("ppo.entropy_coeff and sac.target_entropy_weight must be >= 0")
+    if c["trpo"]["fisher"] not in ("score", "kl"):
+        raise ConfigError(f"trpo.fisher must be 'score' or 'kl', got {c['trpo']['fisher']!r}")
+    try:
+        LagrangeMultiplier(c["constraint"]["cost_limit"], **c["lagrangian"])
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"lagrangian: {err}") from None
+    return c
+
+
+def build(c: dict, obs_shape, action_spec) -> dict:
+    """The actor (merge_dsmop's builder and checkpoint format) and the algorithm's agent."""
+    m, algo = c["model"], c["algo"]
+    obs_shape = tuple(obs_shape)
+    actor_kwargs = dict(obs_shape=obs_shape, action_spec=action_spec, hidden=tuple(m["actor_hidden"]))
+    actor = make_actor(**actor_kwargs)
+    check = ConstraintCheck(cost_limits=c["constraint"]["cost_limit"], tolerance=c["constraint"]["tolerance"])
+    k = check.num_constraints
+    lagrange = LagrangeMultiplier(c["constraint"]["cost_limit"], **c["lagrangian"]) if algo.endswith("_lag") else None
+    if algo in ("sac", "sac_lag"):
+        hidden = tuple(m["critic_hidden"])
+        cost_qvalues = [make_qvalue_module(obs_shape, action_spec, hidden, cost=True) for _ in range(k)]
+        agent = SACAgent(actor, make_qvalue_module(obs_shape, action_spec, hidden), action_spec, check,
+                         lagrange=lagrange, cost_qvalues=cost_qvalues if lagrange else None, **c["sac"])
+        return dict(actor=actor, actor_kwargs=actor_kwargs, agent=agent)
+
+    def critic(out_key: str, heads: int):
+        return make_value_module(obs_shape, num_heads=heads, latent_dim=m["latent_dim"], out_key=out_key,
+                                 encoder_hidden=tuple(m["critic_hidden"]), head_hidden=tuple(m["head_hidden"]))
+
+    critics = ValueCritics(critic("state_value", 1), critic("cost_value", k) if algo in ("ppo_lag", "crpo") else None,
+                           **c["critic"])
+    if algo in ("ppo", "ppo_lag"):
+        agent = PPOAgent(actor, critics, check, lagrange=lagrange, **c["ppo"])
+    elif algo == "npg":
+        agent = TrustRegionAgent(actor, critics, check, NaturalGradientUpdater(actor, **c["trpo"]))
+    else:
+        agent = TrustRegionAgent(actor, critics, check, CRPOUpdater(actor, num_constraints=k, **c["trpo"]))
+    return dict(actor=actor, actor_kwargs=actor_kwargs, agent=agent)
+
+
+def stateful(parts: dict) -> dict:
+    """The objects whose state a checkpoint holds."""
+    return {k: parts[k] for k in ("actor", "agent")}
+
+
+@hydra.main(config_path="config", config_name="merge_baselines", version_base=None)
+def main(cfg: DictConfig) -> None:
+    c, out, ckpt = prepare(cfg, validate)
+    torch.manual_seed(c["seed"])
+    make_env, obs_shape, action_spec = env_factory(c)
+    parts = build(c, obs_shape, action_spec)
+    run = TrainingRun(c, out, ckpt, make_env, parts["actor"], parts["actor_kwargs"], stateful(parts))
+    with run:
+        for epoch, batch in run.epochs():  # seeded collection; none after a SIGINT/SIGTERM
+            metrics = run.epoch_metrics(batch, crash_penalty=c["reward"]["crash_penalty"])  # epoch, frames, train/*
+            metrics.update(parts["agent"].update(batch))
+            run.end_epoch(metrics)  # weights to the workers, time/*, log, periodic checkpoint
+    run.finish()  # exit 128 + signal after a signal; else the video and the final evaluation
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,31 @@
+"""Running a training recipe in a subprocess and reading its metrics (tests of recipes/*.py)."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_recipe(recipe: Path, args, timeout=300, check=True) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_SILENT": "true"}
+    proc = subprocess.run([sys.executable, str(recipe), *args], capture_output=True, text=True, timeout=timeout,
+                          env=env, cwd=ROOT)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"recipe failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def metrics(run_dir) -> list[dict]:
+    return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def assert_same_metrics(a: list[dict], b: list[dict]) -> None:
+    """Row by row, every metric of ``a`` equals ``b``'s (timings and NaNs aside)."""
+    assert [r["epoch"] for r in a] == [r["epoch"] for r in b]
+    for ra, rb in zip(a, b):
+        for key, value in ra.items():
+            if key.startswith("time/") or (isinstance(value, float) and value != value):
+                continue
+            assert rb[key] == value, (ra["epoch"], key)
