@@ -19,6 +19,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from dsmop_torchrl import rewards
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.modules import ActionEncoder, LatentPredictor, make_actor, make_value_module
 from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
@@ -28,6 +29,8 @@ from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
 from dsmop_torchrl.train.metrics import diagnostics_metrics
 
 ALGOS = ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")
+HEAD_REWARDS = ("raw", "normalized")
+NORMALIZED_OBJECTIVES = ("next", "objectives_normalized")
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
 
@@ -39,6 +42,8 @@ def validate(cfg: DictConfig) -> dict:
     for key in ("lr", "k_v", "minibatch", "gamma"):
         if not c["critic"][key] > 0:
             raise ConfigError(f"critic.{key} must be positive, got {c['critic'][key]!r}")
+    if c["critic"]["head_rewards"] not in HEAD_REWARDS:
+        raise ConfigError(f"critic.head_rewards must be one of {HEAD_REWARDS}, got {c['critic']['head_rewards']!r}")
     if not 0 <= c["critic"]["target_keep"] < 1 or not 0 <= c["jepa"]["tau"] < 1:
         raise ConfigError("critic.target_keep and jepa.tau must lie in [0, 1)")
     return c
@@ -54,6 +59,8 @@ def build(c: dict, obs_shape, action_spec):
     value_module = make_value_module(tuple(obs_shape), num_heads=4, latent_dim=m["latent_dim"],
                                      encoder_hidden=tuple(m["critic_hidden"]), head_hidden=tuple(m["head_hidden"]))
     value_loss = MultiHeadValueLoss(value_module, reward_scale=c["critic"]["reward_scale"])
+    if c["critic"]["head_rewards"] == "normalized":
+        value_loss.set_keys(objectives=NORMALIZED_OBJECTIVES)
     value_loss.make_value_estimator(gamma=c["critic"]["gamma"], lmbda=c["critic"]["lmbda"])
     action_dim = action_spec.shape[-1]
     jepa_coef = 0.0 if c["algo"] == "dsmop_no_jepa" else c["jepa"]["coef"]
@@ -92,6 +99,11 @@ def standardize(x: torch.Tensor) -> torch.Tensor:
 def policy_evaluation(batch, parts: dict, c: dict) -> dict:
     """Stage A: K_v passes of L = L_V + lambda_JEPA L_JEPA over minibatches (Eq. 2, 17, 18)."""
     value_loss, jepa_loss, optimizer = parts["value_loss"], parts["jepa_loss"], parts["optimizer"]
+    if c["critic"]["head_rewards"] == "normalized":
+        r = c["reward"]
+        raw = batch["next", "objectives"]
+        batch[NORMALIZED_OBJECTIVES] = torch.stack(rewards.normalized_objectives(
+            raw[..., 0], raw[..., 1], raw[..., 2], r["v_max"], r["flow_scale"], r["w_steer"]), -1)
     value_loss.compute_advantage(batch)  # targets R = A + V(s; phi_targ), the lagged critic
     flat = batch.reshape(-1)
     n, mb = flat.numel(), min(c["critic"]["minibatch"], flat.numel())

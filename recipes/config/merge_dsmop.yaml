@@ -46,6 +46,10 @@ critic:                      # policy evaluation (Eq. 1-2) + DC-JEPA (Eq. 15-18)
   lmbda: 0.95
   target_keep: 0.8           # lagged target: phi_targ <- 0.8 phi_targ + 0.2 phi after each pass
   reward_scale: [0.0333, 0.1, 1.0, 1.0]   # eff / 30 m/s, flow / 10 m/s: heads on comparable scales
+  # raw: the heads learn Eq. 11-13 as they are.  normalized: they learn the [0, 1] normalized
+  # objectives of the utility instead (docs/environment.md); r_flow and r_comf are <= 0 per step,
+  # so raw heads value an early end of the episode (a crash) -- see docs/results.md, run C.
+  head_rewards: raw
   max_grad_norm: 1.0
 jepa:
   coef: 1.0                  # lambda_JEPA of Eq. 18
