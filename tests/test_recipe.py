@@ -46,6 +46,18 @@ def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
     assert "|" in (out / "results.md").read_text()
 
 
+@pytest.mark.parametrize("algo", ["dsmop_no_jepa", "dsmop_no_dsrmopo"])
+def test_ablations_and_normalized_heads_run(tmp_path, algo):
+    out = tmp_path / "run"
+    run([*TINY, f"algo={algo}", f"output_dir={out}", "critic.head_rewards=normalized", "critic.reward_scale=[1,1,1,1]"])
+    rows = metrics(out)
+    assert [r["algo"] for r in rows] == [algo, algo]
+    if algo == "dsmop_no_jepa":
+        assert rows[-1]["critic/loss_jepa"] == 0.0  # lambda_JEPA = 0: no JEPA term
+    else:
+        assert "policy/lambda_0" not in rows[-1]  # a plain natural-gradient step, no NCR-PG weights
+
+
 def test_resume_reproduces_uninterrupted_run(tmp_path):
     full, split = tmp_path / "full", tmp_path / "split"
     run([*TINY, "epochs=3", f"output_dir={full}"])
@@ -78,6 +90,7 @@ def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
     (["+bogus=1"], "unknown config key 'bogus'"),
     (["+critic.bogus=1"], "unknown config key 'critic.bogus'"),
     (["algo=ppo2"], "unknown algo 'ppo2'"),
+    (["critic.head_rewards=scaled"], "critic.head_rewards"),
     (["+env.config.lanes=3"], "env.config.lanes"),
     (["env.density=extreme"], "density level"),
     (["reward.xi=[1,1]"], "xi"),
