@@ -113,3 +113,18 @@ def test_incompatible_checkpoint_is_refused(tmp_path):
     proc = run([*TINY, "epochs=2", f"output_dir={out}", f"resume={out}", "model.actor_hidden=[32]"], check=False)
     assert proc.returncode == 2 and "incompatible config" in proc.stderr and "model.actor_hidden" in proc.stderr
     assert [r["epoch"] for r in metrics(out)] == [0]
+
+
+def test_baseline_config_shares_the_dsmop_setting():
+    """Table I compares methods on one problem: same budget, env, utility, constraint and actor."""
+    from omegaconf import OmegaConf
+
+    dsmop = OmegaConf.load(os.path.join(ROOT, "recipes", "config", "merge_dsmop.yaml"))
+    base = OmegaConf.load(os.path.join(ROOT, "recipes", "config", "merge_baselines.yaml"))
+    assert base.epochs == dsmop.epochs
+    assert base.collector.frames_per_epoch == dsmop.collector.frames_per_epoch
+    assert base.env.density == dsmop.env.density
+    assert OmegaConf.to_container(base.constraint) == OmegaConf.to_container(dsmop.constraint)
+    for key in ("w_steer", "lambda_c", "xi", "v_max", "flow_scale"):
+        assert base.reward[key] == dsmop.reward[key], f"reward.{key}"
+    assert list(base.model.actor_hidden) == list(dsmop.model.actor_hidden)

@@ -92,9 +92,9 @@ lagrangian:                  # ppo_lag, sac_lag: LagrangeMultiplier, updated onc
   pid_ema: 0.95
   d_delay: 10
 
-constraint:                  # as merge_dsmop.yaml
-  cost_limit: 0.5            # expected episodic C_total d (ppo_lag, sac_lag, crpo; logged for all)
-  tolerance: 0.1             # crpo: a constraint counts as violated beyond d + tolerance
+constraint:                  # as merge_dsmop.yaml (tests/test_recipe.py checks they agree)
+  cost_limit: 0.2            # expected episodic C_total d (ppo_lag, sac_lag, crpo; logged for all)
+  tolerance: 0.05            # crpo: a constraint counts as violated beyond d + tolerance
 
 logger:
   backend: wandb
