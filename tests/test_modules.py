@@ -116,3 +116,15 @@ def test_action_encoder_and_predictor():
     assert predictor(torch.randn(3, 6), u).shape == (3, 6)
     with pytest.raises(ValueError, match="expected z"):
         predictor(torch.randn(3, 5), u)
+
+
+def test_diagnostics_metrics_names_matrix_entries_by_row_and_column():
+    from dsmop_torchrl.train.metrics import diagnostics_metrics
+
+    diag = TensorDict({"kl": torch.tensor(0.5), "lr": torch.tensor([1.0]),
+                       "w": torch.tensor([0.1, 0.2]),
+                       "grad_cosine_cost": torch.tensor([[1.0, -0.5, 0.25]])}, [])
+    out = diagnostics_metrics(diag, "policy/")
+    assert out == {"policy/kl": 0.5, "policy/lr": 1.0, "policy/w_0": pytest.approx(0.1),
+                   "policy/w_1": pytest.approx(0.2), "policy/grad_cosine_cost_0_0": 1.0,
+                   "policy/grad_cosine_cost_0_1": -0.5, "policy/grad_cosine_cost_0_2": 0.25}

@@ -54,12 +54,18 @@ def episode_metrics(batch: TensorDictBase, prefix: str = "train/", crash_penalty
 
 
 def diagnostics_metrics(diagnostics, prefix: str = "policy/") -> dict[str, float]:
-    """An updater's diagnostics TensorDict as flat scalars: ``prefix + key``, vectors as ``key_i``."""
+    """An updater's diagnostics TensorDict as flat scalars.
+
+    Scalars become ``prefix + key``, vectors ``key_i`` and matrices ``key_i_j`` (row, column), so
+    NCR-PG's ``grad_cosine_cost_0_1`` reads "cost 0 against objective 1" rather than a flat index.
+    """
     out: dict[str, float] = {}
     for key, value in diagnostics.items():
-        value = value.reshape(-1)
         if value.numel() == 1:
-            out[f"{prefix}{key}"] = float(value)
+            out[f"{prefix}{key}"] = float(value.reshape(()))
+        elif value.dim() == 2:
+            out.update({f"{prefix}{key}_{i}_{j}": float(v)
+                        for i, row in enumerate(value) for j, v in enumerate(row)})
         else:
-            out.update({f"{prefix}{key}_{i}": float(v) for i, v in enumerate(value)})
+            out.update({f"{prefix}{key}_{i}": float(v) for i, v in enumerate(value.reshape(-1))})
     return out
