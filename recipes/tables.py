@@ -2,6 +2,7 @@
 
     python recipes/tables.py --table 1 "DSMOP-Drive=runs/dsmop/seed0/results.json" "PPO=runs/ppo/seed0/results.json"
     python recipes/tables.py --table 2 "Full=runs/dsmop/seed0/results.json" "w/o DC-JEPA=runs/dsmop_no_jepa/seed0/results.json"
+    python recipes/tables.py --paper brackets "PPO=runs/ppo/seed0/results.json" ...   # ours (paper) per cell
 
 Each ``NAME=PATH`` is one of our columns (a results.json of recipes/evaluate.py, or an aggregate
 over seeds); the paper's column of the same method follows it when ``NAME`` is one of the paper's
@@ -37,25 +38,34 @@ def paper_results(values: dict) -> dict:
     return {"levels": {level: dict(zip(keys, v)) for level, v in values.items()}}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("columns", nargs="+", help="NAME=path/to/results.json")
     parser.add_argument("--table", choices=("1", "2"), default="1")
     parser.add_argument("--out", type=Path, help="write the markdown here as well")
-    args = parser.parse_args()
+    parser.add_argument("--paper", choices=("columns", "brackets"), default="columns",
+                        help="the paper's values as their own columns (default) or in brackets after ours")
+    args = parser.parse_args(argv)
     paper = PAPER_TABLE_I if args.table == "1" else PAPER_TABLE_II
-    columns = []
+    ours = []
     for spec in args.columns:
         name, sep, path = spec.partition("=")
         if not sep:
             parser.error(f"column {spec!r} must be NAME=path/to/results.json")
         if not Path(path).is_file():
             parser.error(f"results file not found: {path}")
-        columns.append((f"{name} (ours)", json.loads(Path(path).read_text())))
-        if name in paper:
-            columns.append((f"{name} (paper)", paper_results(paper[name])))
-    text = format_table_i(columns, metrics=TABLE_METRICS[:3])
-    ours = [(n, r) for n, r in columns if n.endswith("(ours)")]
+        ours.append((name, json.loads(Path(path).read_text())))
+    if args.paper == "brackets":
+        refs = {name: paper_results(paper[name]) for name, _ in ours if name in paper}
+        text = "Ours (paper in brackets):\n\n" + format_table_i(ours, metrics=TABLE_METRICS[:3], references=refs)
+    else:
+        columns = []
+        for name, results in ours:
+            columns.append((f"{name} (ours)", results))
+            if name in paper:
+                columns.append((f"{name} (paper)", paper_results(paper[name])))
+        text = format_table_i(columns, metrics=TABLE_METRICS[:3])
+        ours = [(f"{name} (ours)", results) for name, results in ours]
     text += "\nOurs only, further metrics:\n\n" + format_table_i(ours, metrics=TABLE_METRICS[3:])
     print(text)
     if args.out:

@@ -276,6 +276,13 @@ def test_markdown_tables_and_aggregation():
     t1 = format_table_i({"DSMOP": a, "NPG": b})
     assert "| Low (0.5–0.7) | Success Rate ↑ | 96.75% | 95.25% |" in t1
     assert "|  | Average Step Reward ↑ | 0.689 | 0.665 |" in t1
+    paper = {"levels": {"low": {"success_rate": 0.945, "avg_cost": 0.251}}}
+    beside = format_table_i({"DSMOP": a, "NPG": b}, references={"NPG": paper})
+    assert "| Low (0.5–0.7) | Success Rate ↑ | 96.75% | 95.25% (94.50%) |" in beside
+    assert "|  | Average Cost ↓ | 0.232 | 0.300 (0.251) |" in beside
+    assert "|  | Average Step Reward ↑ | 0.689 | 0.665 |" in beside  # no reference value
+    with pytest.raises(ValueError, match="unknown method"):
+        format_table_i({"DSMOP": a}, references={"PPO": paper})
 
     agg = aggregate_runs([a, b])
     sr = agg["levels"]["medium"]["success_rate"]
@@ -316,6 +323,21 @@ def test_evaluate_recipe_writes_results(tmp_path, capsys):
     with pytest.raises(SystemExit):
         recipe.main([str(tmp_path / "nothing.pt"), "--workers", "1"])
     assert "checkpoint not found" in capsys.readouterr().err
+
+
+def test_tables_recipe_puts_the_papers_numbers_beside_ours(tmp_path, capsys):
+    path = tmp_path / "ppo.json"
+    path.write_text(json.dumps(_fake_results(0.9, 0.5, 0.8)))
+    tables = _load_recipe("tables")
+    tables.main([f"PPO={path}", f"mine={path}", "--paper", "brackets"])
+    text = capsys.readouterr().out
+    assert "| Density | Metric | PPO | mine |" in text
+    assert "| Low (0.5–0.7) | Success Rate ↑ | 90.00% (88.75%) | 90.00% |" in text  # paper's PPO: 88.75%
+    tables.main([f"PPO={path}", "--out", str(tmp_path / "t.md")])
+    assert "| Density | Metric | PPO (ours) | PPO (paper) |" in (tmp_path / "t.md").read_text()
+    with pytest.raises(SystemExit):
+        tables.main([f"PPO={tmp_path / 'missing.json'}"])
+    assert "results file not found" in capsys.readouterr().err
 
 
 def _write_run(directory, algo, seed, rewards, crashes=None, extra_lines=()):

@@ -128,12 +128,22 @@ def format_markdown_table(rows: Sequence[tuple[str, Mapping[str, Any]] | str],
 
 
 def format_table_i(named_results: Mapping[str, Mapping[str, Any]] | Sequence[tuple[str, Mapping[str, Any]]],
-                   levels: Sequence[str] | None = None, metrics=TABLE_METRICS[:3]) -> str:
-    """The paper's Table I layout: ``| Density | Metric | method 1 | method 2 | ... |``."""
+                   levels: Sequence[str] | None = None, metrics=TABLE_METRICS[:3],
+                   references: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+    """The paper's Table I layout: ``| Density | Metric | method 1 | method 2 | ... |``.
+
+    ``references`` (method name -> results, e.g. the paper's) puts a reference value in brackets
+    after each of that method's cells, ``82.50% (94.50%)``, so a wide comparison keeps one column
+    per method; a metric the reference lacks gets no bracket.
+    """
     pairs = list(named_results.items()) if isinstance(named_results, Mapping) else list(named_results)
     if not pairs:
         raise ValueError("format_table_i needs at least one method")
     per_method = [(name, _levels_of(res)) for name, res in pairs]
+    refs = {name: _levels_of(res) for name, res in (references or {}).items()}
+    unknown = [name for name in refs if name not in dict(per_method)]
+    if unknown:
+        raise ValueError(f"references for unknown method(s) {unknown}; methods: {[n for n, _ in per_method]}")
     levels = _ordered(per_method[0][1] if levels is None else levels)
     lines = ["| Density | Metric | " + " | ".join(name for name, _ in per_method) + " |",
              "|---|---|" + "|".join(["---:"] * len(per_method)) + "|"]
@@ -143,7 +153,11 @@ def format_table_i(named_results: Mapping[str, Mapping[str, Any]] | Sequence[tup
             for name, lv in per_method:
                 if level not in lv or key not in lv[level]:
                     raise ValueError(f"results for {name!r} lack {level!r}/{key!r}")
-                cells.append(format_value(key, lv[level][key]))
+                cell = format_value(key, lv[level][key])
+                ref = refs.get(name, {}).get(level, {})
+                if key in ref:
+                    cell += f" ({format_value(key, ref[key])})"
+                cells.append(cell)
             lines.append(f"| {_level_title(level) if i == 0 else ''} | {title} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
