@@ -2,6 +2,7 @@
 
     python recipes/plot.py runs/dsmop/seed* runs/ppo_lag/seed* --out fig2.png
     python recipes/plot.py runs/*/seed* --out fig2b.png --x frames --smooth 5 --curves-json curves.json
+    python recipes/plot.py runs/ppo/seed0 runs/ppo_lag/seed0 --log-y train/episode_cost --out fig2a.png
 
 Each RUN_DIR holds ``metrics.jsonl`` (written by the recipes' RunLogger): one JSON object per line
 with at least ``epoch``, and (on training lines) ``frames``, ``algo``, ``seed`` and the ``train/*``
@@ -147,8 +148,14 @@ def compute_curves(groups: Mapping[str, Sequence], panels=PANELS, x: str = "epoc
 
 
 def plot_fig2(curves: Mapping[str, Mapping[str, Mapping]], out: str | Path, panels=PANELS, x: str = "epoch",
-              title: str | None = None) -> Path:
-    """One panel per metric, one line (mean) and band (± std) per group; writes the PNG ``out``."""
+              title: str | None = None, log_y: Sequence[str] = ()) -> Path:
+    """One panel per metric, one line (mean) and band (± std) per group; writes the PNG ``out``.
+
+    Panels whose metric is in ``log_y`` get a symmetric-log y axis (linear below 1), so an
+    unconstrained method's cost of ~30 does not flatten the constrained ones' ~0.3."""
+    unknown = [m for m in log_y if m not in dict(panels)]
+    if unknown:
+        raise ValueError(f"--log-y metric(s) {unknown} are not panels; panels: {[m for m, _ in panels]}")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -166,6 +173,8 @@ def plot_fig2(curves: Mapping[str, Mapping[str, Mapping]], out: str | Path, pane
             ax.fill_between(curve["x"], curve["mean"] - curve["std"], curve["mean"] + curve["std"],
                             color=color, alpha=0.2, linewidth=0)
         ax.set_title(label)
+        if metric in log_y:
+            ax.set_yscale("symlog", linthresh=1.0)
         ax.set_xlabel("Epoch" if x == "epoch" else "Frames")
         ax.grid(alpha=0.3)
     axes[0][0].legend(loc="best", fontsize="small")
@@ -199,13 +208,15 @@ def main(argv=None) -> dict:
     parser.add_argument("--metrics", nargs="+", default=None, metavar="KEY[=LABEL]",
                         help="panels (default: the three Fig. 2 panels)")
     parser.add_argument("--title", default=None)
+    parser.add_argument("--log-y", nargs="+", default=(), metavar="KEY",
+                        help="panels with a symmetric-log y axis, e.g. train/episode_cost")
     parser.add_argument("--curves-json", default=None, help="also write the curves as JSON here")
     args = parser.parse_args(argv)
     try:
         panels = _parse_metrics(args.metrics)
         groups = group_runs([load_run(r) for r in args.runs], args.group_by)
         curves = compute_curves(groups, panels, args.x, args.smooth)
-        path = plot_fig2(curves, args.out, panels, args.x, args.title)
+        path = plot_fig2(curves, args.out, panels, args.x, args.title, args.log_y)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -377,6 +377,11 @@ def test_plot_curves_grouping_and_png(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     assert set(curves) == {"train/avg_step_reward", "train/crash_ratio", "train/episode_cost"}
     np.testing.assert_allclose(curves["train/episode_cost"]["ppo_lag"]["mean"], [0.5, 0.5])
+    log_out = tmp_path / "fig" / "log.png"
+    plot.main([str(tmp_path / "a0"), "--out", str(log_out), "--log-y", "train/episode_cost"])
+    assert log_out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="not panels"):
+        plot.plot_fig2(curves, log_out, log_y=["train/nothing"])
 
     with pytest.raises(FileNotFoundError, match="metrics.jsonl"):
         plot.load_run(tmp_path / "nowhere")
