@@ -340,6 +340,26 @@ def test_tables_recipe_puts_the_papers_numbers_beside_ours(tmp_path, capsys):
     assert "results file not found" in capsys.readouterr().err
 
 
+def test_failure_modes_recipe_tells_the_dead_end_from_a_merge(tmp_path, capsys):
+    modes = _load_recipe("failure_modes")
+    empty = {"density": "medium", "config": {"vehicles_count": 0}}
+    paths = {}
+    for name, action in (("idle", IDLE), ("left", LANE_LEFT)):
+        kwargs = {"obs_shape": [5, 5], "n_actions": 5, "preferred_action": action}
+        (tmp_path / name).mkdir()
+        paths[name] = _save_ckpt(tmp_path / name / "checkpoint.pt", make_linear_actor(**kwargs),
+                                 "dsmop_torchrl.eval.policies:make_linear_actor", kwargs, env=empty)
+    rows = dict(modes.main([str(tmp_path / "idle"), str(paths["left"]), "--episodes", "2", "--level", "low"]))
+    idle, left = rows[str(tmp_path / "idle")], rows[str(paths["left"])]
+    # IDLE never leaves the ramp lane: it ends in the obstacle that closes the acceleration lane
+    assert idle["rates"]["dead_end"] == 1.0 and idle["crash_cost"] == pytest.approx(1.0)
+    # LANE_LEFT merges onto the empty main road; on the ramp it is a prohibited action (Eq. 14)
+    assert left["rates"]["success"] == 1.0 and left["crash_cost"] == 0.0 and left["action_cost"] > 0
+    assert "| 0% | 100% | 0% | 0% | 0% | 1.000 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        modes.main([str(tmp_path / "nothing")])
+
+
 def _write_run(directory, algo, seed, rewards, crashes=None, extra_lines=()):
     directory.mkdir(parents=True)
     with (directory / "metrics.jsonl").open("w") as f:
