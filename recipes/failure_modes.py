@@ -19,17 +19,17 @@ from pathlib import Path
 import dsmop_torchrl  # noqa: F401  (registers the env id)
 from dsmop_torchrl.envs.merge_ramp import MAIN_ROAD_EDGES, ACCEL_LANE
 from dsmop_torchrl.eval.protocol import (
-    CheckpointPolicy, env_config_from_checkpoint, eval_seeds, load_checkpoint, make_eval_env,
+    CheckpointPolicy, env_config_from_checkpoint, eval_seeds, load_checkpoint, make_eval_env, run_episode,
 )
 
 KINDS = ("success", "dead_end", "vehicle_ramp", "vehicle_main_road", "other")
 
 
-def classify(env, info: dict) -> str:
-    """The outcome of an episode that just ended with ``info``."""
-    if info["is_success"]:
+def classify(env, record: dict) -> str:
+    """The outcome of the episode ``record`` (of :func:`run_episode`) that just ended in ``env``."""
+    if record["success"]:
         return "success"
-    if not info["crashed"]:
+    if not record["crashed"]:
         return "other"
     u = env.unwrapped
     if any(obj.crashed for obj in u.road.objects):  # road.objects: the obstacle closing the accel lane
@@ -41,23 +41,16 @@ def classify(env, info: dict) -> str:
 
 def failure_modes(checkpoint: str | Path, level: str = "medium", episodes: int = 100) -> dict:
     """``{"episodes", "rates": {kind: fraction}, "crash_cost", "action_cost"}`` (costs per episode)."""
-    ckpt = load_checkpoint(checkpoint)
-    env_config = env_config_from_checkpoint(ckpt)
-    lambda_c = float(env_config.get("lambda_c", 1.0))
     policy = CheckpointPolicy(checkpoint)()
-    env = make_eval_env(env_config, level)
+    env = make_eval_env(env_config_from_checkpoint(load_checkpoint(checkpoint)), level)
     counts: Counter = Counter()
     crash_cost = action_cost = 0.0
     try:
         for seed in eval_seeds(level, episodes):
-            obs, info = env.reset(seed=seed)
-            while True:
-                obs, _, terminated, truncated, info = env.step(policy(obs))
-                crash_cost += float(info["crashed"]) + float(info["other_crashes"])
-                action_cost += lambda_c * float(info["in_zone"] and info["invalid_action"])
-                if terminated or truncated:
-                    break
-            counts[classify(env, info)] += 1
+            record = run_episode(env, policy, seed)  # the evaluation protocol's own episode loop
+            counts[classify(env, record)] += 1
+            crash_cost += record["crash_cost"]
+            action_cost += record["cost"] - record["crash_cost"]
     finally:
         env.close()
     return {"episodes": episodes, "rates": {k: counts[k] / episodes for k in KINDS},

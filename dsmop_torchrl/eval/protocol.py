@@ -13,6 +13,8 @@ Episode quantities (one record per episode, see :func:`run_episode`)
     ``crashed``: the ego crashed on some step; ``offroad``: it left the road; ``timeout``: the
     episode ended by truncation (time limit, or ``max_steps``) rather than termination;
     ``cost``: sum over the episode of ``info["rewards"]["cost"]`` (C_total of Eq. 14);
+    ``crash_cost``: its crash part, the sum of ``info["crashed"] + info["other_crashes"]``
+    (``cost - crash_cost`` is the prohibited-action part, lambda_c C_action);
     ``return``: sum of the env's scalar reward, the xi-weighted [0, 1] utility;
     ``step_reward``: ``return / length``, the episode's mean per-step utility;
     ``efficiency``/``flow``/``comfort``: the episode's mean per-step raw objective (Eq. 11-13).
@@ -163,7 +165,7 @@ def run_episode(env, policy: Callable[[np.ndarray], Any], seed: int, max_steps: 
     """One episode reset with ``seed``; returns its record (see the module docstring)."""
     obs, info = env.reset(seed=int(seed))
     length = 0
-    cost = ret = speed = 0.0
+    cost = crash_cost = ret = speed = 0.0
     obj = dict.fromkeys(OBJECTIVE_NAMES, 0.0)
     crashed = offroad = False
     terminated = False
@@ -174,6 +176,7 @@ def run_episode(env, policy: Callable[[np.ndarray], Any], seed: int, max_steps: 
         ret += float(reward)
         rewards = info["rewards"]
         cost += float(rewards["cost"])
+        crash_cost += float(info["crashed"]) + float(info["other_crashes"])
         for name in OBJECTIVE_NAMES:
             obj[name] += float(rewards[name])
         speed += float(info["speed"])
@@ -189,6 +192,7 @@ def run_episode(env, policy: Callable[[np.ndarray], Any], seed: int, max_steps: 
         "timeout": not terminated,
         "length": length,
         "cost": cost,
+        "crash_cost": crash_cost,
         "return": ret,
         "step_reward": ret / length,
         "speed": speed / length,
