@@ -60,7 +60,7 @@ def build(c: dict, obs_shape, action_spec):
                                      encoder_hidden=tuple(m["critic_hidden"]), head_hidden=tuple(m["head_hidden"]))
     value_loss = MultiHeadValueLoss(value_module, reward_scale=c["critic"]["reward_scale"])
     if c["critic"]["head_rewards"] == "normalized":
-        value_loss.set_keys(objectives=NORMALIZED_OBJECTIVES)
+        value_loss.set_keys(objectives=NORMALIZED_OBJECTIVES[1])  # relative: "next" implied
     value_loss.make_value_estimator(gamma=c["critic"]["gamma"], lmbda=c["critic"]["lmbda"])
     action_dim = action_spec.shape[-1]
     jepa_coef = 0.0 if c["algo"] == "dsmop_no_jepa" else c["jepa"]["coef"]

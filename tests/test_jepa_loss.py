@@ -138,8 +138,10 @@ def test_encoder_is_shared_with_the_value_loss():
 def test_set_keys_and_missing_keys():
     loss = JEPALoss(*make_parts())
     SoftUpdate(loss, eps=0.99)
-    with pytest.raises(ValueError, match=r"unknown key name\(s\) \['done'\].*next_observation.*terminated"):
-        loss.set_keys(done=("next", "done"))
+    with pytest.raises(ValueError, match=r"unknown key name\(s\) \['done'\].*observation.*terminated"):
+        loss.set_keys(done="done")
+    with pytest.raises(ValueError, match=r"\"next\" is implied.*set_keys\(terminated='done'\)"):
+        loss.set_keys(terminated=("next", "done"))
     td = make_batch()
     del td["action"]
     with pytest.raises(KeyError, match="no entry 'action'"):
@@ -148,7 +150,7 @@ def test_set_keys_and_missing_keys():
     td["act"] = td["action"]
     td["next", "done"] = td["next", "terminated"].clone()
     del td["next", "terminated"]
-    loss.set_keys(action="act", terminated=("next", "done"))
+    loss.set_keys(action="act", terminated="done")  # relative: read at ("next", "done")
     assert loss(td)["loss_jepa"].item() > 0
     td["next", "done"] = torch.zeros(10, 2, dtype=torch.bool)
     with pytest.raises(ValueError, match="done"):

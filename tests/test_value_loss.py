@@ -212,9 +212,49 @@ def test_key_errors_and_set_keys():
     td = make_trajectories()
     td["next", "my_cost"] = td["next", "cost"].clone()
     del td["next", "cost"]
-    loss.set_keys(cost=("next", "my_cost"), advantage="adv_heads")
+    with pytest.raises(ValueError, match=r"\"next\" is implied.*set_keys\(cost='my_cost'\)"):
+        loss.set_keys(cost=("next", "my_cost"))
+    loss.set_keys(cost="my_cost", advantage="adv_heads")  # relative: read at ("next", "my_cost")
     loss.compute_advantage(td)
     assert td["adv_heads"].shape == (3, 9, 4)
+
+
+def test_set_keys_state_value_reaches_the_gae():
+    """A value network writing another key: set_keys(state_value=...) is passed on to the GAE."""
+    torch.manual_seed(0)
+    renamed = make_value_module(OBS_SHAPE, latent_dim=8, encoder_hidden=(16,), head_hidden=(8,), out_key="v")
+    loss = MultiHeadValueLoss(renamed).make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
+    HardUpdate(loss, value_network_update_interval=10)
+    td = make_trajectories()
+    with pytest.raises(KeyError, match=r"writes \['v'\], not the state_value key 'state_value'.*set_keys"):
+        loss.compute_advantage(td.clone())
+    loss.set_keys(state_value="v")
+    loss.compute_advantage(td)
+    reference = MultiHeadValueLoss(make_value()).make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
+    HardUpdate(reference, value_network_update_interval=10)
+    expected = reference.compute_advantage(make_trajectories())
+    torch.testing.assert_close(td["advantage"], expected["advantage"])  # same weights (seed 0), same GAE
+    assert "v" not in td.keys()  # the GAE's values stay in its private view
+    assert loss(td)["loss_value"].item() >= 0
+
+
+def test_value_network_heads_must_match_head_names():
+    one_head = make_value_module(OBS_SHAPE, num_heads=1, latent_dim=8, encoder_hidden=(16,))
+    with pytest.raises(ValueError, match=r"value network has 1 heads but head_names has 4"):
+        MultiHeadValueLoss(one_head)
+    # a network that does not declare num_heads: refused when its output is seen
+    from tensordict.nn import TensorDictModule
+
+    plain = TensorDictModule(torch.nn.Sequential(torch.nn.Flatten(-2), torch.nn.Linear(6, 3)),
+                             in_keys=["observation"], out_keys=["state_value"])
+    loss = MultiHeadValueLoss(plain).make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
+    HardUpdate(loss, value_network_update_interval=10)
+    with pytest.raises(ValueError, match=r"value network gives 3 heads .* but head_names has 4"):
+        loss.compute_advantage(make_trajectories())
+    td = make_trajectories()
+    td["value_target"] = torch.zeros(3, 9, 4)
+    with pytest.raises(ValueError, match=r"value network gives 3 heads .* but head_names has 4"):
+        loss(td)
 
 
 def test_head_count_mismatch_and_average_gae_are_refused():

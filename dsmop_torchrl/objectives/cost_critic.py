@@ -11,6 +11,10 @@ from torch import Tensor
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
 
+from dsmop_torchrl.keys import check_key_names as _check_key_names
+from dsmop_torchrl.keys import next_key as _next
+from dsmop_torchrl.objectives.value import _get_entry
+
 __all__ = ["CostQValueLoss"]
 
 
@@ -30,6 +34,10 @@ class CostQValueLoss(LossModule):
     over an ensemble, right for the reward, would *under*-estimate the cost). The cost column is
     ``cost_index`` of ``("next", "cost")``: the critic never sees the reward.
 
+    Keys follow TorchRL: relative, with ``"next"`` implied. ``cost`` and ``terminated`` are read at
+    ``("next", key)``; ``action`` and the network's output ``value`` at the root. Rename them with
+    :meth:`set_keys`.
+
     Args:
         actor_network: the ``ProbabilisticActor`` (its ``get_dist``; it is not trained by ``forward``).
         cost_qvalue_network: TensorDict module writing ``"cost_action_value"`` ``[*, n]`` (discrete,
@@ -41,7 +49,15 @@ class CostQValueLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Keys: ``action``, ``cost`` (under "next"), ``terminated`` (under "next"), ``value`` (the network's output)."""
+        """Tensordict keys read by the loss (TorchRL's: relative, ``"next"`` implied).
+
+        Attributes:
+            action: the action taken. Defaults to ``"action"``.
+            cost: safety costs ``[*, k]``, read under ``"next"``. Defaults to ``"cost"``.
+            terminated: end of episode, no bootstrap, read under ``"next"``. Defaults to ``"terminated"``.
+            value: the cost critic's output. Defaults to ``"cost_action_value"`` (discrete) or
+                ``"cost_state_action_value"`` (continuous).
+        """
 
         action: NestedKey = "action"
         cost: NestedKey = "cost"
@@ -50,6 +66,8 @@ class CostQValueLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    #: the keys read at ``("next", key)``
+    NEXT_KEYS = ("cost", "terminated")
     cost_qvalue_network: TensorDictModule
     cost_qvalue_network_params: TensorDictParams
     target_cost_qvalue_network_params: TensorDictParams
@@ -68,6 +86,16 @@ class CostQValueLoss(LossModule):
         self.obs_keys = [k for k in cost_qvalue_network.in_keys if k != self.tensor_keys.action]
         self.gamma, self.cost_index, self.loss_function = float(gamma), int(cost_index), loss_function
 
+    def set_keys(self, **kwargs) -> None:
+        """Renames tensordict keys (see ``_AcceptedKeys``); ``None`` restores a default."""
+        _check_key_names(self, kwargs, self.NEXT_KEYS)
+        super().set_keys(**kwargs)
+        if self.tensor_keys.value is None:
+            self.tensor_keys.value = "cost_action_value" if self.discrete else "cost_state_action_value"
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator: the TD(0) target is computed in forward
+
     def _q(self, td: TensorDictBase, params, action: Tensor | None = None) -> Tensor:
         """Q_c(s, .) ``[*, n]`` (discrete) or Q_c(s, action) ``[*, 1]`` (continuous) at ``params``."""
         sub = td.select(*self.obs_keys)
@@ -85,16 +113,22 @@ class CostQValueLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """``loss_cost_qvalue``: MSE (``loss_function``) of Q_c(s, a) on its TD(0) target."""
+        cost = _get_entry(self, tensordict, _next(self.tensor_keys.cost))
+        terminated_key = _next(self.tensor_keys.terminated)
+        terminated = _get_entry(self, tensordict, terminated_key)
         nxt = tensordict.get("next")
-        cost = nxt.get(self.tensor_keys.cost, None)
-        if cost is None:
-            raise KeyError(f"CostQValueLoss needs {('next', self.tensor_keys.cost)!r} in the batch")
+        if not 0 <= self.cost_index < cost.shape[-1]:
+            raise ValueError(f"cost_index {self.cost_index} is out of range for {_next(self.tensor_keys.cost)!r} "
+                             f"{tuple(cost.shape)}")
         cost = cost[..., self.cost_index : self.cost_index + 1]
-        terminated = nxt.get(self.tensor_keys.terminated).reshape(cost.shape)
+        if terminated.numel() != cost.numel():
+            raise ValueError(f"{terminated_key!r} has shape {tuple(terminated.shape)}, expected "
+                             f"{tuple(cost.shape[:-1])} + [1]")
+        terminated = terminated.reshape(cost.shape)
         with torch.no_grad():
             next_value = self._expected_q(nxt, self.target_cost_qvalue_network_params.detach(), False)
             target = cost + self.gamma * (~terminated).to(cost.dtype) * next_value
-        action = tensordict.get(self.tensor_keys.action)
+        action = _get_entry(self, tensordict, self.tensor_keys.action)
         if self.discrete:
             q = (self._q(tensordict, self.cost_qvalue_network_params) * action.to(cost.dtype)).sum(-1, keepdim=True)
         else:

@@ -10,7 +10,9 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from dsmop_torchrl.objectives.value import _check_key_names, _get_entry, _loss_mask
+from dsmop_torchrl.keys import check_key_names as _check_key_names
+from dsmop_torchrl.keys import next_key as _next
+from dsmop_torchrl.objectives.value import _get_entry, _loss_mask
 
 
 def _resolve_encoder(encoder: nn.Module) -> nn.Module:
@@ -36,8 +38,12 @@ class JEPALoss(LossModule):
     ``("next","observation")`` of a truncated step is still the true successor state (the reset
     observation goes to the root of the following step), so a truncation is ordinary dynamics and is
     kept; a termination (crash) carries the non-dynamic effects the paper excludes. If a batch's next
-    observation at truncations is a reset observation, use ``set_keys(terminated=("next", "done"))``.
+    observation at truncations is a reset observation, use ``set_keys(terminated="done")``.
     TorchRL padding masks (``loss_mask_key``, e.g. ``("collector","mask")``) are excluded as well.
+
+    Keys follow TorchRL: relative, with ``"next"`` implied. ``observation`` is read at the root (s_t)
+    and at ``("next", observation)`` (s_{t+1}); ``terminated`` at ``("next", terminated)``; ``action``
+    at the root. Rename them with :meth:`set_keys`.
 
     The online encoder is the value network's shared encoder (the same module and Parameter objects,
     so both losses train one representation). The target encoder φ⁻ is a parameter copy created here;
@@ -72,19 +78,20 @@ class JEPALoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Tensordict keys read by the loss.
+        """Tensordict keys read by the loss (TorchRL's: relative, ``"next"`` implied).
 
         Attributes:
-            observation: s_t. Defaults to ``"observation"``.
-            next_observation: s_{t+1}. Defaults to ``("next", "observation")``.
+            observation: s_t at the root, s_{t+1} under ``"next"``. Defaults to ``"observation"``.
             action: a_t, one-hot or continuous vector. Defaults to ``"action"``.
-            terminated: d_t of Eq. 17 ``[*, 1]`` bool. Defaults to ``("next", "terminated")``.
+            terminated: d_t of Eq. 17 ``[*, 1]`` bool, read under ``"next"``. Defaults to ``"terminated"``.
         """
 
         observation: NestedKey = "observation"
-        next_observation: NestedKey = ("next", "observation")
         action: NestedKey = "action"
-        terminated: NestedKey = ("next", "terminated")
+        terminated: NestedKey = "terminated"
+
+    #: the keys read at ``("next", key)`` (``observation`` at both the root and ``"next"``)
+    NEXT_KEYS = ("observation", "terminated")
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -116,10 +123,11 @@ class JEPALoss(LossModule):
     @property
     def in_keys(self) -> list[NestedKey]:
         k = self.tensor_keys
-        return [k.observation, k.next_observation, k.action, k.terminated]
+        return [k.observation, _next(k.observation), k.action, _next(k.terminated)]
 
     def set_keys(self, **kwargs) -> None:
-        _check_key_names(self, kwargs)
+        """Renames tensordict keys (see ``_AcceptedKeys``); ``None`` restores a default."""
+        _check_key_names(self, kwargs, self.NEXT_KEYS)
         super().set_keys(**kwargs)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -131,9 +139,10 @@ class JEPALoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
         observation = _get_entry(self, tensordict, k.observation)
-        next_observation = _get_entry(self, tensordict, k.next_observation)
+        next_observation = _get_entry(self, tensordict, _next(k.observation))
         action = _get_entry(self, tensordict, k.action)
-        terminated = _get_entry(self, tensordict, k.terminated)
+        terminated_key = _next(k.terminated)
+        terminated = _get_entry(self, tensordict, terminated_key)
         with self.encoder_params.to_module(self.encoder):
             z = self.encoder(observation)
         with torch.no_grad(), self.target_encoder_params.to_module(self.encoder):
@@ -144,7 +153,7 @@ class JEPALoss(LossModule):
         if terminated.shape == shape + (1,):
             terminated = terminated.squeeze(-1)
         if terminated.shape != shape:
-            raise ValueError(f"{k.terminated!r} has shape {tuple(terminated.shape)}, expected {tuple(shape)} + [1]")
+            raise ValueError(f"{terminated_key!r} has shape {tuple(terminated.shape)}, expected {tuple(shape)} + [1]")
         keep = ~terminated.bool()
         padding = _loss_mask(self, tensordict, shape)
         if padding is not None:

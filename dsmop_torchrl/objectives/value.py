@@ -11,21 +11,10 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 
+from dsmop_torchrl.keys import check_key_names as _check_key_names
+from dsmop_torchrl.keys import next_key as _next
+
 DEFAULT_HEAD_NAMES = ("eff", "flow", "comf", "cost")
-
-
-def _next(key: NestedKey) -> tuple:
-    return ("next", *key) if isinstance(key, tuple) else ("next", key)
-
-
-def _check_key_names(loss: LossModule, names) -> None:
-    """Refuse unknown ``set_keys`` names with a readable list of the accepted ones."""
-    accepted = list(loss._AcceptedKeys.__dataclass_fields__)
-    unknown = sorted(set(names) - set(accepted))
-    if unknown:
-        raise ValueError(
-            f"{type(loss).__name__}.set_keys: unknown key name(s) {unknown}; accepted names: {accepted}"
-        )
 
 
 class MissingKeyError(KeyError):
@@ -62,6 +51,12 @@ def _loss_mask(loss: LossModule, tensordict: TensorDictBase, shape: torch.Size) 
     return mask
 
 
+def _network_heads(value_network: TensorDictModuleBase) -> int | None:
+    """The number of heads the value network declares (``num_heads`` of its module), else ``None``."""
+    heads = getattr(getattr(value_network, "module", value_network), "num_heads", None)
+    return heads if isinstance(heads, int) else None
+
+
 class MultiHeadValueLoss(LossModule):
     r"""Regression of a multi-head value network on per-head GAE targets (paper Eq. 1-2).
 
@@ -83,11 +78,18 @@ class MultiHeadValueLoss(LossModule):
     the H heads here. The batch must be time-ordered ``[*B, T]`` (time = dim named ``"time"``, else the last).
     Advantages are not standardised (TorchRL's ``average_gae`` would mix the heads, so it is refused).
 
+    Keys follow TorchRL: relative, with ``"next"`` implied for what the step produced. ``objectives``,
+    ``cost``, ``done`` and ``terminated`` are read at ``("next", key)``; ``state_value`` (the value
+    network's output), ``advantage`` and ``value_target`` live at the root. Rename them with
+    :meth:`set_keys`, e.g. ``set_keys(objectives="objectives_normalized")`` reads
+    ``("next", "objectives_normalized")``; ``set_keys(state_value=...)`` is passed on to the GAE.
+
     Args:
         value_network: TensorDict module writing ``"state_value"`` ``[*, H]`` (e.g. ``make_value_module``).
 
     Keyword Args:
-        head_names: one name per head, used for the diagnostic entries; its length is H.
+        head_names: one name per head, used for the diagnostic entries; its length is H and must
+            match the value network's number of heads.
         reward_scale: per-head multiplier of the reward fed to GAE, shape ``[H]`` (raw r_eff is ~25 per
             step and would dominate the summed MSE). Defaults to ones.
 
@@ -114,26 +116,30 @@ class MultiHeadValueLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Tensordict keys read or written by the loss (full paths, ``"next"`` included).
+        """Tensordict keys read or written by the loss (TorchRL's: relative, ``"next"`` implied).
 
         Attributes:
             state_value: output of the value network, ``[*, H]``. Defaults to ``"state_value"``.
             advantage: per-head advantage written by :meth:`compute_advantage`. Defaults to ``"advantage"``.
             value_target: per-head regression target R̂, written by :meth:`compute_advantage` and read
                 by :meth:`forward`. Defaults to ``"value_target"``.
-            objectives: raw (r_eff, r_flow, r_comf) ``[*, 3]``. Defaults to ``("next", "objectives")``.
-            cost: safety costs ``[*, k]``. Defaults to ``("next", "cost")``.
-            done: end of trajectory (termination or truncation) ``[*, 1]``. Defaults to ``("next", "done")``.
-            terminated: end of episode, no bootstrap ``[*, 1]``. Defaults to ``("next", "terminated")``.
+            objectives: raw (r_eff, r_flow, r_comf) ``[*, 3]``, read under ``"next"``. Defaults to ``"objectives"``.
+            cost: safety costs ``[*, k]``, read under ``"next"``. Defaults to ``"cost"``.
+            done: end of trajectory (termination or truncation) ``[*, 1]``, read under ``"next"``.
+                Defaults to ``"done"``.
+            terminated: end of episode, no bootstrap ``[*, 1]``, read under ``"next"``. Defaults to ``"terminated"``.
         """
 
         state_value: NestedKey = "state_value"
         advantage: NestedKey = "advantage"
         value_target: NestedKey = "value_target"
-        objectives: NestedKey = ("next", "objectives")
-        cost: NestedKey = ("next", "cost")
-        done: NestedKey = ("next", "done")
-        terminated: NestedKey = ("next", "terminated")
+        objectives: NestedKey = "objectives"
+        cost: NestedKey = "cost"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    #: the keys read at ``("next", key)``
+    NEXT_KEYS = ("objectives", "cost", "done", "terminated")
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -166,6 +172,12 @@ class MultiHeadValueLoss(LossModule):
             raise ValueError(
                 f"reward_scale must have shape [{num_heads}] (one per head {self.head_names}), got {tuple(scale.shape)}"
             )
+        heads = _network_heads(value_network)
+        if heads is not None and heads != num_heads:
+            raise ValueError(
+                f"the value network has {heads} heads but head_names has {num_heads}: {self.head_names}; "
+                "give one name per head"
+            )
         self.convert_to_functional(value_network, "value_network", create_target_params=True)
         self.register_buffer("reward_scale", scale)
 
@@ -177,7 +189,8 @@ class MultiHeadValueLoss(LossModule):
     def in_keys(self) -> list[NestedKey]:
         obs = list(self.value_network.in_keys)
         k = self.tensor_keys
-        return [*obs, *(_next(key) for key in obs), k.objectives, k.cost, k.done, k.terminated, k.value_target]
+        return [*obs, *(_next(key) for key in obs), *(_next(getattr(k, name)) for name in self.NEXT_KEYS),
+                k.value_target]
 
     @property
     def out_keys(self) -> list[str]:
@@ -188,12 +201,14 @@ class MultiHeadValueLoss(LossModule):
         ]
 
     def set_keys(self, **kwargs) -> None:
-        _check_key_names(self, kwargs)
+        """Renames tensordict keys (see ``_AcceptedKeys``); ``None`` restores a default."""
+        _check_key_names(self, kwargs, self.NEXT_KEYS)
         super().set_keys(**kwargs)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         # compute_advantage hands the estimator a private tensordict laid out with the estimator's
-        # own key names, so the loss keys never need forwarding.
+        # own key names for reward / done / terminated; the value network's output key, which the
+        # estimator reads back, is passed on there (after checking the network writes it).
         pass
 
     def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
@@ -207,21 +222,36 @@ class MultiHeadValueLoss(LossModule):
 
     def head_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The scaled per-head reward ``cat([objectives, cost], -1) * reward_scale`` ``[*, H]`` fed to GAE."""
-        objectives = _get_entry(self, tensordict, self.tensor_keys.objectives)
-        cost = _get_entry(self, tensordict, self.tensor_keys.cost)
+        objectives_key, cost_key = _next(self.tensor_keys.objectives), _next(self.tensor_keys.cost)
+        objectives = _get_entry(self, tensordict, objectives_key)
+        cost = _get_entry(self, tensordict, cost_key)
         if objectives.ndim == 0 or objectives.shape[:-1] != cost.shape[:-1]:
             raise ValueError(
-                f"{self.tensor_keys.objectives!r} {tuple(objectives.shape)} and {self.tensor_keys.cost!r} "
+                f"{objectives_key!r} {tuple(objectives.shape)} and {cost_key!r} "
                 f"{tuple(cost.shape)} must be [*, 3] and [*, k] with the same leading dims"
             )
         reward = torch.cat([objectives, cost], dim=-1)
         if reward.shape[-1] != self.num_heads:
             raise ValueError(
-                f"{self.tensor_keys.objectives!r} {tuple(objectives.shape)} and {self.tensor_keys.cost!r} "
+                f"{objectives_key!r} {tuple(objectives.shape)} and {cost_key!r} "
                 f"{tuple(cost.shape)} give {reward.shape[-1]} heads, "
                 f"but head_names has {self.num_heads}: {self.head_names}"
             )
         return reward * self.reward_scale.to(reward.dtype)
+
+    def _check_value_key(self) -> None:
+        if self.tensor_keys.state_value not in self.value_network.out_keys:
+            raise MissingKeyError(
+                f"the value network writes {self.value_network.out_keys}, not the state_value key "
+                f"{self.tensor_keys.state_value!r}; use set_keys(state_value=...)"
+            )
+
+    def _heads_message(self, value: torch.Tensor) -> str:
+        heads = value.shape[-1] if value.ndim else 0
+        return (
+            f"the value network gives {heads} heads ({self.tensor_keys.state_value!r} {tuple(value.shape)}) "
+            f"but head_names has {self.num_heads}: {self.head_names}"
+        )
 
     @torch.no_grad()
     def compute_advantage(self, tensordict: TensorDictBase, *, use_target: bool = True) -> TensorDictBase:
@@ -240,16 +270,15 @@ class MultiHeadValueLoss(LossModule):
         reward = self.head_reward(tensordict)
         flags = {}
         for name in ("done", "terminated"):
-            flag = _get_entry(self, tensordict, getattr(self.tensor_keys, name))
+            key = _next(getattr(self.tensor_keys, name))
+            flag = _get_entry(self, tensordict, key)
             if flag.shape == reward.shape[:-1]:
                 flag = flag.unsqueeze(-1)
             if flag.shape[:-1] != reward.shape[:-1] or flag.shape[-1] not in (1, self.num_heads):
-                raise ValueError(
-                    f"{getattr(self.tensor_keys, name)!r} has shape {tuple(flag.shape)}, "
-                    f"expected {tuple(reward.shape[:-1])} + [1]"
-                )
+                raise ValueError(f"{key!r} has shape {tuple(flag.shape)}, expected {tuple(reward.shape[:-1])} + [1]")
             # TorchRL's GAE needs done/terminated of the reward's shape for a vector reward
             flags[name] = flag.bool().expand(reward.shape)
+        self._check_value_key()
         obs_keys = list(self.value_network.in_keys)
         for key in (*obs_keys, *(_next(k) for k in obs_keys)):
             _get_entry(self, tensordict, key)
@@ -261,25 +290,32 @@ class MultiHeadValueLoss(LossModule):
         work.set(_next(keys.done), flags["done"])
         work.set(_next(keys.terminated), flags["terminated"])
         params = (self.target_value_network_params if use_target else self.value_network_params).detach()
-        estimator(work, params=params, target_params=params)
+        if keys.value != self.tensor_keys.state_value:  # set_keys(state_value=...) reaches the GAE
+            estimator.set_keys(value=self.tensor_keys.state_value)
+            keys = estimator.tensor_keys
+        try:
+            estimator(work, params=params, target_params=params)
+        except RuntimeError:
+            value = work.get(keys.value, None)
+            if value is not None and value.shape[-1:] != (self.num_heads,):
+                raise ValueError(self._heads_message(value)) from None
+            raise
         tensordict.set(self.tensor_keys.advantage, work.get(keys.advantage))
         tensordict.set(self.tensor_keys.value_target, work.get(keys.value_target))
         return tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         target = _get_entry(self, tensordict, self.tensor_keys.value_target, " (call compute_advantage(td) first)")
+        self._check_value_key()
         obs_keys = list(self.value_network.in_keys)
         for key in obs_keys:
             _get_entry(self, tensordict, key)
         with self.value_network_params.to_module(self.value_network):
             out = self.value_network(tensordict.select(*obs_keys))
-        value = out.get(self.tensor_keys.state_value, None)
-        if value is None:
-            raise MissingKeyError(
-                f"the value network wrote {self.value_network.out_keys}, not the state_value key "
-                f"{self.tensor_keys.state_value!r}; use set_keys(state_value=...)"
-            )
-        if value.shape != target.shape or value.shape[-1] != self.num_heads:
+        value = _get_entry(self, out, self.tensor_keys.state_value)
+        if value.shape[-1:] != (self.num_heads,):
+            raise ValueError(self._heads_message(value))
+        if value.shape != target.shape:
             raise ValueError(
                 f"{self.tensor_keys.state_value!r} {tuple(value.shape)} and {self.tensor_keys.value_target!r} "
                 f"{tuple(target.shape)} must both be [*, {self.num_heads}] (heads {self.head_names})"
