@@ -87,3 +87,51 @@ def test_trainer_hook_registration():
     assert calls["dest"] == "batch_process" and calls["name"] == "constraint_check"
     b = batch_from([[1.0]], [True])
     assert calls["op"](b) is b and check.last.most_violated == 0
+
+
+@pytest.mark.parametrize("cost_shape, done_shape", [((4,), (4,)), ((4,), (4, 1)), ((4, 1), (4,)), ((4, 1), (4, 1))])
+def test_flat_and_trailing_dim_shapes_agree(cost_shape, done_shape):
+    """cost [N] or [N, 1] and done [N] or [N, 1] (one constraint) give the same report."""
+    cost = torch.tensor([0.0, 1.0, 0.0, 2.0]).reshape(cost_shape)
+    done = torch.tensor([False, True, False, True]).reshape(done_shape)
+    r = ConstraintCheck(cost_limits=1.0, tolerance=0.1)(TensorDict({"next": {"cost": cost, "done": done}}, [4]))
+    assert r.j_cost.tolist() == [1.5] and r.n_episodes == 2 and r.most_violated == 0
+
+
+def test_shape_mismatch_names_keys_and_shapes():
+    check = ConstraintCheck(cost_limits=[1.0, 1.0])
+    b = TensorDict({"next": {"cost": torch.zeros(4), "done": torch.zeros(4, dtype=torch.bool)}}, [4])
+    with pytest.raises(ValueError, match=r"\('next', 'cost'\) has shape \(4,\) and \('next', 'done'\) \(4,\).*k = 2"):
+        check(b)
+    b = TensorDict({"next": {"cost": torch.zeros(4, 1), "done": torch.zeros(3, dtype=torch.bool)}}, [])
+    with pytest.raises(ValueError, match=r"\('next', 'cost'\) has shape \(4, 1\) and \('next', 'done'\) \(3,\)"):
+        ConstraintCheck(cost_limits=1.0)(b)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_cost_is_refused_not_judged_satisfied(bad):
+    check = ConstraintCheck(cost_limits=1.0)
+    with pytest.raises(ValueError, match=r"\('next', 'cost'\) holds 1 non-finite"):
+        check(batch_from([[0.0], [bad]], [False, True]))
+    with pytest.raises(ValueError, match=r"\('next', 'episode_cost'\) holds 1 non-finite"):
+        check(batch_from([[0.0], [0.0]], [False, True], episode_cost=[[0.0], [bad]]))
+    assert check.last is None  # nothing was reported
+    with pytest.raises(ValueError, match="default_horizon"):
+        ConstraintCheck(cost_limits=1.0, default_horizon=bad)
+    with pytest.raises(ValueError, match="cost_limits"):
+        ConstraintCheck(cost_limits=bad)
+
+
+def test_set_keys_relative_with_next_implied():
+    check = ConstraintCheck(cost_limits=1.0)
+    b = TensorDict({"next": {"c": torch.tensor([[2.0]]), "d": torch.tensor([[True]])}}, [1])
+    check.set_keys(cost="c", done="d")
+    assert check(b).j_cost.tolist() == [2.0]
+    with pytest.raises(ValueError, match=r"\"next\" is implied.*set_keys\(cost='c'\)"):
+        check.set_keys(cost=("next", "c"))
+    with pytest.raises(ValueError, match=r"unknown key name\(s\) \['reward'\].*cost.*done"):
+        check.set_keys(reward="r")
+    check.set_keys(cost=None)  # back to the default
+    assert check.tensor_keys.cost == "cost"
+    with pytest.raises(KeyError, match=r"\('next', 'cost'\).*set_keys\(cost=...\)"):
+        check(b)

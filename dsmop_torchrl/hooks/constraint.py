@@ -1,14 +1,37 @@
 """``ConstraintCheck``: J_cost per constraint from a collected batch, violations and j* (Eq. 10)."""
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.trainers import TrainerHookBase
+
+from dsmop_torchrl.keys import check_key_names
+from dsmop_torchrl.keys import next_key as _next
+
+
+@dataclass
+class ConstraintKeys:
+    """Batch keys read by :class:`ConstraintCheck`, all at ``("next", key)`` (TorchRL's convention:
+    relative keys, ``"next"`` implied, the names of the losses' keys).
+
+    Attributes:
+        cost: per-step costs ``[*, k]`` (``[*]`` for one constraint). Defaults to ``"cost"``.
+        done: end of trajectory ``[*, 1]`` or ``[*]``. Defaults to ``"done"``.
+        episode_cost: RewardSum's running episodic cost ``[*, k]``, optional. Defaults to ``"episode_cost"``.
+        step_count: StepCounter's step count ``[*, 1]``, optional. Defaults to ``"step_count"``.
+    """
+
+    cost: NestedKey = "cost"
+    done: NestedKey = "done"
+    episode_cost: NestedKey = "episode_cost"
+    step_count: NestedKey = "step_count"
 
 
 @dataclass
@@ -52,10 +75,14 @@ class ConstraintCheck(TrainerHookBase):
     Usable as a plain callable (``report = check(batch)``) or as a TorchRL trainer hook
     (``check.register(trainer)`` runs it at ``batch_process``; the last report is ``check.last``).
 
+    Keys (:class:`ConstraintKeys`, renamed with :meth:`set_keys`) are read at ``("next", key)``:
+    ``cost`` ``[*, k]`` (or ``[*]`` for one constraint), ``done`` ``[*, 1]`` or ``[*]``, and the optional
+    ``episode_cost`` and ``step_count``. A cost that is not finite (nan/inf) is refused with a
+    ``ValueError``: a nan J would otherwise compare as "not violated".
+
     Args:
         cost_limits: d_j per constraint (a float for one constraint).
         tolerance: slack per constraint: violated iff J_j > d_j + tolerance_j.
-        cost_key, done_key, episode_cost_key, step_count_key: batch keys.
         history: how many past reports ``history`` keeps.
         default_horizon: episode length (steps) assumed before any episode finished.
 
@@ -68,16 +95,13 @@ class ConstraintCheck(TrainerHookBase):
         >>> report = check(batch)   # episodes with cost 1 and 2: J = 1.5 > 1.1
         >>> report.j_cost.tolist(), report.most_violated
         ([1.5], 0)
+        >>> check.set_keys(cost="cost_total")   # reads ("next", "cost_total") from now on
     """
 
     def __init__(
         self,
         cost_limits: float | Sequence[float],
         tolerance: float | Sequence[float] = 0.0,
-        cost_key: Any = ("next", "cost"),
-        done_key: Any = ("next", "done"),
-        episode_cost_key: Any = ("next", "episode_cost"),
-        step_count_key: Any = ("next", "step_count"),
         history: int = 100,
         default_horizon: float = 100.0,
     ) -> None:
@@ -87,11 +111,12 @@ class ConstraintCheck(TrainerHookBase):
             raise ValueError(f"cost_limits must be finite and >= 0, got {cost_limits!r}")
         if not torch.isfinite(tol).all() or (tol < 0).any():
             raise ValueError(f"tolerance must be finite and >= 0, got {tolerance!r}")
-        if default_horizon <= 0:
-            raise ValueError(f"default_horizon must be positive, got {default_horizon!r}")
+        if not (isinstance(default_horizon, (int, float)) and math.isfinite(default_horizon) and default_horizon > 0):
+            raise ValueError(f"default_horizon must be a finite number > 0, got {default_horizon!r}")
+        if isinstance(history, bool) or not isinstance(history, int) or history < 1:
+            raise ValueError(f"history must be an integer >= 1, got {history!r}")
         self.limits, self.tolerance = limits, tol
-        self.cost_key, self.done_key = cost_key, done_key
-        self.episode_cost_key, self.step_count_key = episode_cost_key, step_count_key
+        self.tensor_keys = ConstraintKeys()
         self.default_horizon = float(default_horizon)
         self.history: deque[ConstraintReport] = deque(maxlen=history)
         self._finished_steps = 0.0  # sum of finished episode lengths, for the fallback horizon
@@ -111,27 +136,68 @@ class ConstraintCheck(TrainerHookBase):
             return self._finished_steps / self._finished_count
         return self.default_horizon
 
-    def _get(self, batch: TensorDictBase, key):
+    def set_keys(self, **kwargs: NestedKey) -> None:
+        """Renames the batch keys (see :class:`ConstraintKeys`, read under ``"next"``); ``None`` restores a default."""
+        names = [f.name for f in fields(ConstraintKeys)]
+        check_key_names(self, kwargs, names, accepted=names)
+        for name, key in kwargs.items():
+            setattr(self.tensor_keys, name, getattr(ConstraintKeys(), name) if key is None else key)
+
+    def _get(self, batch: TensorDictBase, name: str, required: bool = True):
+        key = _next(getattr(self.tensor_keys, name))
         value = batch.get(key, None)
-        if value is None:
-            raise KeyError(f"ConstraintCheck needs {key!r} in the batch")
+        if value is None and required:
+            raise KeyError(f"ConstraintCheck needs {key!r} in the batch (rename it with set_keys({name}=...))")
         return value
+
+    def _shaped(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """cost ``[R, T, k]`` float64 and done ``[R, T]`` bool (R rows of T time steps) from the batch."""
+        cost, done = self._get(batch, "cost"), self._get(batch, "done")
+        k = self.num_constraints
+        if done.shape == cost.shape[:-1] + (1,) or done.shape == cost.shape[:-1]:
+            pass  # cost [*, k] and done [*, 1] or [*]
+        elif k == 1 and done.shape in (cost.shape, cost.shape + (1,)):
+            cost = cost.unsqueeze(-1)  # one constraint, cost [*]
+        else:
+            raise ValueError(
+                f"ConstraintCheck: {_next(self.tensor_keys.cost)!r} has shape {tuple(cost.shape)} and "
+                f"{_next(self.tensor_keys.done)!r} {tuple(done.shape)}; expected cost [*, k] (k = {k} "
+                f"constraints{', or [*]' if k == 1 else ''}) and done [*, 1] or [*] with the same leading dims"
+            )
+        if cost.shape[-1] != k:
+            raise ValueError(
+                f"{_next(self.tensor_keys.cost)!r} has {cost.shape[-1]} constraints in its last dim "
+                f"(shape {tuple(cost.shape)}), cost_limits has {k}"
+            )
+        done = done.reshape(cost.shape[:-1])
+        if cost.dim() == 1:  # a single step
+            cost, done = cost.unsqueeze(0), done.unsqueeze(0)
+        steps = cost.shape[-2]
+        return cost.to(torch.float64).reshape(-1, steps, k), done.bool().reshape(-1, steps)
+
+    @staticmethod
+    def _check_finite(name: str, key, value: torch.Tensor) -> None:
+        if not torch.isfinite(value).all():
+            bad = int((~torch.isfinite(value)).sum())
+            raise ValueError(
+                f"ConstraintCheck: {name} {key!r} holds {bad} non-finite value(s) (nan/inf); "
+                "J_cost cannot be judged against the limits"
+            )
 
     def estimate(self, batch: TensorDictBase) -> tuple[torch.Tensor, int, str]:
         """(J [k], number of finished episodes, estimate kind) for ``batch`` ([*, T] or flat [T])."""
-        cost = self._get(batch, self.cost_key).to(torch.float64)
-        done = self._get(batch, self.done_key).reshape(cost.shape[:-1])
+        cost, done = self._shaped(batch)
+        self._check_finite("cost", _next(self.tensor_keys.cost), cost)
         k = self.num_constraints
-        if cost.shape[-1] != k:
-            raise ValueError(
-                f"{self.cost_key!r} has {cost.shape[-1]} constraints in its last dim, "
-                f"cost_limits has {k}"
-            )
-        cost = cost.reshape(-1, *cost.shape[-2:]) if cost.dim() > 2 else cost.unsqueeze(0)
-        done = done.reshape(-1, done.shape[-1]) if done.dim() > 1 else done.unsqueeze(0)
-        episode_cost = batch.get(self.episode_cost_key, None)
+        episode_cost = self._get(batch, "episode_cost", required=False)
         if episode_cost is not None:
+            if episode_cost.numel() != cost.numel():
+                raise ValueError(
+                    f"{_next(self.tensor_keys.episode_cost)!r} has shape {tuple(episode_cost.shape)}, "
+                    f"expected one value per step and constraint like the cost ({cost.numel()} values)"
+                )
             episode_cost = episode_cost.to(torch.float64).reshape(cost.shape)
+            self._check_finite("episode cost", _next(self.tensor_keys.episode_cost), episode_cost)
         else:  # sum the cost of each finished episode within its row (episodes cut at row start are partial)
             episode_cost = torch.zeros_like(cost)
             running = torch.zeros_like(cost[:, 0])
@@ -141,8 +207,13 @@ class ConstraintCheck(TrainerHookBase):
                 running = torch.where(done[:, t, None], torch.zeros_like(running), running)
         n = int(done.sum())
         if n:
-            steps = batch.get(self.step_count_key, None)
+            steps = self._get(batch, "step_count", required=False)
             if steps is not None:
+                if steps.numel() != done.numel():
+                    raise ValueError(
+                        f"{_next(self.tensor_keys.step_count)!r} has shape {tuple(steps.shape)}, "
+                        f"expected one count per step like the done flags {tuple(done.shape)}"
+                    )
                 steps = steps.reshape(done.shape)
                 self._finished_steps += float(steps[done].sum())
                 self._finished_count += n
