@@ -1,13 +1,67 @@
 """Eq. 11-14 of the paper and the [0, 1] utility: the one implementation, shared by the env's own
 scalar reward and the TorchRL ``MultiObjectiveReward`` transform.
 
-Every function works elementwise on Python floats, numpy arrays and torch tensors.
+Every function works elementwise on Python floats, numpy arrays and torch tensors. The settings
+(``w_steer``, ``lambda_c``, ``xi``, ``v_max``, ``flow_scale``, ``crash_penalty``) are checked by
+:func:`check_settings`, which the env and the transform call before any step: a nan or inf weight
+would otherwise turn every reward into nan.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from numbers import Real
 
 import numpy as np
+
+#: each scalar setting -> (lower bound, whether the bound itself is allowed)
+_SCALAR_SETTINGS = {
+    "w_steer": (0.0, True),
+    "lambda_c": (0.0, True),
+    "crash_penalty": (0.0, True),
+    "v_max": (0.0, False),
+    "flow_scale": (0.0, False),
+}
+
+
+def _finite_number(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return float(value)
+
+
+def check_settings(**settings) -> None:
+    """Refuse bad reward settings, naming the field: any of ``w_steer``, ``lambda_c``,
+    ``crash_penalty`` (finite, >= 0), ``v_max``, ``flow_scale`` (finite, > 0) and ``xi`` (3 finite
+    weights >= 0 with a positive sum). Raises ``TypeError`` for a non-number, else ``ValueError``.
+
+    Examples:
+        >>> check_settings(w_steer=0.5, xi=(1.0, 1.0, 1.0))
+        >>> check_settings(xi=(1.0, float("nan"), 1.0))
+        Traceback (most recent call last):
+        ...
+        ValueError: xi[1] must be finite, got nan
+    """
+    for name, value in settings.items():
+        if name == "xi":
+            try:
+                items = [] if isinstance(value, (str, bytes)) else list(value)
+            except TypeError:
+                items = []
+            if len(items) != 3:
+                raise ValueError(f"xi must be 3 weights (eff, flow, comf), got {value!r}")
+            weights = [_finite_number(f"xi[{i}]", v) for i, v in enumerate(items)]
+            if min(weights) < 0 or sum(weights) <= 0:
+                raise ValueError(f"xi must be 3 non-negative weights with a positive sum, got {tuple(items)!r}")
+            continue
+        if name not in _SCALAR_SETTINGS:
+            raise TypeError(f"unknown reward setting {name!r}; valid: {sorted([*_SCALAR_SETTINGS, 'xi'])}")
+        number = _finite_number(name, value)
+        low, inclusive = _SCALAR_SETTINGS[name]
+        if number < low or (number == low and not inclusive):
+            raise ValueError(f"{name} must be {'>=' if inclusive else '>'} {low:g}, got {value!r}")
 
 
 def _clip01(x):
@@ -71,6 +125,6 @@ def utility(objs, xi: Sequence[float], v_max: float, flow_scale: float, w_steer:
     )
     xi0, xi1, xi2 = (float(v) for v in xi)
     total = xi0 + xi1 + xi2
-    if total <= 0:
-        raise ValueError(f"xi weights must have a positive sum, got {tuple(xi)!r}")
+    if not total > 0 or not math.isfinite(total):
+        raise ValueError(f"xi weights must be finite with a positive sum, got {tuple(xi)!r}")
     return (xi0 * n_eff + xi1 * n_flow + xi2 * n_comf) / total

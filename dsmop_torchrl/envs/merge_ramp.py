@@ -66,8 +66,19 @@ INFO_KEYS = (
 )
 
 
-def _check_config(config: dict) -> None:
-    """Fail early, naming the field, on configurations that would otherwise break mid-episode."""
+def _check_config(config: dict, env_cls: type | None = None) -> None:
+    """Fail early, naming the field, on configurations that would otherwise break mid-episode.
+
+    Top-level keys outside ``env_cls.default_config()`` (``MergeRampEnv`` by default; read at call
+    time, so every key a default config holds is valid) are refused: highway-env would silently
+    ignore them. The reward settings are checked by :func:`dsmop_torchrl.rewards.check_settings`.
+    """
+    valid = (env_cls or MergeRampEnv).default_config()
+    unknown = sorted(str(key) for key in config if key not in valid)
+    if unknown:
+        raise ValueError(f"unknown config key(s) {unknown}; valid keys: {', '.join(sorted(map(str, valid)))}")
+    rewards.check_settings(**{key: config[key] for key in ("w_steer", "lambda_c", "xi", "v_max", "flow_scale")
+                              if key in config})
     lo_hi = config["density_range"]
     try:
         lo, hi = (float(v) for v in lo_hi)

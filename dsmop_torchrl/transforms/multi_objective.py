@@ -18,6 +18,9 @@ class MultiObjectiveReward(Transform):
     The three go into the reward spec (``env.reward_keys`` lists them), so ``RewardSum`` with
     ``in_keys=["reward", "objectives", "cost"]`` yields episode sums of each.
 
+    Every setting must be finite (:func:`dsmop_torchrl.rewards.check_settings`; a nan weight would
+    make every reward nan): a bad one raises ``ValueError`` (``TypeError`` for a non-number) naming it.
+
     Args:
         w_steer: weight of |steering| in r_comf (Eq. 13).
         lambda_c: penalty of a prohibited action in a restricted zone (Eq. 14).
@@ -51,14 +54,8 @@ class MultiObjectiveReward(Transform):
         flow_scale: float = 10.0,
         crash_penalty: float = 0.0,
     ) -> None:
-        if len(xi) != 3 or min(xi) < 0 or sum(xi) <= 0:
-            raise ValueError(f"xi must be 3 non-negative weights with a positive sum, got {xi!r}")
-        for name, value in (("v_max", v_max), ("flow_scale", flow_scale)):
-            if not value > 0:
-                raise ValueError(f"{name} must be positive, got {value!r}")
-        for name, value in (("w_steer", w_steer), ("lambda_c", lambda_c), ("crash_penalty", crash_penalty)):
-            if value < 0:
-                raise ValueError(f"{name} must be >= 0, got {value!r}")
+        rewards.check_settings(w_steer=w_steer, lambda_c=lambda_c, xi=xi, v_max=v_max, flow_scale=flow_scale,
+                               crash_penalty=crash_penalty)
         super().__init__(in_keys=list(self.INFO_IN_KEYS), out_keys=["objectives", "cost", "reward"])
         self.w_steer, self.lambda_c, self.xi = float(w_steer), float(lambda_c), tuple(map(float, xi))
         self.v_max, self.flow_scale, self.crash_penalty = float(v_max), float(flow_scale), float(crash_penalty)
