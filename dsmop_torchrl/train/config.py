@@ -1,13 +1,223 @@
-"""Config checks that run before any training starts."""
+"""Config checks that run before any training starts.
+
+Every numeric (and boolean) setting of the recipes' YAMLs has its range in one table, :data:`RANGES`
+(dotted path -> :class:`Range`); :func:`check_ranges` applies it to a run config, naming the key,
+the allowed range and the value given. A path of the table that a config lacks is skipped (each
+recipe has its own sections); a numeric YAML setting missing from the table fails
+``tests/test_config.py``.
+"""
 from __future__ import annotations
 
+import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from numbers import Real
 from pathlib import Path
 
 
 class ConfigError(ValueError):
     """An invalid recipe configuration; the message names the offending key."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """The values a setting may take.
+
+    ``kind``: ``"int"``, ``"float"`` (finite; an int is accepted), ``"bool"``, ``"choice"`` (one of
+    ``choices``), or a list of ints / floats (``"int_list"``, ``"float_list"``, each item in range,
+    ``length`` items when given). ``low`` / ``high`` bound the number (or each item); ``open_low`` /
+    ``open_high`` exclude the bound itself. ``none_ok``: ``null`` is also accepted.
+    """
+
+    kind: str
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = False
+    open_high: bool = False
+    none_ok: bool = False
+    length: int | None = None
+    choices: tuple = ()
+
+    def describe(self) -> str:
+        if self.kind == "bool":
+            text = "true or false"
+        elif self.kind == "choice":
+            text = f"one of {list(self.choices)}"
+        else:
+            item = "an integer" if self.kind.startswith("int") else "a finite number"
+            if self.low is not None and self.high is not None:
+                bounds = f" in {'(' if self.open_low else '['}{self.low:g}, {self.high:g}{')' if self.open_high else ']'}"
+            elif self.low is not None:
+                bounds = f" {'>' if self.open_low else '>='} {self.low:g}"
+            elif self.high is not None:
+                bounds = f" {'<' if self.open_high else '<='} {self.high:g}"
+            else:
+                bounds = ""
+            text = item + bounds
+            if self.kind.endswith("_list"):
+                count = f"{self.length} " if self.length is not None else ""
+                text = f"a list of {count}values, each {text}"
+        return text + (" (or null)" if self.none_ok else "")
+
+    def _number_ok(self, value) -> bool:
+        if isinstance(value, bool) or not isinstance(value, Real):
+            return False
+        if self.kind.startswith("int") and not isinstance(value, int):
+            return False
+        if not math.isfinite(value):
+            return False
+        if self.low is not None and (value < self.low or (self.open_low and value == self.low)):
+            return False
+        if self.high is not None and (value > self.high or (self.open_high and value == self.high)):
+            return False
+        return True
+
+    def accepts(self, value) -> bool:
+        if value is None:
+            return self.none_ok
+        if self.kind == "bool":
+            return isinstance(value, bool)
+        if self.kind == "choice":
+            return isinstance(value, str) and value in self.choices
+        if self.kind.endswith("_list"):
+            if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+                return False
+            if self.length is not None and len(value) != self.length:
+                return False
+            return all(self._number_ok(v) for v in value)
+        return self._number_ok(value)
+
+    def check(self, path: str, value) -> None:
+        if not self.accepts(value):
+            raise ConfigError(f"{path} must be {self.describe()}, got {value!r}")
+
+
+def _int(low=None, high=None, **kw) -> Range:
+    return Range("int", low, high, **kw)
+
+
+def _float(low=None, high=None, **kw) -> Range:
+    return Range("float", low, high, **kw)
+
+
+_BOOL = Range("bool")
+_POSITIVE = _float(0, open_low=True)  # > 0
+_NON_NEGATIVE = _float(0)  # >= 0
+_COUNT = _int(1)  # an integer >= 1
+_HIDDEN = Range("int_list", 1)  # layer widths: integers >= 1 (an empty list: no hidden layer)
+_FRACTION_BELOW_ONE = _float(0, 1, open_high=True)  # [0, 1)
+_DISCOUNT = _float(0, 1, open_low=True)  # (0, 1]
+
+#: training seeds stay below this: epoch seeds are seed * 1e6 + epoch * 100 < 1e9 (the evaluation seeds' base)
+MAX_TRAIN_SEED = 1000
+
+#: dotted path -> range of every numeric and boolean setting of recipes/config/merge_dsmop.yaml and
+#: merge_baselines.yaml (a section a recipe lacks is skipped). Cross-setting rules (frames per worker,
+#: buffer >= batch, xi's positive sum, the Lagrangian's own checks) live in the functions below.
+RANGES: dict[str, Range] = {
+    "seed": _int(0, MAX_TRAIN_SEED, open_high=True),
+    "epochs": _COUNT,
+    "progress": _BOOL,
+    # reward: MultiObjectiveReward (dsmop_torchrl.rewards.check_settings repeats these)
+    "reward.w_steer": _NON_NEGATIVE,
+    "reward.lambda_c": _NON_NEGATIVE,
+    "reward.xi": Range("float_list", 0, length=3),
+    "reward.v_max": _POSITIVE,
+    "reward.flow_scale": _POSITIVE,
+    "reward.crash_penalty": _NON_NEGATIVE,
+    "collector.frames_per_epoch": _int(2),
+    # model
+    "model.actor_hidden": _HIDDEN,
+    "model.critic_hidden": _HIDDEN,
+    "model.latent_dim": _COUNT,
+    "model.head_hidden": _HIDDEN,
+    "model.action_embed": _COUNT,
+    "model.predictor_hidden": _HIDDEN,
+    # critic (merge_dsmop: policy evaluation + DC-JEPA; merge_baselines: V critics)
+    "critic.lr": _POSITIVE,
+    "critic.k_v": _COUNT,
+    "critic.epochs": _COUNT,
+    "critic.minibatch": _COUNT,
+    "critic.gamma": _DISCOUNT,
+    "critic.lmbda": _float(0, 1),
+    "critic.target_keep": _FRACTION_BELOW_ONE,
+    "critic.reward_scale": Range("float_list", 0, length=4),
+    "critic.max_grad_norm": _POSITIVE,
+    "jepa.coef": _NON_NEGATIVE,
+    "jepa.tau": _FRACTION_BELOW_ONE,
+    # updater (NCR-PG) and trpo (npg, crpo): the trust-region settings
+    "updater.max_kl": _POSITIVE,
+    "updater.psi1": _NON_NEGATIVE,
+    "updater.psi2": _NON_NEGATIVE,
+    "updater.cg_iters": _COUNT,
+    "updater.cg_damping": _NON_NEGATIVE,
+    "updater.fisher": Range("choice", choices=("score", "kl")),
+    "updater.line_search_steps": _COUNT,
+    "updater.scalarized_cost_weight": _NON_NEGATIVE,
+    "trpo.max_kl": _POSITIVE,
+    "trpo.cg_iters": _COUNT,
+    "trpo.cg_damping": _NON_NEGATIVE,
+    "trpo.fisher": Range("choice", choices=("score", "kl")),
+    "trpo.line_search_steps": _COUNT,
+    # ppo
+    "ppo.lr": _POSITIVE,
+    "ppo.epochs": _COUNT,
+    "ppo.minibatch": _COUNT,
+    "ppo.clip_epsilon": _POSITIVE,
+    "ppo.entropy_coeff": _NON_NEGATIVE,
+    "ppo.normalize_advantage": _BOOL,
+    "ppo.max_grad_norm": _POSITIVE,
+    # sac
+    "sac.lr": _POSITIVE,
+    "sac.gamma": _float(0, 1, open_low=True, open_high=True),
+    "sac.batch_size": _COUNT,
+    "sac.buffer_size": _COUNT,
+    "sac.utd_ratio": _POSITIVE,
+    "sac.tau": _DISCOUNT,
+    "sac.num_qvalue_nets": _COUNT,
+    "sac.alpha_init": _POSITIVE,
+    "sac.target_entropy_weight": _NON_NEGATIVE,
+    "sac.max_grad_norm": _POSITIVE,
+    "sac.warmup_frames": _int(0),
+    # lagrangian (LagrangeMultiplier checks its choices and repeats these)
+    "lagrangian.init": _NON_NEGATIVE,
+    "lagrangian.lr": _POSITIVE,
+    "lagrangian.betas": Range("float_list", 0, 1, open_high=True, length=2),
+    "lagrangian.upper_bound": _float(0, open_low=True, none_ok=True),
+    "lagrangian.kp": _NON_NEGATIVE,
+    "lagrangian.ki": _NON_NEGATIVE,
+    "lagrangian.kd": _NON_NEGATIVE,
+    "lagrangian.pid_ema": _FRACTION_BELOW_ONE,
+    "lagrangian.d_delay": _COUNT,
+    "constraint.cost_limit": _NON_NEGATIVE,
+    "constraint.tolerance": _NON_NEGATIVE,
+    "logger.video": _BOOL,
+    "checkpoint.every": _COUNT,
+    "eval.episodes": _COUNT,
+    "eval.run": _BOOL,
+}
+
+#: the only device the recipes run on: the networks, collectors and evaluation are built on the CPU
+SUPPORTED_DEVICES = ("cpu",)
+
+
+def _lookup(c: Mapping, path: str):
+    """``(found, value)`` of a dotted path in a nested config."""
+    node = c
+    for part in path.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
+def check_ranges(c: Mapping, ranges: Mapping[str, Range] | None = None) -> None:
+    """Raise ``ConfigError`` naming the first setting of ``c`` outside its :data:`RANGES` entry."""
+    for path, allowed in (RANGES if ranges is None else ranges).items():
+        found, value = _lookup(c, path)
+        if found:
+            allowed.check(path, value)
 
 
 def check_unknown_keys(cfg: Mapping, reference: Mapping, prefix: str = "", open_keys: tuple = ()) -> None:
@@ -28,13 +238,20 @@ def check_unknown_keys(cfg: Mapping, reference: Mapping, prefix: str = "", open_
 
 
 def check_env_config(env_config: Mapping) -> None:
-    """Unknown ``env.config`` keys would be silently ignored by highway-env: refuse them."""
-    from dsmop_torchrl.envs.merge_ramp import MergeRampEnv
+    """Unknown ``env.config`` keys would be silently ignored by highway-env: refuse them; then the
+    env's own field checks on the merged config, as ``ConfigError``s naming ``env.config``."""
+    from dsmop_torchrl.envs.merge_ramp import MergeRampEnv, _check_config
 
+    if not isinstance(env_config, Mapping):
+        raise ConfigError(f"env.config must be a mapping of MergeRampEnv settings, got {env_config!r}")
     valid = MergeRampEnv.default_config()
     for key in env_config:
         if key not in valid:
             raise ConfigError(f"unknown config key 'env.config.{key}'; valid keys: {', '.join(sorted(valid))}")
+    try:
+        _check_config({**valid, **env_config})
+    except (TypeError, ValueError, KeyError) as err:
+        raise ConfigError(f"env.config: {err}") from None
 
 
 def check_output_dir(path: str | os.PathLike) -> Path:
@@ -50,27 +267,53 @@ def check_output_dir(path: str | os.PathLike) -> Path:
     return out
 
 
-def resolve_workers(value) -> int:
-    """``"auto"``: one collector worker per core (at least 1); an int >= 1 as given."""
+def resolve_workers(value, key: str = "collector.workers") -> int:
+    """``"auto"``: one worker process per core (at least 1); an int >= 1 as given. ``key`` is the
+    setting named in the error (``collector.workers`` or ``eval.workers``)."""
     if value in (None, "auto"):
         return max(1, os.cpu_count() or 1)
-    try:
-        n = int(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"collector.workers must be 'auto' or an integer >= 1, got {value!r}") from None
-    if n < 1:
-        raise ConfigError(f"collector.workers must be >= 1, got {n}")
-    return n
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{key} must be 'auto' or an integer >= 1, got {value!r}")
+    if value < 1:
+        raise ConfigError(f"{key} must be >= 1, got {value}")
+    return value
 
 
-#: training seeds stay below this: epoch seeds are seed * 1e6 + epoch * 100 < 1e9 (the evaluation seeds' base)
-MAX_TRAIN_SEED = 1000
+def check_device(device) -> None:
+    """Only :data:`SUPPORTED_DEVICES`: the recipes build every network and env on the CPU and never
+    read another device, so ``device=cuda`` would silently train on the CPU."""
+    if device not in SUPPORTED_DEVICES:
+        raise ConfigError(
+            f"device must be one of {list(SUPPORTED_DEVICES)}, got {device!r}: the recipes do not move the "
+            "networks, collectors or evaluation to another device yet (the setting is not wired), so "
+            "anything else would silently run on the CPU"
+        )
+
+
+def check_eval_config(e: Mapping) -> None:
+    """``eval.*`` up front (the evaluation runs after training): levels, episodes, workers, run."""
+    from dsmop_torchrl.envs import DENSITY_LEVELS
+
+    check_ranges({"eval": e}, {k: v for k, v in RANGES.items() if k.startswith("eval.")})
+    levels = e.get("levels")
+    if "levels" in e:
+        if isinstance(levels, (str, bytes)) or not isinstance(levels, Sequence) or not levels:
+            raise ConfigError(f"eval.levels must be a non-empty list of density levels {sorted(DENSITY_LEVELS)}, "
+                              f"got {levels!r}")
+        unknown = [lv for lv in levels if lv not in DENSITY_LEVELS]
+        if unknown:
+            raise ConfigError(f"eval.levels: unknown density level(s) {unknown}; valid: {sorted(DENSITY_LEVELS)}")
+        if len(set(levels)) != len(levels):
+            raise ConfigError(f"eval.levels must not repeat a level, got {list(levels)}")
+    if "workers" in e:
+        resolve_workers(e["workers"], key="eval.workers")
 
 
 def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> None:
-    """The checks every training recipe shares: unknown keys (against the recipe's own YAML
-    ``reference``), ``algo``, ``seed``, ``epochs``, the env and reward settings, the collector,
-    the constraint and the checkpoint interval. Raises ``ConfigError`` naming the key."""
+    """The checks every training recipe shares, all before any work: unknown keys (against the
+    recipe's own YAML ``reference``), ``algo``, the ranges of :data:`RANGES`, ``device``, the env
+    and reward settings, the collector, the logger backend and ``eval.*``. Raises ``ConfigError``
+    naming the key."""
     from dsmop_torchrl.envs.factory import resolve_density
     from dsmop_torchrl.transforms import MultiObjectiveReward
 
@@ -78,20 +321,25 @@ def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> 
     check_unknown_keys(c, reference, open_keys=("env.config",))
     if c["algo"] not in algos:
         raise ConfigError(f"unknown algo {c['algo']!r}; valid: {', '.join(algos)}")
-    if not (isinstance(c["seed"], int) and 0 <= c["seed"] < MAX_TRAIN_SEED):
-        raise ConfigError(f"seed must be an integer in [0, {MAX_TRAIN_SEED}), got {c['seed']!r}")
-    if not (isinstance(c["epochs"], int) and c["epochs"] >= 1):
-        raise ConfigError(f"epochs must be an integer >= 1, got {c['epochs']!r}")
+    check_ranges(c)
+    if "device" in c:
+        check_device(c["device"])
     check_env_config(c["env"]["config"])
     try:
         resolve_density(c["env"]["density"])
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"env.density: {err}") from None
+    try:
         MultiObjectiveReward(**c["reward"])
     except (TypeError, ValueError) as err:
-        raise ConfigError(f"env.density / reward: {err}") from None
+        raise ConfigError(f"reward: {err}") from None
     workers = resolve_workers(c["collector"]["workers"])
     if c["collector"]["frames_per_epoch"] < 2 * workers:
         raise ConfigError(f"collector.frames_per_epoch must be >= 2 per worker ({workers} workers)")
-    if c["constraint"]["cost_limit"] < 0 or c["constraint"]["tolerance"] < 0:
-        raise ConfigError("constraint.cost_limit and constraint.tolerance must be >= 0")
-    if c["checkpoint"]["every"] < 1:
-        raise ConfigError(f"checkpoint.every must be >= 1, got {c['checkpoint']['every']!r}")
+    if "logger" in c:
+        from dsmop_torchrl.train.run_logger import BACKENDS
+
+        if c["logger"].get("backend", BACKENDS[0]) not in BACKENDS:
+            raise ConfigError(f"logger.backend must be one of {list(BACKENDS)}, got {c['logger']['backend']!r}")
+    if "eval" in c:
+        check_eval_config(c["eval"])

@@ -1,0 +1,147 @@
+"""Recipe config validation (dsmop_torchrl/train/config.py): every numeric setting has a range, and a
+bad value of any kind is a ConfigError naming the key, raised before any work starts."""
+import importlib.util
+import math
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from recipe_helpers import ROOT
+
+from dsmop_torchrl.train.config import RANGES, ConfigError, check_run_config
+
+CONFIG_DIR = ROOT / "recipes" / "config"
+RECIPES = {"merge_dsmop": "dsmop", "merge_baselines": "ppo"}
+#: settings whose checks live elsewhere: the run directory (train/outputs.py), the env id
+#: (dsmop_torchrl.envs), the free-form env config (the env's own checks), "auto" worker counts
+CHECKED_ELSEWHERE = ("output_dir", "resume", "overwrite", "env.", "collector.workers", "eval.workers")
+
+
+def load_recipe(name):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def composed(name, overrides=()):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        return compose(config_name=name, overrides=list(overrides))
+
+
+def validate(name, overrides=()):
+    """The recipe's own validate() on the Hydra-composed config (as the command line would give it)."""
+    return load_recipe(name).validate(composed(name, overrides))
+
+
+def leaves(node, prefix=""):
+    for key, value in node.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            yield from leaves(value, f"{path}.")
+        else:
+            yield path, value
+
+
+def is_numeric_or_bool(value):
+    if isinstance(value, (bool, int, float)):
+        return True
+    return isinstance(value, list) and bool(value) and all(isinstance(v, (int, float)) for v in value)
+
+
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_every_numeric_setting_has_a_range(name):
+    cfg = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / f"{name}.yaml"))
+    missing = [path for path, value in leaves({k: v for k, v in cfg.items() if k not in ("defaults", "hydra")})
+               if is_numeric_or_bool(value) and path not in RANGES
+               and not any(path == p or (p.endswith(".") and path.startswith(p)) for p in CHECKED_ELSEWHERE)]
+    assert not missing, f"add these settings to dsmop_torchrl.train.config.RANGES: {missing}"
+
+
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_the_shipped_configs_pass(name):
+    validate(name)
+
+
+@pytest.mark.parametrize("name, override, message", [
+    # silent before: out-of-range values were accepted
+    ("merge_dsmop", "critic.gamma=1.5", r"critic.gamma must be a finite number in \(0, 1\], got 1.5"),
+    ("merge_baselines", "critic.gamma=1.5", r"critic.gamma must be a finite number in \(0, 1\], got 1.5"),
+    ("merge_dsmop", "critic.lmbda=2", r"critic.lmbda must be a finite number in \[0, 1\], got 2"),
+    ("merge_dsmop", "critic.max_grad_norm=-1", r"critic.max_grad_norm must be a finite number > 0, got -1"),
+    ("merge_baselines", "ppo.max_grad_norm=-1", "ppo.max_grad_norm must be a finite number > 0"),
+    ("merge_baselines", "sac.max_grad_norm=0", "sac.max_grad_norm must be a finite number > 0"),
+    ("merge_dsmop", "updater.cg_damping=nan", r"updater.cg_damping must be a finite number >= 0, got nan"),
+    ("merge_baselines", "trpo.cg_damping=nan", "trpo.cg_damping must be a finite number >= 0"),
+    ("merge_dsmop", "model.actor_hidden=[0]", r"model.actor_hidden must be a list of values, each an integer >= 1"),
+    ("merge_baselines", "model.critic_hidden=[64,-1]", "model.critic_hidden must be a list of values"),
+    ("merge_dsmop", "model.latent_dim=0", "model.latent_dim must be an integer >= 1"),
+    ("merge_dsmop", "jepa.tau=1.0", r"jepa.tau must be a finite number in \[0, 1\)"),
+    ("merge_dsmop", "critic.reward_scale=[1,1,1]", "critic.reward_scale must be a list of 4 values"),
+    ("merge_dsmop", "updater.psi1=inf", "updater.psi1 must be a finite number >= 0"),
+    ("merge_baselines", "sac.gamma=1.0", r"sac.gamma must be a finite number in \(0, 1\)"),
+    ("merge_baselines", "sac.warmup_frames=-5", "sac.warmup_frames must be an integer >= 0"),
+    ("merge_baselines", "lagrangian.betas=[0.9,1.0]", "lagrangian.betas must be a list of 2 values"),
+    ("merge_baselines", "lagrangian.upper_bound=0", r"lagrangian.upper_bound must be a finite number > 0 \(or null\)"),
+    ("merge_dsmop", "reward.xi=[1,nan,1]", "reward.xi must be a list of 3 values"),
+    ("merge_dsmop", "reward.lambda_c=inf", "reward.lambda_c must be a finite number >= 0"),
+    ("merge_dsmop", "seed=1.5", r"seed must be an integer in \[0, 1000\)"),
+    ("merge_dsmop", "epochs=0", "epochs must be an integer >= 1"),
+    ("merge_dsmop", "logger.video=yes", "logger.video must be true or false, got 'yes'"),
+    ("merge_dsmop", "logger.backend=mlflow", "logger.backend must be one of"),
+    ("merge_dsmop", "updater.fisher=exact", r"updater.fisher must be one of \['score', 'kl'\]"),
+    # confusing before: a TypeError escaped validation
+    ("merge_dsmop", "constraint.cost_limit=abc", "constraint.cost_limit must be a finite number >= 0, got 'abc'"),
+    ("merge_baselines", "constraint.tolerance=abc", "constraint.tolerance must be a finite number >= 0, got 'abc'"),
+    ("merge_dsmop", "collector.frames_per_epoch=many", "collector.frames_per_epoch must be an integer >= 2"),
+    ("merge_dsmop", "collector.workers=two", "collector.workers must be 'auto' or an integer >= 1"),
+    # never read: device
+    ("merge_dsmop", "device=cuda", r"device must be one of \['cpu'\], got 'cuda'.*not wired"),
+    ("merge_baselines", "device=cuda:0", "device must be one of"),
+    # late before: eval.* was checked only after training
+    ("merge_dsmop", "eval.workers=0", "eval.workers must be >= 1, got 0"),
+    ("merge_baselines", "eval.workers=x", "eval.workers must be 'auto' or an integer"),
+    ("merge_dsmop", "eval.episodes=0", "eval.episodes must be an integer >= 1"),
+    ("merge_dsmop", "eval.levels=[low,extreme]", r"eval.levels: unknown density level\(s\) \['extreme'\]"),
+    ("merge_dsmop", "eval.levels=[]", "eval.levels must be a non-empty list"),
+    ("merge_dsmop", "eval.run=maybe", "eval.run must be true or false"),
+    # the env config's values, up front
+    ("merge_dsmop", "+env.config.time_limit=-1", "env.config: time_limit must be a positive number"),
+    ("merge_dsmop", "+env.config.w_steer=nan", "env.config: w_steer must be finite"),
+])
+def test_bad_setting_is_a_config_error_naming_it(name, override, message):
+    with pytest.raises(ConfigError, match=message) as info:
+        validate(name, [override])
+    assert isinstance(info.value, ValueError)
+    if override.startswith("eval.workers"):
+        assert "collector.workers" not in str(info.value)
+
+
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_no_type_error_escapes_for_any_ranged_setting(name):
+    """Every setting of the table, given a string (or a number where a string is due), is a ConfigError."""
+    ref = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / f"{name}.yaml"))
+    base = {k: v for k, v in ref.items() if k not in ("defaults", "hydra")}
+    if base["reward"]["crash_penalty"] == "auto":
+        base["reward"]["crash_penalty"] = 1.0
+    checked = 0
+    for path in RANGES:
+        section, _, key = path.rpartition(".")
+        node = base
+        for part in filter(None, section.split(".")):
+            node = node.get(part, {})
+        if key not in node:
+            continue
+        for bad in ("abc", math.nan, [1, "x"], 7 if RANGES[path].kind == "choice" else "abc"):
+            c = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
+            target = c
+            for part in filter(None, section.split(".")):
+                target[part] = dict(target[part])
+                target = target[part]
+            target[key] = bad
+            if RANGES[path].accepts(bad):
+                continue
+            with pytest.raises(ConfigError, match=path.replace(".", r"\.")):
+                check_run_config(c, ref, (RECIPES[name],))
+        checked += 1
+    assert checked >= 20
