@@ -259,13 +259,31 @@ def test_lane_geometry_matches_stock():
             assert (s[row, k], r[row, k]) == lane.local_coordinates(p)
 
 
-def test_rowwise_dot_is_np_dot():
+_NP_DOT = np.dot
+#: stand-ins for the scalar np.dot that stock highway-env calls, one per way a platform may round:
+#: as this machine does; plain arithmetic (no fused multiply-add); exactly as the batched matmul
+#: (the fast path is valid); and one ulp off every product sum (the fast path can never be valid)
+_DOTS = {
+    "this_machine": _NP_DOT,
+    "plain": lambda x, y: float(x[0] * y[0] + x[1] * y[1]),
+    "as_batched": lambda x, y: float((np.asarray(x)[None, None, :] @ np.asarray(y)[None, :, None]).reshape(-1)[0]),
+    "one_ulp_off": lambda x, y: float(np.nextafter(_NP_DOT(x, y), np.inf)),
+}
+
+
+@pytest.mark.parametrize("dot", sorted(_DOTS))
+def test_rowwise_dot_is_np_dot(monkeypatch, dot):
+    """The property FastRoad relies on: ``_rowwise_dot`` equals the stock scalar ``np.dot`` bit for bit,
+    whichever way numpy rounds it (its detection picks the batched path only where that holds)."""
+    monkeypatch.setattr(np, "dot", _DOTS[dot])
+    monkeypatch.setattr(fast_road, "_BATCHED_DOT_OK", fast_road._batched_dot_is_np_dot())
+    if dot == "one_ulp_off":
+        assert not fast_road._BATCHED_DOT_OK  # the detection sees the disagreement
     rng = np.random.default_rng(1)
     a, b = rng.normal(scale=20, size=(300, 2)), rng.normal(size=(300, 2))
     got = fast_road._rowwise_dot(a, b)
+    assert got.dtype == np.float64 and got.shape == (300,)
     assert all(got[k] == np.dot(a[k], b[k]) for k in range(300))
-    # and plain arithmetic would not be (which is why the stock rounding is reproduced on purpose)
-    assert any(a[k, 0] * b[k, 0] + a[k, 1] * b[k, 1] != np.dot(a[k], b[k]) for k in range(300))
 
 
 def _populate(road, rng, n=30):
