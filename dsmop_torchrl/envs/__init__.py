@@ -1,15 +1,40 @@
 """The merge-ramp environment: gymnasium registration and the TorchRL factory."""
-from dsmop_torchrl.envs.merge_ramp import DENSITY_LEVELS, INFO_KEYS, ZONES, MergeRampEnv
+from dsmop_torchrl.envs.merge_ramp import DENSITY_LEVELS, INFO_KEYS, ZONES, MergeRampEnv, MergeRampV1Env
 
-ENV_ID = "dsmop/MergeRamp-v0"
+#: the first scenario, kept unchanged so that its checkpoints and results stay reproducible
+ENV_ID_V0 = "dsmop/MergeRamp-v0"
+#: the calibrated scenario (docs/environment.md): the default of every recipe
+ENV_ID_V1 = "dsmop/MergeRamp-v1"
+ENV_IDS = {
+    ENV_ID_V0: "dsmop_torchrl.envs.merge_ramp:MergeRampEnv",
+    ENV_ID_V1: "dsmop_torchrl.envs.merge_ramp:MergeRampV1Env",
+}
+#: the library functions' default id (v0, so that code and checkpoints written before v1 keep their
+#: meaning); the recipes default to ENV_ID_V1 (recipes/config/*.yaml, env.id)
+ENV_ID = ENV_ID_V0
+
+
+def check_env_id(env_id: str) -> str:
+    """``env_id`` if it is one of this package's merge-ramp ids, else a ValueError naming them."""
+    if env_id not in ENV_IDS:
+        raise ValueError(f"env id must be one of {sorted(ENV_IDS)}, got {env_id!r}")
+    return env_id
+
+
+def env_id_of_config(config) -> str:
+    """The env id of a recipe config (a checkpoint's ``config``): ``config["env"]["id"]``; configs
+    written before v1 existed have none and ran on ``dsmop/MergeRamp-v0``."""
+    env = (config or {}).get("env") or {}
+    return check_env_id(env.get("id", ENV_ID_V0) if isinstance(env, dict) or hasattr(env, "get") else ENV_ID_V0)
 
 
 def register_envs() -> None:
-    """Register ``dsmop/MergeRamp-v0`` with gymnasium (idempotent)."""
+    """Register ``dsmop/MergeRamp-v0`` and ``dsmop/MergeRamp-v1`` with gymnasium (idempotent)."""
     import gymnasium
 
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="dsmop_torchrl.envs.merge_ramp:MergeRampEnv")
+    for env_id, entry_point in ENV_IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=entry_point)
 
 
 def make_merge_env(*args, **kwargs):
@@ -19,4 +44,7 @@ def make_merge_env(*args, **kwargs):
     return _make(*args, **kwargs)
 
 
-__all__ = ["DENSITY_LEVELS", "ENV_ID", "INFO_KEYS", "ZONES", "MergeRampEnv", "make_merge_env", "register_envs"]
+__all__ = [
+    "DENSITY_LEVELS", "ENV_ID", "ENV_IDS", "ENV_ID_V0", "ENV_ID_V1", "INFO_KEYS", "ZONES",
+    "MergeRampEnv", "MergeRampV1Env", "check_env_id", "env_id_of_config", "make_merge_env", "register_envs",
+]

@@ -29,6 +29,7 @@ def make_merge_env(
     seed: int | None = None,
     device: str = "cpu",
     render_mode: str | None = None,
+    env_id: str | None = None,
 ):
     """The merge-ramp scenario as a TorchRL env: GymEnv + ScalarInfoReader + MultiObjectiveReward +
     StepCounter + RewardSum over reward, objectives and cost (``episode_*`` keys).
@@ -39,6 +40,8 @@ def make_merge_env(
         reward: ``MultiObjectiveReward`` keyword arguments (w_steer, lambda_c, xi, crash_penalty, ...).
         seed: seeds the env when given.
         render_mode: ``"rgb_array"`` to render frames offscreen.
+        env_id: ``"dsmop/MergeRamp-v0"`` (the default, unchanged since the first results) or
+            ``"dsmop/MergeRamp-v1"`` (the calibrated scenario the recipes train on).
 
     Picklable through ``functools.partial(make_merge_env, ...)``, so it works as a
     ``ParallelEnv``/collector ``create_env_fn`` under spawn.
@@ -52,12 +55,14 @@ def make_merge_env(
     import dsmop_torchrl  # noqa: F401  (registers the gymnasium id inside spawned workers)
     from torchrl.envs import Compose, GymEnv, RewardSum, StepCounter, TransformedEnv
 
-    from dsmop_torchrl.envs import ENV_ID
+    from dsmop_torchrl.envs import ENV_ID, check_env_id
     from dsmop_torchrl.transforms import MultiObjectiveReward, ScalarInfoReader
+
+    env_id = check_env_id(ENV_ID if env_id is None else env_id)
 
     env_config = {"density_range": resolve_density(density)}
     env_config.update(dict(config or {}))
-    base = GymEnv(ENV_ID, config=env_config, device=device, render_mode=render_mode)
+    base = GymEnv(env_id, config=env_config, device=device, render_mode=render_mode)
     base.set_info_dict_reader(ScalarInfoReader())
     env = TransformedEnv(
         base,

@@ -107,6 +107,38 @@ def _check_config(config: dict, env_cls: type | None = None) -> None:
         raise ValueError(f"vehicles_count must be >= 0 or None, got {config['vehicles_count']!r}")
 
 
+_PROHIBITED_MANEUVERS = ("action_label", "behaviour")
+#: [m/s^2] mean acceleration over a step above which the ego counts as gaining speed (the speed
+#: controller settles on a target speed with residual accelerations of ~1e-3)
+END_ZONE_ACCEL_TOL = 0.1
+
+
+def _check_scenario_keys(config: dict) -> None:
+    """The keys that tell v0 from v1 (docs/environment.md): named errors for bad values."""
+    mode = config["prohibited_maneuvers"]
+    if mode not in _PROHIBITED_MANEUVERS:
+        raise ValueError(f"prohibited_maneuvers must be one of {list(_PROHIBITED_MANEUVERS)}, got {mode!r}")
+    for key, lo in (("barrier_margin", 0.0), ("stopped_speed", 0.0), ("end_zone_brake", 1e-6)):
+        value = config[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < lo:
+            raise ValueError(f"{key} must be a finite number >= {lo}, got {value!r}")
+    if not isinstance(config["lane_change_lock"], bool):
+        raise ValueError(f"lane_change_lock must be true or false, got {config['lane_change_lock']!r}")
+    speeds = config["action"].get("target_speeds")
+    if speeds is not None:
+        try:
+            arr = np.asarray(speeds, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(f"action.target_speeds must be a list of speeds [m/s], got {speeds!r}") from None
+        if arr.size < 2 or not np.all(np.isfinite(arr)) or np.any(arr < 0) or np.any(np.diff(arr) <= 0):
+            raise ValueError(
+                f"action.target_speeds must hold >= 2 finite, non-negative, increasing speeds, got {speeds!r}"
+            )
+        # MDPVehicle.speed_to_index assumes a uniform grid
+        if not np.allclose(np.diff(arr), arr[1] - arr[0]):
+            raise ValueError(f"action.target_speeds must be evenly spaced (MDPVehicle assumes it), got {speeds!r}")
+
+
 class MergeRampEnv(MergeEnv):
     """On-ramp merge with traffic density levels, the DSMOP-Drive raw objectives in ``info``.
 
@@ -149,6 +181,16 @@ class MergeRampEnv(MergeEnv):
                 "xi": (1.0, 1.0, 1.0),
                 "v_max": 30.0,
                 "flow_scale": 10.0,
+                # How C_action's "prohibited maneuver" is judged (docs/environment.md):
+                # "action_label" (v0): by the chosen action's name, before the step;
+                # "behaviour" (v1): by what the ego did during the step (MergeRampEnv.prohibited_maneuver).
+                "prohibited_maneuvers": "action_label",
+                "barrier_margin": 1.0,  # [m] lateral offset towards a barrier beyond which drifting is prohibited
+                "stopped_speed": 0.5,  # [m/s] below this the ego counts as stopped (not moving to the dead end)
+                "end_zone_brake": 5.0,  # [m/s^2] the deceleration the ego must be able to stop at (IDM's comfortable -5)
+                # v1: a lane-change command while a lane change is in progress is ignored (a driver
+                # finishes one lane change before starting the next); v0 stacks them (stock highway-env).
+                "lane_change_lock": False,
             }
         )
         return cfg
@@ -159,6 +201,7 @@ class MergeRampEnv(MergeEnv):
         if config:
             full.update(config)
         _check_config(full)
+        _check_scenario_keys(full)
         self._frame_accel: list[float] = []
         self._frame_steer: list[float] = []
         self.density = float(np.mean(full["density_range"]))
@@ -168,6 +211,7 @@ class MergeRampEnv(MergeEnv):
         super().configure(config)
         if config:
             _check_config(self.config)
+            _check_scenario_keys(self.config)
 
     # ----------------------------------------------------------------------------------- spaces
     def define_spaces(self) -> None:
@@ -285,11 +329,18 @@ class MergeRampEnv(MergeEnv):
             raise RuntimeError("call reset() before step()")
         self._x_prev = float(self.vehicle.position[0])
         self._zone = self.zone()
-        self._invalid = self.is_prohibited(self._zone, action)
+        by_behaviour = self.config["prohibited_maneuvers"] == "behaviour"
+        if by_behaviour:
+            lane_before, lat_before = self.vehicle.lane_index, self._lateral_offset()
+            speed_before = float(self.vehicle.speed)
+        else:
+            self._invalid = self.is_prohibited(self._zone, action)
         self._vehicles_before = list(self.road.vehicles)
         self._crashed_before = [v.crashed for v in self._vehicles_before]
         self.time += 1 / self.config["policy_frequency"]
-        self._simulate(action)
+        self._simulate(self._locked_lane_change(action) if self.config["lane_change_lock"] else action)
+        if by_behaviour:
+            self._invalid = self.prohibited_maneuver(self._zone, lane_before, lat_before, speed_before)
         obs = self.observation_type.observe()
         info = self._info(obs, action)
         reward = self._utility(info["rewards"])
@@ -306,6 +357,67 @@ class MergeRampEnv(MergeEnv):
         self._frame_accel, self._frame_steer = [], []
         return super().reset(seed=seed, options=options)
 
+    # --------------------------------------------------------------------------- v1 behaviour
+    def _locked_lane_change(self, action):
+        """IDLE in place of a lane-change command while a lane change is in progress (v1).
+
+        Stock ``ControlledVehicle.act`` moves the *target* lane one further on every LANE_LEFT, so
+        L, L from the acceleration lane sweeps across main lane 1 into lane 0 in one move.  In
+        progress means: the target lane is another lane of the edge the ego is on."""
+        if not isinstance(self.action_type, DiscreteMetaAction):
+            return action
+        name = self.action_type.actions[int(np.asarray(action).reshape(-1)[0])]
+        if name not in ("LANE_LEFT", "LANE_RIGHT"):
+            return action
+        ego = self.vehicle
+        current, target = ego.lane_index, ego.target_lane_index
+        if target[:2] == current[:2] and target[2] != current[2]:
+            return self.action_type.actions_indexes["IDLE"]
+        return action
+
+    def _lateral_offset(self) -> float:
+        """The ego's lateral coordinate in its current lane [m] (+ is towards +y, the ramp side)."""
+        lane = self.road.network.get_lane(self.vehicle.lane_index)
+        return float(lane.local_coordinates(self.vehicle.position)[1])
+
+    def prohibited_maneuver(self, zone: str, lane_before, lat_before: float, speed_before: float) -> bool:
+        """Whether the ego performed a prohibited maneuver during the step just simulated (v1).
+
+        Judged by behaviour, whatever action label produced it:
+
+        * ``ramp`` (barriers on both sides): the ego drifted towards a barrier and ends the step more
+          than ``barrier_margin`` off its lane centre (judged when the step starts and ends on the
+          same lane, so that a lane transition is never mistaken for a drift);
+        * ``accel_lane`` (barrier on the right, +y): the same, towards the right barrier only (moving
+          left is the merge);
+        * ``accel_lane_end`` (the last ``end_zone_length`` m before the dead end), unless the ego is
+          merging away (a lane change to the left in progress, or done): gaining speed towards the
+          dead end (mean realized acceleration over the step > ``END_ZONE_ACCEL_TOL``), or ending the
+          step too fast to stop before it at ``end_zone_brake`` (``v^2 > 2 b d``, ``d`` the distance
+          from the ego's front to the obstacle).  Braking, creeping at a stoppable speed or standing
+          still are allowed.
+        """
+        if zone == "none":
+            return False
+        ego = self.vehicle
+        if zone == "accel_lane_end":
+            if ego.lane_index != ACCEL_LANE or getattr(ego, "target_lane_index", ACCEL_LANE) != ACCEL_LANE:
+                return False  # merging away
+            mean_accel = float(np.mean(self._frame_accel)) if self._frame_accel else 0.0
+            lane = self.road.network.get_lane(ACCEL_LANE)
+            s_ego, _ = lane.local_coordinates(ego.position)
+            room = max(0.0, lane.length - s_ego - 0.5 * ego.LENGTH)
+            v = float(ego.speed)
+            too_fast = v >= self.config["stopped_speed"] and v * v > 2.0 * self.config["end_zone_brake"] * room
+            return bool(mean_accel > END_ZONE_ACCEL_TOL or too_fast)
+        if ego.lane_index != lane_before:
+            return False
+        lat = self._lateral_offset()
+        margin = self.config["barrier_margin"]
+        towards_right = lat > margin and lat > lat_before
+        towards_left = lat < -margin and lat < lat_before
+        return bool(towards_right or (zone == "ramp" and towards_left))
+
     # ------------------------------------------------------------------------------------ zones
     def zone(self) -> str:
         """The restricted zone (one of ``ZONES``) the ego is in now."""
@@ -320,7 +432,8 @@ class MergeRampEnv(MergeEnv):
         return "none"
 
     def is_prohibited(self, zone: str, action) -> bool:
-        """Whether ``action`` is a prohibited maneuver a_invalid in ``zone`` (Eq. 14)."""
+        """Whether ``action`` is a prohibited maneuver a_invalid in ``zone`` (Eq. 14), judged by the
+        action's label before the step (v0, ``prohibited_maneuvers="action_label"``)."""
         if zone == "none":
             return False
         if isinstance(self.action_type, DiscreteMetaAction):
@@ -455,3 +568,57 @@ class MergeRampEnv(MergeEnv):
 
     def _is_truncated(self) -> bool:
         return bool(self.time >= self.config["time_limit"] - 1e-9)
+
+
+# ------------------------------------------------------------------------------------------ v1
+#: MDPVehicle target speeds of v1: the ego can slow down to a stop (v0: highway-env's [20, 25, 30],
+#: so it could never drive below 20 m/s while dense main-road traffic crawls at 13-18 m/s).
+V1_TARGET_SPEEDS = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)
+
+#: The v1 observation: explicit, sufficient features and ranges (docs/environment.md).
+V1_OBSERVATION = {
+    "type": "MergeKinematics",
+    "features": ["presence", "x", "y", "vx", "vy"],
+    "vehicles_count": 8,  # the ego and the 7 nearest objects, followers included
+    "see_behind": True,
+    "absolute": False,
+    "normalize": True,
+    "clip": True,
+    "features_range": {
+        "x": [-100.0, 100.0],  # [m] relative: +-100 m around the ego
+        "y": [-16.0, 16.0],  # [m] main lanes y = 0, 4, acceleration lane 8, ramp up to 14.5: all distinct
+        "vx": [-30.0, 30.0],  # [m/s]
+        "vy": [-10.0, 10.0],
+    },
+}
+
+
+class MergeRampV1Env(MergeRampEnv):
+    """``dsmop/MergeRamp-v1``: the calibrated merge ramp (every v0 -> v1 difference and its reason
+    is in ``docs/environment.md``).  Same road, traffic and rewards as v0; differs in
+
+    * the ego's target speeds :data:`V1_TARGET_SPEEDS` (it can slow down behind a crawling leader);
+    * prohibited maneuvers judged by behaviour (:meth:`MergeRampEnv.prohibited_maneuver`);
+    * one lane change at a time (``lane_change_lock``);
+    * the observation :data:`V1_OBSERVATION`: followers visible, lanes distinguishable, a context row.
+
+    Example:
+        >>> import gymnasium as gym, dsmop_torchrl
+        >>> env = gym.make("dsmop/MergeRamp-v1")
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape
+        (9, 5)
+    """
+
+    @classmethod
+    def default_config(cls) -> dict:
+        cfg = super().default_config()
+        cfg.update(
+            {
+                "observation": {**V1_OBSERVATION, "features_range": dict(V1_OBSERVATION["features_range"])},
+                "action": {"type": "DiscreteMetaAction", "target_speeds": list(V1_TARGET_SPEEDS)},
+                "prohibited_maneuvers": "behaviour",
+                "lane_change_lock": True,
+            }
+        )
+        return cfg

@@ -36,6 +36,8 @@ from highway_env.vehicle.objects import RoadObject
 
 __all__ = [
     "FAST_KINEMATICS",
+    "MERGE_KINEMATICS",
+    "MergeKinematicObservation",
     "KINEMATIC_FEATURES",
     "STOCK_OBSERVATION_TYPES",
     "FastKinematicObservation",
@@ -43,6 +45,7 @@ __all__ = [
 ]
 
 FAST_KINEMATICS = "FastKinematics"
+MERGE_KINEMATICS = "MergeKinematics"
 
 #: Features produced by ``Vehicle.to_dict`` (the only ones stock can select).
 KINEMATIC_FEATURES: tuple[str, ...] = (
@@ -306,6 +309,64 @@ class FastKinematicObservation(KinematicObservation):
         return obs.astype(self._dtype)
 
 
+class MergeKinematicObservation(FastKinematicObservation):
+    """``FastKinematics`` rows plus one merge-context row (``dsmop/MergeRamp-v1``).
+
+    The Kinematics rows alone do not carry what the merge decision needs: the ego row is in absolute
+    coordinates, so its ``x`` saturates at the end of the normalization range, long before the dead
+    end, and the MDP target speed (what IDLE holds) is hidden state.  The last row is::
+
+        [1, dead-end distance, lane, time left, target speed]
+
+    * dead-end distance: ``(x_end - x) / x_end`` clipped to [-1, 1], ``x_end`` the x of the
+      acceleration lane's end (the obstacle);
+    * lane: 1 on the on-ramp, 0.5 on the acceleration lane, 0 on the main road;
+    * time left: ``1 - t / time_limit`` in [0, 1];
+    * target speed: the ego's MDP target speed (its speed for continuous actions) / ``v_max``, in [0, 1].
+
+    Needs at least 5 features (the context row fills the first 5 columns, the rest are 0).
+    """
+
+    CONTEXT = ("presence", "dead_end_distance", "lane", "time_left", "target_speed")
+
+    def _validate(self) -> None:
+        super()._validate()
+        if len(self.features) < len(self.CONTEXT):
+            raise ValueError(
+                f"observation.features: {MERGE_KINEMATICS} needs at least {len(self.CONTEXT)} features "
+                f"for its context row, got {self.features}"
+            )
+
+    def space(self):
+        from gymnasium import spaces
+
+        return spaces.Box(
+            shape=(self.vehicles_count + 1, len(self.features)), low=-np.inf, high=np.inf, dtype=np.float32
+        )
+
+    def context_row(self) -> np.ndarray:
+        from dsmop_torchrl.envs.merge_ramp import ACCEL_LANE, RAMP_EDGES
+
+        env, ego = self.env, self.observer_vehicle
+        row = np.zeros(len(self.features))
+        x_end = float(env.road.network.get_lane(ACCEL_LANE).end[0])
+        lane = ego.lane_index
+        config = env.config
+        target = getattr(ego, "target_speed", ego.speed)
+        row[0] = 1.0
+        row[1] = np.clip((x_end - float(ego.position[0])) / x_end, -1.0, 1.0)
+        row[2] = 1.0 if lane[:2] in RAMP_EDGES else 0.5 if lane == ACCEL_LANE else 0.0
+        row[3] = np.clip(1.0 - float(env.time) / float(config["time_limit"]), 0.0, 1.0)
+        row[4] = np.clip(float(target) / float(config["v_max"]), 0.0, 1.0)
+        return row
+
+    def observe(self) -> np.ndarray:
+        if not self.env.road:
+            return np.zeros(self.space().shape)
+        rows = super().observe()
+        return np.concatenate([rows, self.context_row()[None].astype(rows.dtype)], axis=0)
+
+
 def make_observation(env, config: dict) -> Any:
     """Build an observation from an env ``observation`` config dict.
 
@@ -313,7 +374,7 @@ def make_observation(env, config: dict) -> Any:
     (unknown keys are rejected); any other type is delegated to highway-env's
     ``observation_factory``.
     """
-    valid = [FAST_KINEMATICS, *STOCK_OBSERVATION_TYPES]
+    valid = [FAST_KINEMATICS, MERGE_KINEMATICS, *STOCK_OBSERVATION_TYPES]
     if not isinstance(config, Mapping):
         raise ValueError(
             f"observation: must be a dict with a 'type' key, got {type(config).__name__}"
@@ -321,16 +382,17 @@ def make_observation(env, config: dict) -> Any:
     if "type" not in config:
         raise ValueError(f"observation.type: missing; valid types are {valid}")
     obs_type = config["type"]
-    if obs_type == FAST_KINEMATICS:
+    if obs_type in (FAST_KINEMATICS, MERGE_KINEMATICS):
         kwargs = {k: v for k, v in config.items() if k != "type"}
         allowed = set(_FAST_KWARGS)
         unknown = sorted(set(kwargs) - allowed)
         if unknown:
             raise ValueError(
                 f"observation.{unknown[0]}: unknown option(s) {unknown} for type "
-                f"{FAST_KINEMATICS!r}; valid options are {sorted(allowed)}"
+                f"{obs_type!r}; valid options are {sorted(allowed)}"
             )
-        return FastKinematicObservation(env, **kwargs)
+        cls = FastKinematicObservation if obs_type == FAST_KINEMATICS else MergeKinematicObservation
+        return cls(env, **kwargs)
     try:
         return observation_factory(env, dict(config))
     except ValueError as err:
