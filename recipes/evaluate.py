@@ -1,8 +1,9 @@
 """Evaluate a checkpoint with the Table I protocol, or aggregate evaluations over training seeds.
 
-    python recipes/evaluate.py runs/dsmop/seed0/checkpoint.pt                 # 400 episodes x 3 levels
-    python recipes/evaluate.py runs/dsmop/seed0 --episodes 50 --levels high --workers 2
-    python recipes/evaluate.py --aggregate runs/dsmop/seed*/results.json --name DSMOP --out runs/dsmop
+    python recipes/evaluate.py outputs/dsmop/seed0/checkpoint.pt              # 400 episodes x 3 levels
+    python recipes/evaluate.py outputs/dsmop/seed0 --episodes 50 --levels high --workers 2
+    python recipes/evaluate.py reference/dsmop/seed0 --weights-only --out outputs/eval/dsmop   # a shipped actor
+    python recipes/evaluate.py --aggregate outputs/dsmop/seed*/results.json --name DSMOP --out outputs/dsmop
 
 Evaluation writes ``results.json`` (levels -> metrics, plus the checkpoint path, algo, epoch,
 frames, the seeds and episodes) and ``results.md`` (a markdown table row) into ``--out`` (default:
@@ -22,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+from dsmop_torchrl.checkpoint import checkpoint_path
 from dsmop_torchrl.envs import DENSITY_LEVELS
 from dsmop_torchrl.eval import (
     DEFAULT_EPISODES,
@@ -37,7 +39,8 @@ from dsmop_torchrl.eval import (
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint", nargs="?", help="checkpoint file, or a run directory holding checkpoint.pt")
+    parser.add_argument("checkpoint", nargs="?",
+                        help="checkpoint or actor export (actor.pt), or a directory holding checkpoint.pt or actor.pt")
     parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="episodes per level (default 400)")
     parser.add_argument("--levels", nargs="+", default=list(DENSITY_LEVELS), choices=list(DENSITY_LEVELS))
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
@@ -47,7 +50,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--env-override", default=None, metavar="JSON",
                         help='JSON dict of env config keys to override, e.g. \'{"xi": [1, 1, 1]}\'')
     parser.add_argument("--weights-only", action="store_true",
-                        help="refuse checkpoints that a weights-only torch.load cannot read (untrusted files)")
+                        help="refuse files that a weights-only torch.load cannot read (untrusted files; the "
+                             "checkpoints and actor exports this package writes all load so)")
     parser.add_argument("--aggregate", nargs="+", default=None, metavar="RESULTS_JSON",
                         help="aggregate these results.json files (mean ± std) instead of evaluating")
     args = parser.parse_args(argv)
@@ -86,9 +90,7 @@ def run_aggregate(args: argparse.Namespace) -> dict:
 
 
 def run_evaluate(args: argparse.Namespace) -> dict:
-    ckpt_path = Path(args.checkpoint)
-    if ckpt_path.is_dir():
-        ckpt_path = ckpt_path / "checkpoint.pt"
+    ckpt_path = checkpoint_path(args.checkpoint)  # a directory: its checkpoint.pt, else its actor.pt
     ckpt = load_checkpoint(ckpt_path, trusted=not args.weights_only)
     env_config = env_config_from_checkpoint(ckpt)
     if args.env_override:

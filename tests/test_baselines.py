@@ -283,8 +283,8 @@ def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path
     for key in (*SHARED_METRICS, *ALGO_METRICS[algo]):
         assert key in rows[1], key
     assert rows[1]["algo"] == algo and 0 <= rows[1]["train/step_reward"] <= 1  # the utility, penalty or not
-    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
-    assert ckpt["format"] == "dsmop-torchrl/1" and ckpt["epoch"] == 1 and ckpt["algo"] == algo
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)  # plain data (the SAC replay buffer too)
+    assert ckpt["format"] == "dsmop-torchrl/2" and ckpt["epoch"] == 1 and ckpt["algo"] == algo
     assert ckpt["actor_builder"] == "dsmop_torchrl.modules:make_actor"
     assert ckpt["config"]["reward"]["crash_penalty"] == (1.0 if algo in ("ppo", "sac", "npg") else 0.0)
     env = make_eval_env(ckpt["config"]["env"]["config"], "high")

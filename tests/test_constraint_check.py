@@ -61,7 +61,8 @@ def test_history_state_dict_round_trip_and_errors():
     assert len(check.history) == 3 and check.last.j_cost.tolist() == [4.0, 0.0]
     other = ConstraintCheck(cost_limits=[0.0, 0.0])
     other.load_state_dict(check.state_dict())
-    assert other.limits.tolist() == [1.0, 2.0] and other.horizon == 7 and other.last.most_violated == 0
+    # running statistics restored; the limits stay the constructor's (the config owns them)
+    assert other.limits.tolist() == [0.0, 0.0] and other.horizon == 7 and other.last.most_violated == 0
     with pytest.raises(ValueError, match="constraints"):
         ConstraintCheck(cost_limits=1.0).load_state_dict(check.state_dict())
     with pytest.raises(ValueError, match="constraints in its last dim"):

@@ -33,8 +33,9 @@ def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
                 "constraint/j_cost_0", "time/frames_per_s", "time/collect_s", "time/update_s"):
         assert key in rows[-1], key
     assert rows[-1]["policy/kl"] <= 0.01 + 1e-6
-    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
-    assert ckpt["format"] == "dsmop-torchrl/1" and ckpt["epoch"] == 1 and ckpt["frames"] == 256
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)  # plain data, checksummed
+    assert ckpt["format"] == "dsmop-torchrl/2" and ckpt["epoch"] == 1 and ckpt["frames"] == 256
+    assert torch.load(out / "actor.pt", weights_only=True)["format"] == "dsmop-torchrl/actor-1"
     assert set(ckpt["state"]) == {"actor", "value_loss", "jepa_loss", "optimizer", "updater", "check"}
     assert (out / "eval_episode.gif").stat().st_size > 1000
     assert any((out / "csv").rglob("*.csv"))

@@ -3,8 +3,8 @@
 ``evaluate`` runs a deterministic policy for a fixed set of seeded episodes per density level and
 returns the Table I metrics; ``CheckpointPolicy`` turns a training checkpoint into the policy
 factory it needs; ``format_markdown_table`` / ``format_table_i`` / ``aggregate_runs`` make tables.
-See :mod:`dsmop_torchrl.eval.protocol` for the seeds, the metric definitions and the checkpoint
-format.  (torch is imported only when a checkpoint is loaded.)
+See :mod:`dsmop_torchrl.eval.protocol` for the seeds and the metric definitions, and
+:mod:`dsmop_torchrl.checkpoint` for the checkpoint format.  (torch is imported only when a checkpoint is loaded.)
 """
 from dsmop_torchrl.eval.protocol import (
     CHECKPOINT_FORMAT,
@@ -18,6 +18,7 @@ from dsmop_torchrl.eval.protocol import (
     build_actor,
     check_training_seed,
     env_config_from_checkpoint,
+    env_id_from_checkpoint,
     eval_seed,
     eval_seeds,
     evaluate,
@@ -48,6 +49,7 @@ __all__ = [
     "build_actor",
     "check_training_seed",
     "env_config_from_checkpoint",
+    "env_id_from_checkpoint",
     "eval_seed",
     "eval_seeds",
     "evaluate",

@@ -34,56 +34,39 @@ The utility and cost are those of the env itself, so they follow the env config 
 ``v_max``, ``flow_scale``, ``w_steer`` (utility) and ``lambda_c`` (cost): compare methods with the
 same values of these keys.
 
-Checkpoint format (the contract between the training recipes and this module)::
-
-    torch.save({
-        "format": "dsmop-torchrl/1",
-        "algo": str,                 # e.g. "dsmop", "ppo_lag"
-        "config": dict,              # the full resolved recipe config: config["env"] is the env
-                                     # config passed to make_merge_env(config=...), or
-                                     # {"density": ..., "config": <that dict>} (the recipes' layout);
-                                     # config["reward"] the MultiObjectiveReward kwargs (optional),
-                                     # config["model"] the network kwargs
-        "actor": actor.state_dict(),
-        "actor_builder": "module.path:function",   # e.g. "dsmop_torchrl.modules:make_actor"
-        "actor_kwargs": dict,        # actor = builder(**actor_kwargs)
-        "epoch": int, "frames": int,
-        # optional: "discrete": bool (else from config["env"]["action"]["type"]),
-        #           "obs_key": str (default "observation"), anything else
-    }, path)
-
-Loading tries ``torch.load(weights_only=True)`` first (plain data, tensors, torch.nn activation
-classes); a checkpoint holding other Python objects (a TensorSpec in ``actor_kwargs``, numpy RNG
-state) is then unpickled in full, unless ``trusted=False`` (``recipes/evaluate.py --weights-only``):
-evaluate only checkpoints you trust.
-
-:func:`env_config_from_checkpoint` gives the evaluation env config of a checkpoint: the training
-env config, plus the utility/cost settings (``w_steer``, ``lambda_c``, ``xi``, ``v_max``,
-``flow_scale``) of ``config["reward"]`` where the env config does not set them, so that the
-evaluation's step utility is the one the run was trained and logged with.
-
-The actor is a TensorDict module (TorchRL ``ProbabilisticActor``) reading ``obs_key`` -- the raw
-env observation, as the gymnasium env returns it (as float32) -- and writing ``"action"``
-(one-hot for ``DiscreteMetaAction``, converted to the integer index with argmax; a real vector for
-``ContinuousAction``, passed as a float32 numpy array).  It runs under
-``set_exploration_type(ExplorationType.DETERMINISTIC)`` and ``torch.no_grad()``.
+Checkpoints: the format (training checkpoints and actor-only exports, with checksums), its loader
+:func:`load_checkpoint`, :func:`env_config_from_checkpoint` / :func:`env_id_from_checkpoint` (the
+env an actor was trained on) and the policy wrapper :class:`CheckpointPolicy` are
+:mod:`dsmop_torchrl.checkpoint`'s; they are re-exported here.
 """
 from __future__ import annotations
 
 import concurrent.futures
-import importlib
 import math
 import multiprocessing
-import os
 import pickle
 import sys
 import uuid
 from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+# the checkpoint format lives in dsmop_torchrl.checkpoint; these names stay importable from here
+from dsmop_torchrl.checkpoint import (
+    CHECKPOINT_FORMAT,
+    REQUIRED_CHECKPOINT_KEYS,
+    REWARD_ENV_KEYS,
+    ActorPolicy,
+    CheckpointPolicy,
+    build_actor,
+    checkpoint_is_discrete,
+    env_config_from_checkpoint,
+    env_id_from_checkpoint,
+    load_checkpoint,
+    policy_from_checkpoint,
+    resolve_callable,
+)
 from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID
 
 EVAL_SEED_BASE = 1_000_000_000
@@ -92,9 +75,7 @@ LEVEL_SEED_STRIDE = 100_000
 MAX_EPISODES = LEVEL_SEED_STRIDE
 LEVEL_ORDER: tuple[str, ...] = tuple(DENSITY_LEVELS)
 PROTOCOL_VERSION = "dsmop-torchrl/eval-1"
-CHECKPOINT_FORMAT = "dsmop-torchrl/1"
 DEFAULT_EPISODES = 400
-REQUIRED_CHECKPOINT_KEYS = ("format", "algo", "config", "actor", "actor_builder", "actor_kwargs")
 
 #: the episode-level quantities whose std / se are reported
 EPISODE_QUANTITIES = (
@@ -375,189 +356,6 @@ def summarize(records: Sequence[Mapping[str, Any]], level: str | None = None) ->
     return metrics
 
 
-# -------------------------------------------------------------------------------------- checkpoints
-def _safe_classes() -> list:
-    """Classes a weights-only load may meet in actor_kwargs: the torch.nn activations."""
-    import inspect
-
-    import torch.nn.modules.activation as act
-
-    return [c for _, c in inspect.getmembers(act, inspect.isclass) if issubclass(c, act.Module)]
-
-
-def load_checkpoint(path: str | os.PathLike, *, trusted: bool = True) -> dict:
-    """Load and validate a ``dsmop-torchrl/1`` checkpoint (module docstring).
-
-    A directory means its ``checkpoint.pt``.  Tries a weights-only load first (plain data, tensors,
-    torch.nn activation classes); if the file holds other objects, unpickles it in full when
-    ``trusted`` (only for checkpoints you trust), else raises ``ValueError``.
-    """
-    import torch
-
-    path = Path(path)
-    if path.is_dir():
-        path = path / "checkpoint.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        try:
-            with torch.serialization.safe_globals(_safe_classes()):
-                ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:
-            if not trusted:
-                raise ValueError(
-                    f"{path}: the checkpoint holds Python objects a weights-only load refuses ({exc}); "
-                    "if you trust it, load it with trusted=True (recipes/evaluate.py without --weights-only)"
-                ) from exc
-            ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError) as exc:
-        raise ValueError(f"{path}: not a readable torch checkpoint: {exc}") from exc
-    if not isinstance(ckpt, Mapping):
-        raise ValueError(f"{path}: a checkpoint must be a dict, got {type(ckpt).__name__}")
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: checkpoint 'format' is {ckpt.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
-    missing = [k for k in REQUIRED_CHECKPOINT_KEYS if k not in ckpt]
-    if missing:
-        raise ValueError(f"{path}: checkpoint lacks the key(s) {missing}")
-    if not isinstance(ckpt["config"], Mapping):
-        raise ValueError(f"{path}: checkpoint 'config' must be a dict, got {type(ckpt['config']).__name__}")
-    if not isinstance(ckpt["config"].get("env", {}), Mapping):
-        raise ValueError(f"{path}: checkpoint 'config.env' must be a dict")
-    if not isinstance(ckpt["actor_kwargs"], Mapping):
-        raise ValueError(f"{path}: checkpoint 'actor_kwargs' must be a dict")
-    if not isinstance(ckpt["actor"], Mapping):
-        raise ValueError(f"{path}: checkpoint 'actor' must be a state dict")
-    return dict(ckpt)
-
-
-def resolve_callable(spec: str, field: str = "actor_builder") -> Callable:
-    """``"package.module:function"`` -> the function (``field`` names the setting in errors)."""
-    if not isinstance(spec, str) or spec.count(":") != 1 or not all(spec.split(":")):
-        raise ValueError(f"{field} must be 'module.path:function', got {spec!r}")
-    module_name, attr = spec.split(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise ValueError(f"{field} {spec!r}: cannot import {module_name!r}: {exc}") from exc
-    obj = module
-    for part in attr.split("."):
-        try:
-            obj = getattr(obj, part)
-        except AttributeError:
-            raise ValueError(f"{field} {spec!r}: {module_name!r} has no attribute {attr!r}") from None
-    if not callable(obj):
-        raise ValueError(f"{field} {spec!r} is not callable")
-    return obj
-
-
-def build_actor(ckpt: Mapping[str, Any], path: str | os.PathLike = "<checkpoint>"):
-    """Rebuild the checkpoint's actor: ``actor_builder(**actor_kwargs)``, then its state dict."""
-    builder = resolve_callable(ckpt["actor_builder"], "actor_builder")
-    try:
-        actor = builder(**dict(ckpt["actor_kwargs"]))
-    except TypeError as exc:
-        raise ValueError(f"{path}: actor_builder {ckpt['actor_builder']!r} rejected actor_kwargs: {exc}") from exc
-    try:
-        actor.load_state_dict(ckpt["actor"])
-    except RuntimeError as exc:
-        raise ValueError(f"{path}: the 'actor' state dict does not fit the rebuilt actor: {exc}") from exc
-    actor.eval()
-    return actor
-
-
-#: ``config["reward"]`` keys that are also MergeRampEnv config keys (the env's own utility / cost)
-REWARD_ENV_KEYS = ("w_steer", "lambda_c", "xi", "v_max", "flow_scale")
-
-
-def env_config_from_checkpoint(ckpt_or_config: Mapping[str, Any]) -> dict:
-    """The evaluation env config of a checkpoint (or of its ``config``): ``config["env"]["config"]``
-    (recipes' layout) or ``config["env"]``, plus the ``REWARD_ENV_KEYS`` of ``config["reward"]``
-    that it does not set.  ``density_range`` is kept here; :func:`evaluate` replaces it."""
-    config = ckpt_or_config.get("config", ckpt_or_config) if "format" in ckpt_or_config else ckpt_or_config
-    if not isinstance(config, Mapping):
-        raise ValueError(f"checkpoint 'config' must be a dict, got {type(config).__name__}")
-    env = config.get("env", {})
-    if env is None:
-        env = {}
-    if not isinstance(env, Mapping):
-        raise ValueError(f"checkpoint 'config.env' must be a dict, got {type(env).__name__}")
-    if isinstance(env.get("config"), Mapping) or (env.get("config") is None and "config" in env):
-        env_config = dict(env.get("config") or {})
-    else:
-        env_config = dict(env)
-    reward = config.get("reward") or {}
-    if not isinstance(reward, Mapping):
-        raise ValueError(f"checkpoint 'config.reward' must be a dict, got {type(reward).__name__}")
-    for key in REWARD_ENV_KEYS:
-        if key in reward and key not in env_config:
-            env_config[key] = reward[key]
-    return env_config
-
-
-def checkpoint_is_discrete(ckpt: Mapping[str, Any]) -> bool:
-    """``ckpt["discrete"]`` if given, else whether the env config's ``action.type`` is
-    DiscreteMetaAction (the env default when absent)."""
-    if "discrete" in ckpt:
-        return bool(ckpt["discrete"])
-    action = env_config_from_checkpoint(ckpt).get("action", {}) or {}
-    action_type = action.get("type", "DiscreteMetaAction")
-    if action_type not in ("DiscreteMetaAction", "ContinuousAction"):
-        raise ValueError(f"config.env.action.type must be DiscreteMetaAction or ContinuousAction, got {action_type!r}")
-    return action_type == "DiscreteMetaAction"
-
-
-class ActorPolicy:
-    """``policy(obs) -> action`` around a TensorDict actor, deterministic, without gradients."""
-
-    def __init__(self, actor, discrete: bool, obs_key: str = "observation") -> None:
-        self.actor, self.discrete, self.obs_key = actor, bool(discrete), obs_key
-
-    def __call__(self, obs: np.ndarray):
-        import torch
-        from tensordict import TensorDict
-        from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            td = TensorDict({self.obs_key: torch.as_tensor(np.asarray(obs), dtype=torch.float32)}, batch_size=[])
-            action = self.actor(td).get("action")
-        if self.discrete:
-            flat = action.reshape(-1)
-            if flat.numel() == 1 and not flat.dtype.is_floating_point and flat.dtype != torch.bool:
-                return int(flat.item())  # already an index (Categorical)
-            return int(torch.argmax(flat.to(torch.float32)).item())
-        return action.detach().cpu().numpy().astype(np.float32)
-
-
-class CheckpointPolicy:
-    """Picklable policy factory: ``CheckpointPolicy(path)()`` loads the checkpoint and returns the
-    deterministic :class:`ActorPolicy`.  ``discrete`` overrides :func:`checkpoint_is_discrete`."""
-
-    def __init__(self, path: str | os.PathLike, *, trusted: bool = True, discrete: bool | None = None) -> None:
-        self.path = str(path)
-        self.trusted = bool(trusted)
-        self.discrete = discrete
-
-    def __call__(self) -> ActorPolicy:
-        ckpt = load_checkpoint(self.path, trusted=self.trusted)
-        actor = build_actor(ckpt, self.path)
-        discrete = checkpoint_is_discrete(ckpt) if self.discrete is None else bool(self.discrete)
-        return ActorPolicy(actor, discrete, str(ckpt.get("obs_key", "observation")))
-
-    def __repr__(self) -> str:
-        return f"CheckpointPolicy({self.path!r})"
-
-
-def policy_from_checkpoint(path: str | os.PathLike, *, trusted: bool = True) -> CheckpointPolicy:
-    """The picklable policy factory of a checkpoint (checks the file exists now; a directory means
-    its ``checkpoint.pt``)."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "checkpoint.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    return CheckpointPolicy(path, trusted=trusted)
-
-
 __all__ = [
     "CHECKPOINT_FORMAT",
     "DEFAULT_EPISODES",
@@ -572,6 +370,7 @@ __all__ = [
     "check_training_seed",
     "checkpoint_is_discrete",
     "env_config_from_checkpoint",
+    "env_id_from_checkpoint",
     "eval_seed",
     "eval_seeds",
     "evaluate",

@@ -253,12 +253,14 @@ class ConstraintCheck(TrainerHookBase):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restore the running statistics (episode lengths, report history). The configuration
+        (``cost_limits``, ``tolerance``) is the constructor's: the state dict's ``limits`` and
+        ``tolerance`` record what the saved check used and only their number is checked, so a
+        resumed run applies the limits it was built with (one owner: the config)."""
         if state_dict["limits"].shape != self.limits.shape:
             raise ValueError(
                 f"checkpoint has {state_dict['limits'].numel()} constraints, this check has {self.num_constraints}"
             )
-        self.limits = state_dict["limits"].clone()
-        self.tolerance = state_dict["tolerance"].clone()
         self._finished_steps = float(state_dict["finished_steps"])
         self._finished_count = int(state_dict["finished_count"])
         self.history.clear()

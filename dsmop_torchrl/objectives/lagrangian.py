@@ -190,14 +190,21 @@ class LagrangeMultiplier:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore the learned state (lambda, the optimizer's moments, the PID terms, the update
+        count). The configuration is the constructor's: the state's ``cost_limit`` records what the
+        saved multiplier used and only its number of constraints is checked, and the optimizer's
+        hyperparameters (``lr``, ``betas``) stay the constructor's, so a resumed run applies the
+        settings it was built with (one owner: the config)."""
         if state["cost_limit"].shape != self.cost_limit.shape:
             raise ValueError(
                 f"checkpoint has {state['cost_limit'].numel()} constraints, this multiplier has {self.num_constraints}"
             )
-        self.cost_limit = state["cost_limit"].clone()
         with torch.no_grad():
             self.raw.copy_(state["raw"])
+        hyper = [{k: v for k, v in group.items() if k != "params"} for group in self.optimizer.param_groups]
         self.optimizer.load_state_dict(state["optimizer"])
+        for group, own in zip(self.optimizer.param_groups, hyper):
+            group.update(own)
         self._value = state["value"].clone()
         self._pid_i, self._delta_p, self._cost_d = state["pid_i"].clone(), state["delta_p"].clone(), state["cost_d"].clone()
         self._cost_ds = deque((c.clone() for c in state["cost_ds"]), maxlen=self.d_delay)

@@ -1,61 +1,66 @@
-"""Checkpoints: atomic writes, RNG state, and the compatibility check for ``resume=``.
+"""Checkpoints of training runs: the format is :mod:`dsmop_torchrl.checkpoint`'s (re-exported here);
+this module adds the rule for ``resume=``.
 
-The format (documented in ``dsmop_torchrl.eval.protocol``) is the contract read by
-``dsmop_torchrl.eval.CheckpointPolicy`` and ``recipes/evaluate.py``: ``{"format", "algo", "config", "actor", "actor_builder", "actor_kwargs",
-"epoch", "frames", ...}``, every other entry being the recipe's own state.
+On resume the config wins or the run refuses: a resumed run rebuilds every object from the config
+and restores only learned state (weights, optimizer moments, multipliers, running statistics, the
+RNGs) from the checkpoint, so a setting that shaped the checkpoint's training (the algorithm, the
+networks, the env, the reward, the constraint, learning rates, ...) must be the same as the
+checkpoint's.  :func:`check_resume_compatible` refuses any difference outside
+:data:`RESUME_FREE_KEYS`, naming every key that differs.
 """
 from __future__ import annotations
 
-import os
-import random
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
-import numpy as np
-import torch
+from dsmop_torchrl.checkpoint import (  # noqa: F401  (the format's names, importable from here as before)
+    ACTOR_FORMAT,
+    CHECKPOINT_FORMAT,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    save_run_checkpoint,
+    set_rng_state,
+)
 
-# The format and its loader live with the code that reads checkpoints back (the evaluation).
-from dsmop_torchrl.eval.protocol import CHECKPOINT_FORMAT, load_checkpoint  # noqa: E402,F401
-
-#: config sections whose change makes a checkpoint unusable (shapes, algorithm, environment).
-SHAPE_KEYS = ("algo", "model", "env")
-
-
-def rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-
-
-def set_rng_state(state: Mapping[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-
-
-def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
-    """Write ``state`` to ``path`` atomically (a kill mid-write leaves the previous file intact)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": CHECKPOINT_FORMAT, **state}, tmp)
-    os.replace(tmp, path)
-    return path
+#: config keys (dotted prefixes) a resumed run may change: how long and where it runs and what it
+#: logs, none of which the checkpoint's learned state depends on
+RESUME_FREE_KEYS = ("epochs", "output_dir", "resume", "overwrite", "progress", "device", "logger", "eval",
+                    "checkpoint", "collector.workers")
+_MISSING = "<absent>"
 
 
 def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
     out = {}
     for k, v in d.items():
-        if isinstance(v, Mapping):
+        if isinstance(v, Mapping) and v:
             out.update(_flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
 
 
+def _free(key: str) -> bool:
+    return any(key == free or key.startswith(free + ".") for free in RESUME_FREE_KEYS)
+
+
+def resume_config_diff(saved_config: Mapping, config: Mapping) -> dict[str, tuple[Any, Any]]:
+    """``{dotted key: (checkpoint value, config value)}`` for every key outside
+    :data:`RESUME_FREE_KEYS` whose value differs (a key absent on one side counts)."""
+    a = {k: v for k, v in _flatten(saved_config).items() if not _free(k)}
+    b = {k: v for k, v in _flatten(config).items() if not _free(k)}
+    return {k: (a.get(k, _MISSING), b.get(k, _MISSING)) for k in sorted(set(a) | set(b))
+            if a.get(k, _MISSING) != b.get(k, _MISSING)}
+
+
 def check_resume_compatible(saved_config: Mapping, config: Mapping) -> None:
-    """Refuse to resume when the algorithm, model or environment settings differ."""
-    a = {k: v for k, v in _flatten(saved_config).items() if k.split(".")[0] in SHAPE_KEYS}
-    b = {k: v for k, v in _flatten(config).items() if k.split(".")[0] in SHAPE_KEYS}
-    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    """Refuse to resume (``ValueError`` naming every key) when the config differs from the
+    checkpoint's in any key outside :data:`RESUME_FREE_KEYS`."""
+    diff = resume_config_diff(saved_config, config)
     if diff:
-        details = "; ".join(f"{k}: checkpoint {a.get(k)!r} vs now {b.get(k)!r}" for k in diff[:6])
-        raise ValueError(f"checkpoint is from an incompatible config ({details})")
+        details = "; ".join(f"{k}: checkpoint {a!r} vs now {b!r}" for k, (a, b) in diff.items())
+        raise ValueError(
+            f"checkpoint is from an incompatible config: {len(diff)} key(s) differ ({details}). A resumed run "
+            "keeps the checkpoint's learned state, so these settings must stay as they were: resume with the "
+            "checkpoint's values, or start a new run (another output_dir=, or overwrite=true)"
+        )

@@ -27,9 +27,10 @@ from typing import Any
 
 import torch
 
-from dsmop_torchrl.train.checkpoint import (
-    check_resume_compatible, load_checkpoint, rng_state, save_checkpoint, set_rng_state,
+from dsmop_torchrl.checkpoint import (
+    ACTOR_FORMAT, ACTOR_NAME, CHECKPOINT_NAME, load_checkpoint, save_run_checkpoint, set_rng_state,
 )
+from dsmop_torchrl.train.checkpoint import check_resume_compatible
 from dsmop_torchrl.train.config import ConfigError, check_output_dir, resolve_workers
 from dsmop_torchrl.train.metrics import episode_metrics
 from dsmop_torchrl.train.run_logger import RunLogger
@@ -39,12 +40,17 @@ SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def prepare(cfg, validate: Callable) -> tuple[dict, Path, dict | None]:
-    """``(config dict, output dir, checkpoint to resume or None)``; a config error exits with status 2."""
+    """``(config dict, output dir, checkpoint to resume or None)``; a config error exits with status 2.
+    On resume the config wins or the run refuses
+    (:func:`~dsmop_torchrl.train.checkpoint.check_resume_compatible`)."""
     try:
         c = validate(cfg)
         out = check_output_dir(c["output_dir"])
         ckpt = load_checkpoint(c["resume"]) if c["resume"] else None
         if ckpt is not None:
+            if ckpt["format"] == ACTOR_FORMAT:
+                raise ValueError(f"{c['resume']}: an actor-only export holds no training state; resume= needs the "
+                                 f"run's {CHECKPOINT_NAME}")
             check_resume_compatible(ckpt["config"], c)
     except (ConfigError, FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -107,15 +113,12 @@ def make_logger(c: dict, out: Path, ckpt: Mapping | None) -> RunLogger:
                      truncate_after_epoch=ckpt["epoch"] if ckpt else None)
 
 
-def save_run_checkpoint(path: Path, c: dict, epoch: int, frames: int, actor, actor_kwargs: dict,
-                        logger: RunLogger, stateful: Mapping[str, Any]) -> None:
-    """The checkpoint format of :mod:`dsmop_torchrl.eval.protocol` plus the recipe's state and the RNGs."""
-    save_checkpoint(path, {
-        "algo": c["algo"], "config": c, "epoch": epoch, "frames": frames,
-        "actor": actor.state_dict(), "actor_builder": ACTOR_BUILDER,
-        "actor_kwargs": actor_kwargs, "rng": rng_state(), "logger_run_id": logger.run_id,
-        "state": {name: obj.state_dict() for name, obj in stateful.items()},
-    })
+def save_run(out: Path, c: dict, epoch: int, frames: int, actor, actor_kwargs: dict, logger: RunLogger,
+             stateful: Mapping[str, Any]) -> Path:
+    """The run's training checkpoint (:func:`dsmop_torchrl.checkpoint.save_run_checkpoint`) and, beside
+    it, its actor-only export ``actor.pt`` (kilobytes, weights-only loadable); returns the checkpoint."""
+    return save_run_checkpoint(out / CHECKPOINT_NAME, c, epoch, frames, actor, ACTOR_BUILDER, actor_kwargs, stateful,
+                               logger_run_id=logger.run_id, actor_path=out / ACTOR_NAME)
 
 
 class StopSignal:
@@ -253,7 +256,7 @@ class TrainingRun:
         self.start_epoch, self.frames = restore(ckpt, stateful)
         self.epoch = self.start_epoch - 1  # the last completed epoch
         self.logger = make_logger(c, out, ckpt)
-        self.ckpt_path = out / "checkpoint.pt"
+        self.ckpt_path = out / CHECKPOINT_NAME
         self.stop = StopSignal()
         self._times = (0.0, 0.0)
 
@@ -306,8 +309,7 @@ class TrainingRun:
         self.progress.update(metrics)
 
     def save(self) -> None:
-        save_run_checkpoint(self.ckpt_path, self.c, self.epoch, self.frames, self.actor, self.actor_kwargs,
-                            self.logger, self.stateful)
+        save_run(self.out, self.c, self.epoch, self.frames, self.actor, self.actor_kwargs, self.logger, self.stateful)
 
     def finish(self) -> None:
         self.stop.exit_if_interrupted(self.epoch, self.ckpt_path, self.out, self.logger)
