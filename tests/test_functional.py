@@ -12,7 +12,9 @@ import torch
 from scipy.optimize import minimize
 
 from dsmop_torchrl.objectives.functional import (
+    LinearScoreJacobian,
     backtracking_line_search,
+    batched_conjugate_gradient,
     conjugate_gradient,
     fisher_vector_product,
     gradient_cosine_matrix,
@@ -260,6 +262,180 @@ def test_conjugate_gradient_stops_on_curvature_breakdown():
 
 
 # ---------------------------------------------------------------------------------------------
+# batched conjugate gradient: every row runs the single-vector iteration
+# ---------------------------------------------------------------------------------------------
+def test_batched_cg_equals_sequential_solves_and_dense_solve_of_explicit_fisher():
+    """Rows of B against m calls of conjugate_gradient (same products) and torch.linalg.solve of the dense F."""
+    torch.manual_seed(2)  # _TinyPolicy samples its actions from the global generator
+    policy = _TinyPolicy("categorical", num_samples=60)
+    damping = 0.05
+    F = policy.score_fisher() + damping * torch.eye(policy.n, dtype=DTYPE)
+    params = policy.params.clone().requires_grad_(True)
+    mvp = make_fisher_vector_product(policy.log_prob(params), params, kind="score", damping=damping)
+    J = torch.autograd.functional.jacobian(policy.log_prob, policy.params)
+    g = torch.Generator().manual_seed(5)
+    B = torch.randn(4, J.shape[0], generator=g, dtype=DTYPE) @ J / J.shape[0]  # policy gradients J^T w
+    B[2] = torch.randn(policy.n, generator=g, dtype=DTYPE)  # and a generic vector
+    block_sizes = []
+
+    def counted(V):
+        block_sizes.append(V.shape[0])
+        return mvp(V)
+
+    # 7 iterations (stopped early, as in an update), then to a relative residual of 1e-6 (rows stop apart).
+    # Tolerance: the same iterates up to float64 rounding (rtol 1e-8); the recurrence residuals agree
+    # to 1e-6 while they are well above rounding (near 1e-8 * ||b|| they drift apart, as CG loses
+    # orthogonality, while the solutions still agree to 1e-9).
+    for iters, tol in ((7, 1e-10), (4 * policy.n, 1e-6)):
+        block_sizes.clear()
+        X, residuals, iterations, calls = batched_conjugate_gradient(counted, B, iters, tol)
+        for i, b in enumerate(B):
+            x, residual, used = conjugate_gradient(mvp, b, iters, tol)
+            torch.testing.assert_close(X[i], x, rtol=1e-8, atol=1e-11)
+            assert int(iterations[i]) == used
+            assert float(residuals[i]) == pytest.approx(residual, rel=1e-6)
+        assert calls == len(block_sizes) == int(iterations.max()) and sum(block_sizes) == int(iterations.sum())
+    assert len(set(iterations.tolist())) > 1  # the rows did stop at different iterations
+    # run to rounding level the rows are the dense solution
+    X, residuals, _, _ = batched_conjugate_gradient(mvp, B, 4 * policy.n, 1e-13)
+    torch.testing.assert_close(X, torch.linalg.solve(F, B.T).T, rtol=1e-9, atol=1e-11)
+    assert (residuals <= 1e-13 * B.norm(dim=1) * 1.0001).all()
+
+
+def test_batched_cg_stops_each_row_on_its_own():
+    """Rows converge, break down or never start independently; finished rows are frozen and not multiplied."""
+    n = 8
+    eig = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, -1.0], dtype=DTYPE)
+    A = torch.diag(eig)
+    B = torch.zeros(5, n, dtype=DTYPE)
+    B[0, 0] = 2.0  # one eigenvector: exact after 1 product
+    B[1, :3] = torch.tensor([1.0, -1.0, 2.0])  # three eigenvalues: exact after 3
+    B[2, :7] = 1.0  # seven eigenvalues: needs all 7
+    B[3, 7] = 1.0  # negative curvature: breaks down at the first product, x stays 0
+    # row 4 stays zero: never started
+    seen = []
+
+    def mvp_block(V):
+        seen.append(V.clone())
+        return V @ A
+
+    X, residuals, iterations, calls = batched_conjugate_gradient(mvp_block, B, iters=20, tol=1e-12)
+    assert iterations.tolist() == [1, 3, 7, 1, 0] and calls == 7
+    assert [len(v) for v in seen] == [4, 2, 2, 1, 1, 1, 1]  # finished rows leave the block
+    exact = B[:3, :7] / eig[:7]
+    torch.testing.assert_close(X[:3, :7], exact, rtol=1e-10, atol=1e-12)
+    assert not X[3].any() and not X[4].any()
+    assert float(residuals[3]) == pytest.approx(1.0) and float(residuals[4]) == 0.0
+    # each row is exactly the row solved alone (the converged rows did not move afterwards)
+    for i in range(5):
+        x, residual, used = conjugate_gradient(lambda v: A @ v, B[i], 20, 1e-12)
+        torch.testing.assert_close(X[i], x, rtol=1e-12, atol=1e-14)
+        assert used == int(iterations[i])
+    # a non-finite right-hand side is not started and does not touch the others
+    B[4, 0] = float("nan")
+    X2, residuals2, iterations2, _ = batched_conjugate_gradient(lambda V: V @ A, B, iters=20, tol=1e-12)
+    assert int(iterations2[4]) == 0 and not X2[4].any() and torch.isnan(residuals2[4])
+    torch.testing.assert_close(X2[:4], X[:4])
+    with pytest.raises(ValueError, match="block"):
+        batched_conjugate_gradient(lambda V: V, torch.ones(3))
+    with pytest.raises(ValueError, match="shape"):
+        batched_conjugate_gradient(lambda V: V[:1], torch.ones(2, 3))
+
+
+def test_batched_cg_in_float32_tracks_float64_sequential_solves():
+    g = torch.Generator().manual_seed(6)
+    n = 30
+    Q, _ = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=DTYPE))
+    A = Q @ torch.diag(torch.logspace(-1, 1, n, dtype=DTYPE)) @ Q.T
+    B = torch.randn(3, n, generator=g, dtype=DTYPE)
+    X32, _, iterations, _ = batched_conjugate_gradient(lambda V: V @ A.float(), B.float(), iters=10)
+    for i in range(3):
+        x64, _, used = conjugate_gradient(lambda v: A @ v, B[i], 10)
+        torch.testing.assert_close(X32[i].double(), x64, rtol=1e-4, atol=1e-5)
+        assert used == int(iterations[i]) == 10
+
+
+# ---------------------------------------------------------------------------------------------
+# closed-form score Jacobian of linear layers
+# ---------------------------------------------------------------------------------------------
+def _tiny_mlp_score_pieces(policy):
+    """Inputs H and per-sample deltas d log pi_k / d z_k of _TinyPolicy's two linear layers."""
+    params = policy.params.clone().requires_grad_(True)
+    w1, b1, w2, b2 = (c.view(s) for c, s in zip(params.split([math.prod(s) for s in policy.shapes]), policy.shapes))
+    z1 = policy.obs @ w1.T + b1
+    h1 = torch.tanh(z1)
+    z2 = h1 @ w2.T + b2
+    if policy.kind == "categorical":
+        dist = torch.distributions.Categorical(logits=z2)
+    else:
+        mean, log_std = z2.chunk(2, -1)
+        dist = torch.distributions.Independent(torch.distributions.Normal(mean, log_std.exp()), 1)
+    d1, d2 = torch.autograd.grad(dist.log_prob(policy.actions).sum(), [z1, z2])  # one backward: every sample
+    return [policy.obs, h1.detach()], [d1, d2]
+
+
+@pytest.mark.parametrize("kind", ["categorical", "gaussian"])
+def test_linear_score_jacobian_equals_autograd_jacobian_and_dense_fisher(kind):
+    policy = _TinyPolicy(kind)
+    inputs, deltas = _tiny_mlp_score_pieces(policy)
+    segments = [(0, "weight"), (0, "bias"), (1, "weight"), (1, "bias")]  # _TinyPolicy's flat layout
+    jac = LinearScoreJacobian(inputs, deltas, segments)
+    J = torch.autograd.functional.jacobian(policy.log_prob, policy.params)  # [N, n]
+    assert jac.num_params == policy.n and jac.num_samples == J.shape[0]
+    g = torch.Generator().manual_seed(7)
+    V = torch.randn(3, policy.n, generator=g, dtype=DTYPE)
+    S = torch.randn(J.shape[0], 3, generator=g, dtype=DTYPE)
+    torch.testing.assert_close(jac.jvp(V), J @ V.T, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(jac.jvp(V[0]), J @ V[0], rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(jac.vjp(S), S.T @ J, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(jac.vjp(S[:, 0]), J.T @ S[:, 0], rtol=1e-10, atol=1e-12)
+    F = J.T @ J / J.shape[0] + 0.1 * torch.eye(policy.n, dtype=DTYPE)
+    product = jac.fisher_product(damping=0.1)
+    torch.testing.assert_close(product(V), V @ F, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(product(V[1]), F @ V[1], rtol=1e-10, atol=1e-12)
+    # and so is the autograd product it replaces
+    params = policy.params.clone().requires_grad_(True)
+    mvp = make_fisher_vector_product(policy.log_prob(params), params, damping=0.1)
+    torch.testing.assert_close(product(V), mvp(V), rtol=1e-10, atol=1e-12)
+
+
+def test_linear_score_jacobian_layouts_and_bad_input():
+    g = torch.Generator().manual_seed(8)
+    N = 6
+    H = [torch.randn(N, 4, generator=g, dtype=DTYPE), torch.randn(N, 2, generator=g, dtype=DTYPE)]
+    D = [torch.randn(N, 3, generator=g, dtype=DTYPE), torch.randn(N, 5, generator=g, dtype=DTYPE)]
+    # explicit per-sample scores of each piece: weights delta h^T (row-major), biases delta
+    piece = {
+        (0, "weight"): (D[0][:, :, None] * H[0][:, None, :]).reshape(N, -1),
+        (0, "bias"): D[0],
+        (1, "weight"): (D[1][:, :, None] * H[1][:, None, :]).reshape(N, -1),  # out > in: the other branch
+        (1, "bias"): D[1],
+    }
+    for segments in ([(1, "weight"), (0, "bias"), (0, "weight")], [(0, "weight"), (1, "weight"), (1, "bias")]):
+        jac = LinearScoreJacobian(H, D, segments)
+        J = torch.cat([piece[s] for s in segments], 1)
+        V = torch.randn(2, J.shape[1], generator=g, dtype=DTYPE)
+        S = torch.randn(N, 2, generator=g, dtype=DTYPE)
+        torch.testing.assert_close(jac.jvp(V), J @ V.T, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(jac.vjp(S), S.T @ J, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="segment"):
+        LinearScoreJacobian(H, D, [(2, "weight")])
+    with pytest.raises(ValueError, match="segment"):
+        LinearScoreJacobian(H, D, [(0, "scale")])
+    with pytest.raises(ValueError, match="layer 1"):
+        LinearScoreJacobian(H, [D[0], D[1][:3]], [(0, "bias")])
+    with pytest.raises(ValueError, match="one delta per layer"):
+        LinearScoreJacobian(H, D[:1], [(0, "bias")])
+    jac = LinearScoreJacobian(H, D, [(0, "bias")])
+    with pytest.raises(ValueError, match="parameters"):
+        jac.jvp(torch.ones(2, 4, dtype=DTYPE))
+    with pytest.raises(ValueError, match="S must be"):
+        jac.vjp(torch.ones(5, 1, dtype=DTYPE))
+    with pytest.raises(ValueError, match="damping"):
+        jac.fisher_product(float("nan"))
+
+
+# ---------------------------------------------------------------------------------------------
 # NCR direction (Eq. 6-9) against a dense solve
 # ---------------------------------------------------------------------------------------------
 def _dense_ncr(G, F, xi, psi1, psi2, v0, rng):
@@ -311,6 +487,8 @@ def test_ncr_direction_equals_dense_solve(psi1, psi2, custom_v0):
     solves = 0 if psi1 == 0 else 3 + int(custom_v0 and psi2 > 0)
     assert len(info["cg_iterations"]) == solves
     assert info["num_mvp"] == int(info["cg_iterations"].sum())
+    # the solves share one block product per CG iteration
+    assert info["num_mvp_calls"] == (int(info["cg_iterations"].max()) if solves else 0)
 
 
 @pytest.mark.parametrize("psi2", [0.0, 0.3])
@@ -325,7 +503,7 @@ def test_ncr_direction_equalises_weighted_gain_on_active_objectives(psi2):
         G = torch.randn(m, n, generator=g, dtype=DTYPE)
         G[3] = G[0] + 0.5 * G[1] + 0.3 * torch.randn(n, generator=g, dtype=DTYPE)  # often dominated
         xi = torch.rand(m, generator=g, dtype=DTYPE) + 0.5
-        d, lam, info = ncr_direction(G, lambda v: F @ v, xi, 1.0, psi2, cg_iters=50, cg_tol=1e-14)
+        d, lam, info = ncr_direction(G, lambda V: V @ F, xi, 1.0, psi2, cg_iters=50, cg_tol=1e-14)
         gain = xi * (G @ d)
         torch.testing.assert_close(info["weighted_gain"], gain)
         active = lam > 1e-8

@@ -12,8 +12,11 @@ import torch
 from scipy.optimize import minimize
 from tensordict import TensorDict
 from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 
+from dsmop_torchrl.modules.networks import make_actor
+from dsmop_torchrl.objectives.functional import conjugate_gradient, make_fisher_vector_product, solve_simplex_qp
 from dsmop_torchrl.objectives.ncrpg import NCRPGUpdater
 from dsmop_torchrl.objectives.trpo import NaturalGradientUpdater, SkipReason
 
@@ -238,6 +241,149 @@ def test_natural_gradient_updater_matches_dense_npg_and_sign():
     scalar.set_keys(advantage="scalar")
     scalar(batch)
     torch.testing.assert_close(_params(a1), _params(a2))
+
+
+# ---------------------------------------------------------------------------------------------
+# batched solves and the closed-form Fisher give the update of the sequential algorithm
+# ---------------------------------------------------------------------------------------------
+def _categorical_mlp(seed=0, make_body=None):
+    torch.manual_seed(seed)
+    body = MLP(in_features=OBS, out_features=ACTIONS, num_cells=[16, 16]) if make_body is None else make_body()
+    return ProbabilisticActor(
+        TensorDictModule(body, in_keys=["observation"], out_keys=["logits"]),
+        in_keys=["logits"],
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+        default_interaction_type=InteractionType.RANDOM,
+    )
+
+
+class _TiedWeight(torch.nn.Module):
+    """A linear layer whose weight is used a second time outside the layer: no closed form."""
+
+    def __init__(self):
+        super().__init__()
+        self.linear = torch.nn.Linear(OBS, ACTIONS)
+
+    def forward(self, x):
+        return self.linear(x) + 0.5 * torch.nn.functional.linear(x.flip(-1), self.linear.weight)
+
+
+class _DistOf(torch.nn.Module):
+    def __init__(self, actor):
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, td):
+        return self.actor.get_dist(td.copy())
+
+
+def _sequential_ncr_reference(actor, batch, *, xi, psi1, psi2, max_kl, damping, cg_iters, cg_tol=1e-10,
+                              decay=0.5, steps=10):
+    """The NCR-PG step before batching, compactly: autograd head gradients and Fisher-vector products,
+    the m CG solves one after another (``conjugate_gradient``), then lambda*, d*, beta and the
+    backtracking line search on the measured KL. Returns the new flat parameters and diagnostics."""
+    wrapper = _DistOf(actor)
+    named = [(k, p) for k, p in wrapper.named_parameters() if p.requires_grad]
+    flat0 = torch.cat([p.detach().reshape(-1) for _, p in named])
+
+    def dist_at(flat):
+        chunks = flat.split([p.numel() for _, p in named])
+        params = {k: c.view_as(p) for (k, p), c in zip(named, chunks)}
+        return torch.func.functional_call(wrapper, params, (batch.select("observation"),))
+
+    n, m = batch.shape[0], len(xi)
+    adv = batch["advantage"]
+    adv = (adv - adv.mean(0)) / adv.std(0, correction=0)
+    flat = flat0.clone().requires_grad_(True)
+    log_prob = dist_at(flat).log_prob(batch["action"])
+    ratio = torch.exp(log_prob - batch["action_log_prob"]).detach()
+    grads = torch.stack([torch.autograd.grad(log_prob, flat, ratio * a / n, retain_graph=True)[0] for a in adv.T])
+    fvp = make_fisher_vector_product(log_prob, flat, damping=damping)
+    solves = [conjugate_gradient(lambda v: psi1 * fvp(v) + psi2 * v, g, cg_iters, cg_tol) for g in grads[:m]]
+    u = torch.stack([s.solution for s in solves])
+    gram = grads[:m] @ u.T
+    K = xi[:, None] * xi[None, :] * (gram + gram.T) / 2
+    coef = xi / xi.sum()
+    b = psi2 * xi * (u @ (coef @ grads[:m]))
+    lam = solve_simplex_qp(K, b)
+    d = (lam * xi) @ u + psi2 * (coef @ u)
+    beta = math.sqrt(2 * max_kl / float(d @ fvp(d).detach()))
+    with torch.no_grad():
+        old = dist_at(flat0)
+        surrogate0 = (ratio[:, None] * adv).mean(0)
+        for k in range(steps):
+            candidate = flat0 + decay**k * beta * d
+            new = dist_at(candidate)
+            kl = float(torch.distributions.kl_divergence(old, new).mean())
+            surrogate = (torch.exp(new.log_prob(batch["action"]) - batch["action_log_prob"])[:, None] * adv).mean(0)
+            if kl <= max_kl and float((lam * xi) @ (surrogate - surrogate0)[:m]) > 0:
+                break
+    return candidate, {
+        "lambda": lam, "kl": kl, "step_size": decay**k * beta, "line_search_steps": k + 1,
+        "weighted_gain": xi * (grads[:m] @ d), "cg_residual": max(s.residual_norm for s in solves),
+        "cg_iterations": sum(s.iterations for s in solves),
+    }
+
+
+@pytest.mark.parametrize("closed_form", [True, False])
+@pytest.mark.parametrize("body", ["mlp", "batch_norm", "tied"])
+def test_ncr_update_matches_sequential_solves_on_a_fixed_seed(body, closed_form):
+    """Batched CG (closed-form or autograd Fisher) against the sequential algorithm: same new
+    parameters and diagnostics to float32 tolerance (parameters: rtol 1e-4, atol 1e-6)."""
+    bodies = {
+        "mlp": None,  # nn.Linear + Tanh: closed form
+        "batch_norm": lambda: torch.nn.Sequential(  # samples interact through the batch statistics: autograd
+            torch.nn.Linear(OBS, 16), torch.nn.BatchNorm1d(16), torch.nn.Tanh(), torch.nn.Linear(16, ACTIONS)
+        ),
+        "tied": _TiedWeight,  # a weight used outside its layer: autograd
+    }
+    xi, psi1, psi2, max_kl, damping, cg_iters = torch.tensor([1.0, 0.5, 2.0]), 1.0, 0.1, 0.01, 0.05, 10
+    # the updater and the reference on identical actors and batches
+    actor, ref_actor = (_categorical_mlp(seed=30, make_body=bodies[body]) for _ in range(2))
+    batch = _batch(actor, n=400, seed=31)
+    ref_batch = batch.clone()
+    assert torch.equal(_params(actor), _params(ref_actor))
+    updater = NCRPGUpdater(
+        actor, xi=xi, psi1=psi1, psi2=psi2, max_kl=max_kl, cg_damping=damping, cg_iters=cg_iters, closed_form=closed_form
+    )
+    info = updater(batch)
+    expected_params, expected = _sequential_ncr_reference(
+        ref_actor, ref_batch, xi=xi, psi1=psi1, psi2=psi2, max_kl=max_kl, damping=damping, cg_iters=cg_iters
+    )
+    assert bool(info["accepted"]) and int(info["skip_reason"]) == 0
+    assert bool(info["fisher_closed_form"]) == (closed_form and body == "mlp")
+    torch.testing.assert_close(_params(actor), expected_params, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(info["lambda"], expected["lambda"], rtol=0, atol=1e-4)
+    torch.testing.assert_close(info["weighted_gain"], expected["weighted_gain"], rtol=1e-3, atol=1e-7)
+    assert float(info["kl"]) == pytest.approx(expected["kl"], rel=1e-3)
+    assert float(info["step_size"]) == pytest.approx(expected["step_size"], rel=1e-4)
+    assert int(info["line_search_steps"]) == expected["line_search_steps"]
+    assert int(info["cg_iterations"]) == expected["cg_iterations"] == 3 * cg_iters
+    # after 10 iterations the float32 recurrence residual is at rounding level: compare its size only
+    assert float(info["cg_residual"]) <= 1e-5 * float(info["lambda"].new_tensor(1.0)) + 10 * expected["cg_residual"]
+    # one Fisher product per CG iteration on the [3, n] block, plus one for d^T F d
+    assert int(info["num_fvp"]) == 3 * cg_iters + 1 and int(info["num_fvp_calls"]) == cg_iters + 1
+
+
+def test_closed_form_fisher_applies_to_the_package_actors_and_matches_autograd():
+    """The recipe's discrete actor (one-hot int64 actions) takes the closed form; the continuous one
+    (a state-independent log-std parameter) falls back to autograd. Both paths give the same step."""
+    for kwargs, closed in (({"n_actions": 5}, True), ({"action_dim": 2}, False)):
+        steps = []
+        for closed_form in (True, False):
+            torch.manual_seed(40)
+            actor = make_actor((7, 5), hidden=(32, 32), **kwargs)
+            g = torch.Generator().manual_seed(41)
+            with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+                batch = actor(TensorDict({"observation": torch.randn(300, 7, 5, generator=g)}, [300]))
+            batch["advantage"] = torch.randn(300, 4, generator=g)
+            before = _params(actor)
+            info = NCRPGUpdater(actor, closed_form=closed_form)(batch)
+            assert bool(info["accepted"])
+            assert bool(info["fisher_closed_form"]) == (closed and closed_form)
+            steps.append(_params(actor) - before)
+        torch.testing.assert_close(steps[0], steps[1], rtol=1e-4, atol=1e-7)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -2,14 +2,18 @@
 
 This module imports only ``torch`` and nothing from the package, so it can be tested alone.
 Every function works on a *flat* parameter vector ``w`` of shape ``[n]``; curvature is only
-ever touched through matrix-vector products ``mvp(v) -> A v`` (no ``n x n`` matrix is formed).
+ever touched through matrix-vector products ``mvp(v) -> A v`` (no ``n x n`` matrix is formed),
+or block products ``mvp(V [c, n]) -> [c, n]`` that multiply every row.
 
 Contents (paper equation -> function):
 
 - Eq. 5  Fisher ``F(w) = E[grad log pi grad log pi^T]``: :func:`make_fisher_vector_product`
   (``kind="score"``; ``kind="kl"`` gives the Hessian of ``KL(pi_old || pi_w)``, the exact Fisher of
-  the action distribution), one-shot :func:`fisher_vector_product`.
-- Solves of ``A x = b`` with ``A`` given by products: :func:`conjugate_gradient`.
+  the action distribution), one-shot :func:`fisher_vector_product`; in closed form for
+  ``nn.Linear`` parameters, a whole block of vectors per matmul: :class:`LinearScoreJacobian`.
+- Solves of ``A x = b`` with ``A`` given by products: :func:`conjugate_gradient`; of ``A X_i = B_i``
+  for several right-hand sides at once (one block product per iteration):
+  :func:`batched_conjugate_gradient`.
 - Eq. 8   ``lambda* = argmin_{simplex} 1/2 l^T K l + b^T l``: :func:`solve_simplex_qp` (exact).
 - Eq. 6-9 NCR-PG direction ``d*``: :func:`ncr_direction`.
 - Eq. 3   step scaled so that the quadratic KL model equals ``eps0``: :func:`kl_step_scale`,
@@ -36,10 +40,13 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "BatchedCGResult",
     "CGResult",
     "KLStep",
     "LineSearchResult",
+    "LinearScoreJacobian",
     "backtracking_line_search",
+    "batched_conjugate_gradient",
     "conjugate_gradient",
     "fisher_vector_product",
     "gradient_cosine_matrix",
@@ -75,13 +82,19 @@ def make_fisher_vector_product(
         damping: ``delta >= 0`` added as ``delta * v`` (Tikhonov damping).
 
     Returns:
-        ``mvp(v)`` for ``v`` of shape ``[n]``. Each call of the score form costs two backward passes
-        (``J v`` by the double-backward trick, then ``J^T (J v) / N``); the KL form one backward pass
-        through the gradient graph. The graph is built once here and reused by every call.
+        ``mvp(v)`` for ``v`` of shape ``[n]``, or a block ``[c, n]`` of row vectors (returns ``[c, n]``,
+        row ``i`` is ``(F + damping I) v_i``), as :func:`batched_conjugate_gradient` needs. Each vector
+        of the score form costs two backward passes (``J v`` by the double-backward trick, then
+        ``J^T (J v) / N``); the KL form one backward pass through the gradient graph. A block is
+        multiplied one row at a time: on one CPU thread these products are bound by arithmetic, and
+        ``torch.autograd.grad(..., is_grads_batched=True)`` on a ``[3, n]`` block measured slower
+        than three separate products (57 ms against 42 ms for the benchmark actor). For actors
+        made of ``nn.Linear`` layers :class:`LinearScoreJacobian` gives the score form in closed
+        form, a whole block per matmul. The graph is built once here and reused by every call.
     """
     if kind not in ("score", "kl"):
         raise ValueError(f"kind must be 'score' or 'kl', got {kind!r}")
-    if damping < 0:
+    if not damping >= 0:
         raise ValueError(f"damping must be >= 0, got {damping}")
     if not params.requires_grad:
         raise ValueError("params must require grad and be the input of the graph that built outputs")
@@ -92,7 +105,7 @@ def make_fisher_vector_product(
         dummy = torch.zeros_like(outputs, requires_grad=True)
         (jt_dummy,) = torch.autograd.grad(outputs, params, grad_outputs=dummy, create_graph=True)
 
-        def mvp(v: Tensor) -> Tensor:
+        def one(v: Tensor) -> Tensor:
             (jv,) = torch.autograd.grad(jt_dummy, dummy, grad_outputs=v, retain_graph=True)
             (jtjv,) = torch.autograd.grad(outputs, params, grad_outputs=jv / num_samples, retain_graph=True)
             return jtjv + damping * v if damping else jtjv
@@ -100,9 +113,14 @@ def make_fisher_vector_product(
     else:
         (kl_grad,) = torch.autograd.grad(outputs.mean(), params, create_graph=True)
 
-        def mvp(v: Tensor) -> Tensor:
+        def one(v: Tensor) -> Tensor:
             (hv,) = torch.autograd.grad(kl_grad, params, grad_outputs=v, retain_graph=True)
             return hv + damping * v if damping else hv
+
+    def mvp(v: Tensor) -> Tensor:
+        if v.ndim == 1:
+            return one(v)
+        return torch.stack([one(row) for row in v]) if v.shape[0] else torch.zeros_like(v)
 
     return mvp
 
@@ -125,6 +143,118 @@ def fisher_vector_product(
     return make_fisher_vector_product(fn(params), params, kind=kind, damping=damping)(v).detach()
 
 
+class LinearScoreJacobian:
+    """The per-sample score Jacobian ``J [N, n]`` of Eq. 5 in closed form, for ``nn.Linear`` parameters.
+
+    For sample ``k`` and a linear layer ``z_k = W h_k + b`` (input ``h_k`` of width ``in``, output of
+    width ``out``), the score is ``d log pi_k / d W = delta_k h_k^T`` and ``d log pi_k / d b = delta_k``
+    with ``delta_k = d log pi_k / d z_k``. When each sample's log-probability depends on its own rows
+    only (no batch statistics, no mixing of samples), one backward pass of ``sum_k log pi_k`` gives
+    every ``delta_k`` of every layer at once, and ``J`` is known through the pairs ``(H, Delta)``
+    without being formed:
+
+    - ``J V^T`` (``[N, c]``): ``s_kj = sum_layers delta_k^T V_j h_k (+ delta_k^T v_j,b)``, one matmul
+      ``H @ [in, c*out]`` per weight;
+    - ``J^T S`` (``[c, n]``): per weight ``Delta^T diag(S_j) H``, one ``[c*out, N] @ [N, in]`` matmul.
+
+    Each costs ``N n`` multiply-adds per column and nothing propagates through the network (the
+    deltas already carry that), against about twice as much for autograd's ``J v`` and ``J^T u``.
+    Whether a network qualifies is the caller's business (the updaters check the layout and compare
+    ``J^T u`` with autograd for a random ``u``).
+
+    Args:
+        inputs: per layer, the layer's input ``H`` ``[N, in]``.
+        deltas: per layer, ``Delta`` ``[N, out]``, row ``k`` = ``d log pi_k / d z_k``.
+        segments: the flat parameter vector's layout in order, one ``(layer, "weight" | "bias")`` per
+            parameter tensor (weight ``[out, in]`` flattened row-major, bias ``[out]``).
+
+    Example:
+        >>> H, D = torch.randn(5, 3), torch.randn(5, 2)  # 5 samples, one 3 -> 2 layer
+        >>> jac = LinearScoreJacobian([H], [D], [(0, "weight"), (0, "bias")])
+        >>> J = torch.cat([(D[:, :, None] * H[:, None, :]).reshape(5, 6), D], 1)  # explicit [N, n]
+        >>> V = torch.randn(4, 8)
+        >>> torch.allclose(jac.jvp(V), J @ V.T, atol=1e-5), torch.allclose(jac.vjp(J @ V.T), V @ J.T @ J, atol=1e-4)
+        (True, True)
+    """
+
+    def __init__(self, inputs: list[Tensor], deltas: list[Tensor], segments: list[tuple[int, str]]):
+        if len(inputs) != len(deltas) or not inputs:
+            raise ValueError(f"need one delta per layer input, got {len(inputs)} inputs and {len(deltas)} deltas")
+        num_samples = inputs[0].shape[0]
+        for layer, (h, d) in enumerate(zip(inputs, deltas)):
+            if h.ndim != 2 or d.ndim != 2 or h.shape[0] != num_samples or d.shape[0] != num_samples:
+                raise ValueError(
+                    f"layer {layer}: input {tuple(h.shape)} and delta {tuple(d.shape)} must be "
+                    f"[N, in] and [N, out] with N = {num_samples}"
+                )
+        sizes = []
+        for layer, kind in segments:
+            if not 0 <= layer < len(inputs) or kind not in ("weight", "bias"):
+                raise ValueError(f"bad segment {(layer, kind)!r}: need (layer index, 'weight' | 'bias')")
+            out, width = deltas[layer].shape[1], inputs[layer].shape[1]
+            sizes.append(out * width if kind == "weight" else out)
+        self.inputs, self.deltas, self.segments, self.sizes = list(inputs), list(deltas), list(segments), sizes
+        self.num_samples = num_samples
+        self.num_params = sum(sizes)
+
+    def jvp(self, V: Tensor) -> Tensor:
+        """``J v`` ``[N]`` for ``v`` ``[n]``, or ``J V^T`` ``[N, c]`` for a block ``V`` ``[c, n]``."""
+        if V.shape[-1] != self.num_params:
+            raise ValueError(f"V must end in {self.num_params} parameters, got shape {tuple(V.shape)}")
+        block = V.reshape(-1, self.num_params)
+        c, n = block.shape[0], self.num_samples
+        out = block.new_zeros(n, c)
+        for (layer, kind), chunk in zip(self.segments, block.split(self.sizes, dim=1)):
+            h, d = self.inputs[layer], self.deltas[layer]
+            if kind == "bias":
+                out += d @ chunk.T
+                continue
+            width_out, width_in = d.shape[1], h.shape[1]
+            w = chunk.reshape(c, width_out, width_in)
+            if width_out <= width_in:  # delta_k^T (W_j h_k): contract the input side by matmul
+                out += (h @ w.reshape(c * width_out, width_in).T).view(n, c, width_out).mul_(d[:, None]).sum(-1)
+            else:  # (delta_k^T W_j) h_k
+                out += (d @ w.transpose(0, 1).reshape(width_out, c * width_in)).view(n, c, width_in).mul_(
+                    h[:, None]
+                ).sum(-1)
+        return out[:, 0] if V.ndim == 1 else out
+
+    def vjp(self, S: Tensor) -> Tensor:
+        """``J^T s`` ``[n]`` for ``s`` ``[N]``, or the rows ``(J^T S)^T`` ``[c, n]`` for ``S`` ``[N, c]``."""
+        if S.shape[0] != self.num_samples or S.ndim > 2:
+            raise ValueError(f"S must be [N] or [N, c] with N = {self.num_samples}, got shape {tuple(S.shape)}")
+        block = S.reshape(self.num_samples, -1)
+        c, n = block.shape[1], self.num_samples
+        pieces = []
+        for layer, kind in self.segments:
+            h, d = self.inputs[layer], self.deltas[layer]
+            if kind == "bias":
+                pieces.append(block.T @ d)
+                continue
+            width_out, width_in = d.shape[1], h.shape[1]
+            if width_out <= width_in:  # scale the narrower factor by S
+                scaled = (block[:, :, None] * d[:, None, :]).reshape(n, c * width_out)
+                pieces.append((scaled.T @ h).view(c, width_out * width_in))
+            else:
+                scaled = (block[:, :, None] * h[:, None, :]).reshape(n, c * width_in)
+                grad = (d.T @ scaled).view(width_out, c, width_in).transpose(0, 1)
+                pieces.append(grad.reshape(c, width_out * width_in))
+        out = torch.cat(pieces, dim=1)
+        return out[0] if S.ndim == 1 else out
+
+    def fisher_product(self, damping: float = 0.0) -> MatVec:
+        """``v -> (J^T J / N + damping I) v`` for ``v`` ``[n]`` or a block ``[c, n]`` (Eq. 5, damped)."""
+        if not damping >= 0:
+            raise ValueError(f"damping must be >= 0, got {damping}")
+
+        def mvp(v: Tensor) -> Tensor:
+            s = self.jvp(v) / self.num_samples
+            out = self.vjp(s)
+            return out + damping * v if damping else out
+
+        return mvp
+
+
 # ----------------------------------------------------------------------------------------------
 # Conjugate gradient
 # ----------------------------------------------------------------------------------------------
@@ -141,7 +271,8 @@ def conjugate_gradient(mvp: MatVec, b: Tensor, iters: int = 10, tol: float = 1e-
     (relative tolerance). Started at 0, the iterates stay in ``span(b, A b, ...)``, so for a PSD
     ``A`` with ``b`` in its range (true for the score Fisher and a policy gradient) the limit is the
     pseudo-inverse solution ``A^+ b``. It also stops when ``p^T A p <= 0`` or is not finite
-    (curvature breakdown), returning the iterate reached so far.
+    (curvature breakdown), returning the iterate reached so far. For several right-hand sides use
+    :func:`batched_conjugate_gradient` (the same iteration on every column, one block product).
 
     Returns:
         ``CGResult(solution, residual_norm, iterations)``: ``residual_norm`` is ``||r||`` from the CG
@@ -175,6 +306,87 @@ def conjugate_gradient(mvp: MatVec, b: Tensor, iters: int = 10, tol: float = 1e-
         p = r + (rr_new / rr) * p
         rr = rr_new
     return CGResult(x, float(rr.sqrt()), used)
+
+
+class BatchedCGResult(NamedTuple):
+    solution: Tensor  # [m, n], row i solves A x = B_i
+    residual_norms: Tensor  # [m] float64, ||r_i|| from the recurrence (||B_i|| if never started)
+    iterations: Tensor  # [m] long, products spent on row i
+    num_products: int  # calls of mvp_block (each on the rows still running)
+
+
+def batched_conjugate_gradient(
+    mvp_block: MatVec, B: Tensor, iters: int = 10, tol: float = 1e-10
+) -> BatchedCGResult:
+    """Solves ``A X_i = B_i`` for every row ``B_i`` of ``B`` ``[m, n]`` at once, one block product per iteration.
+
+    Row ``i`` runs exactly the iteration of :func:`conjugate_gradient` on ``B_i`` (start at 0, at most
+    ``iters`` products, stop when ``||r_i|| <= tol * ||B_i||`` or on curvature breakdown
+    ``p_i^T A p_i <= 0`` / non-finite). Each row stops on its own: a row that converged or broke
+    down is frozen with its iterate, and later products are taken only on the rows still running, so
+    a finished row never changes and costs nothing more. A zero or non-finite ``B_i`` is never
+    started (solution 0, as in :func:`conjugate_gradient`).
+
+    Args:
+        mvp_block: ``P [c, n] -> A P`` row-wise (``[c, n]``, row ``j`` is ``A p_j``), for ``c <= m``.
+        B: right-hand sides ``[m, n]``.
+        iters, tol: per-row limits, as in :func:`conjugate_gradient`.
+
+    Returns:
+        ``BatchedCGResult(solution [m, n], residual_norms [m], iterations [m], num_products)``;
+        ``iterations.sum()`` is the number of vectors multiplied, ``num_products`` the number of
+        ``mvp_block`` calls (at most ``iters``).
+
+    Example:
+        >>> A = torch.tensor([[4.0, 1.0], [1.0, 3.0]])
+        >>> B = torch.tensor([[1.0, 2.0], [0.0, 0.0], [3.0, -1.0]])
+        >>> X, residuals, iterations, calls = batched_conjugate_gradient(lambda P: P @ A, B, iters=10, tol=1e-6)
+        >>> torch.allclose(X @ A, B, atol=1e-5), iterations.tolist(), calls
+        (True, [2, 0, 2], 2)
+    """
+    if B.ndim != 2:
+        raise ValueError(f"B must be a block [m, n] of right-hand sides, got shape {tuple(B.shape)}")
+    if iters < 0:
+        raise ValueError(f"iters must be >= 0, got {iters}")
+    m = B.shape[0]
+    X = torch.zeros_like(B)
+    R = B.clone()
+    P = R.clone()
+    rr = (R * R).sum(1)
+    b_norm = rr.sqrt()
+    threshold = tol * b_norm
+    active = torch.isfinite(b_norm) & (b_norm > 0)
+    iterations = torch.zeros(m, dtype=torch.long, device=B.device)
+    calls = 0
+    for _ in range(iters):
+        rows = active.nonzero().squeeze(1)
+        if rows.numel() == 0:
+            break
+        everyone = rows.numel() == m
+        p = P if everyone else P[rows]
+        ap = mvp_block(p)
+        if ap.shape != p.shape:
+            raise ValueError(f"mvp_block returned shape {tuple(ap.shape)} for a block of shape {tuple(p.shape)}")
+        calls += 1
+        iterations[rows] += 1
+        p_ap = (p * ap).sum(1)
+        ok = torch.isfinite(p_ap) & (p_ap > 0)  # curvature breakdown stops the row where it is
+        active[rows[~ok]] = False
+        run = rows[ok]
+        if run.numel() == 0:
+            break
+        p_run, ap_run = p[ok], ap[ok]
+        alpha = (rr[run] / p_ap[ok])[:, None]
+        X[run] = X[run] + alpha * p_run
+        R[run] = R[run] - alpha * ap_run
+        rr_new = (R[run] * R[run]).sum(1)
+        converged = rr_new.sqrt() <= threshold[run]
+        going = ~converged
+        cont = run[going]
+        P[cont] = R[cont] + (rr_new[going] / rr[cont])[:, None] * p_run[going]
+        rr[run] = rr_new
+        active[run[converged]] = False
+    return BatchedCGResult(X, rr.sqrt().to(torch.float64), iterations, calls)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,20 +494,24 @@ def ncr_direction(
 
     Args:
         grads: ``[m, n]`` objective gradients ``grad f_i(w)`` (rows).
-        mvp: ``v -> F v`` (Eq. 5; include any damping there). Required when ``psi1 > 0``; with
-            ``psi2 = 0``, ``M = psi1 F`` must be positive definite on the gradients' span: use damping.
+        mvp: block product ``V [c, n] -> F V`` row-wise (``[c, n]``; Eq. 5, include any damping
+            there), e.g. :func:`make_fisher_vector_product` or
+            :meth:`LinearScoreJacobian.fisher_product`; for an explicit symmetric ``F``,
+            ``lambda V: V @ F``. Required when ``psi1 > 0``; with ``psi2 = 0``, ``M = psi1 F`` must be
+            positive definite on the gradients' span: use damping.
         xi: positive weights ``[m]``; ones by default.
         psi1, psi2: ``>= 0``, not both zero. ``psi1 = 0`` needs no CG (``M = psi2 I``).
         v0: consensus direction ``[n]``; default the xi-weighted mean gradient
             ``sum_i xi_i g_i / sum_i xi_i``. The default lies in the gradients' span, so
             ``w0 = sum_i c_i u_i`` costs no solve (``m`` CG solves in all); a given ``v0`` costs one
-            more solve.
-        cg_iters, cg_tol: per-solve limits of :func:`conjugate_gradient`.
+            more solve. The solves run together in :func:`batched_conjugate_gradient`: at most
+            ``cg_iters`` calls of ``mvp``, each on the block of rows still running.
+        cg_iters, cg_tol: per-solve limits (each row stops on its own).
 
     Returns:
         ``(d, lambda, info)`` with ``info`` keys ``K``, ``b``, ``v0``, ``weighted_gain`` ``[m]``,
         ``dual_value`` (the optimal value of Eq. 6), ``cg_residuals`` and ``cg_iterations`` (one entry
-        per solve), ``num_mvp`` (products of ``mvp`` made).
+        per solve), ``num_mvp`` (vectors multiplied by ``F``) and ``num_mvp_calls`` (calls of ``mvp``).
     """
     if grads.ndim != 2 or grads.shape[0] == 0:
         raise ValueError(f"grads must have shape [m, n] with m >= 1, got {tuple(grads.shape)}")
@@ -310,18 +526,18 @@ def ncr_direction(
     if v0 is not None and v0.shape != (n,):
         raise ValueError(f"v0 must have shape ({n},), got {tuple(v0.shape)}")
 
-    residuals: list[float] = []
-    iterations: list[int] = []
-
-    def solve_m(rhs: Tensor) -> Tensor:  # M^{-1} rhs
-        if psi1 == 0:
-            return rhs / psi2
-        result = conjugate_gradient(lambda v: psi1 * mvp(v) + psi2 * v, rhs, cg_iters, cg_tol)
-        residuals.append(result.residual_norm)
-        iterations.append(result.iterations)
-        return result.solution
-
-    u = torch.stack([solve_m(g) for g in grads])  # [m, n], u_i = M^{-1} g_i
+    # every solve of M at once: rows g_1..g_m (and a given v0), one block product per CG iteration
+    custom_v0 = v0 is not None and psi2 > 0
+    rhs = torch.cat([grads, v0[None]]) if custom_v0 else grads
+    if psi1 == 0:
+        solved = rhs / psi2
+        residuals = torch.zeros(0, dtype=torch.float64)
+        iterations = torch.zeros(0, dtype=torch.long)
+        calls = 0
+    else:
+        result = batched_conjugate_gradient(lambda V: psi1 * mvp(V) + psi2 * V, rhs, cg_iters, cg_tol)
+        solved, residuals, iterations, calls = result
+    u = solved[:m]  # [m, n], u_i = M^{-1} g_i
     gram = grads @ u.T
     K = xi[:, None] * xi[None, :] * (gram + gram.T) / 2
     if psi2 > 0:
@@ -330,7 +546,7 @@ def ncr_direction(
             v0 = coef @ grads
             w0 = coef @ u  # M^{-1} v0 by linearity
         else:
-            w0 = solve_m(v0)
+            w0 = solved[m]
         b = psi2 * xi * (u @ v0)
     else:
         v0 = torch.zeros(n, dtype=grads.dtype, device=grads.device) if v0 is None else v0
@@ -345,9 +561,10 @@ def ncr_direction(
         "v0": v0,
         "weighted_gain": xi * (grads @ d),
         "dual_value": dual_value,
-        "cg_residuals": torch.tensor(residuals, dtype=torch.float64),
-        "cg_iterations": torch.tensor(iterations, dtype=torch.long),
-        "num_mvp": int(sum(iterations)),
+        "cg_residuals": residuals,
+        "cg_iterations": iterations,
+        "num_mvp": int(iterations.sum()),
+        "num_mvp_calls": calls,
     }
     return d, lam, info
 

@@ -48,6 +48,12 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         line_search_steps, line_search_decay, accept_ratio: backtracking parameters.
         objective_heads, cost_heads: columns of the ``[*, H]`` advantage (heads eff, flow, comf, cost).
         normalize_advantage: standardise each advantage head over the batch (mean 0, std 1).
+        closed_form: use the closed-form score Jacobian of ``nn.Linear`` actors where it applies
+            (:class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`); ``False`` forces autograd.
+
+    The ``m`` solves of ``M`` run together (:func:`~dsmop_torchrl.objectives.functional.batched_conjugate_gradient`):
+    one Fisher product on the ``[m, n]`` block of the rows still running per CG iteration, each row
+    with its own stopping rule, the same iterates as ``m`` separate solves.
 
     Keys (:meth:`set_keys`): ``advantage`` (``[*, H]``), ``action``, ``sample_log_prob`` (defaults to
     the actor's ``log_prob_key``, ``"action_log_prob"`` in torchrl 0.15), plus the actor's in_keys.
@@ -59,7 +65,9 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
     ``objective_improvement`` ``[m]`` and ``cost_improvement`` ``[k]`` (raw changes of
     ``E[ratio * A]`` per head at the applied step), ``weighted_gain`` ``[m]`` (``xi_i g_i^T d*``),
     ``grad_cosine`` ``[m, m]``, ``grad_cosine_cost`` ``[k, m]``, ``cg_residual`` (largest),
-    ``cg_iterations`` (total), ``num_fvp``, ``line_search_steps``, ``accepted``, ``skip_reason``.
+    ``cg_iterations`` (total over the solves), ``num_fvp`` (vectors multiplied by the Fisher: ``m x
+    cg_iters + 1`` here), ``num_fvp_calls`` (product evaluations: ``cg_iters + 1``),
+    ``fisher_closed_form``, ``line_search_steps``, ``accepted``, ``skip_reason``.
 
     Example:
         >>> import torch

@@ -23,6 +23,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from dsmop_torchrl.objectives.functional import (
+    LinearScoreJacobian,
     backtracking_line_search,
     kl_bounded_step,
     make_fisher_vector_product,
@@ -65,11 +66,79 @@ def _per_sample(values: Tensor, num_samples: int, sample_dims: int = 0) -> Tenso
     return values.reshape(*lead, num_samples, -1).sum(-1)
 
 
+class _LinearLayout:
+    """The flat parameter vector as ``nn.Linear`` weights and biases: ``segments[i] = (layer, "weight" | "bias")``."""
+
+    def __init__(self, modules: list[nn.Linear], segments: list[tuple[int, str]]):
+        self.modules = modules
+        self.segments = segments
+
+    @classmethod
+    def of(cls, root: nn.Module, names: Sequence[str]) -> "_LinearLayout | None":
+        """The layout if every named parameter is the weight or bias of a plain ``nn.Linear``, else ``None``."""
+        modules: list[nn.Linear] = []
+        segments = []
+        for name in names:
+            prefix, _, attr = name.rpartition(".")
+            module = root.get_submodule(prefix)
+            plain = isinstance(module, nn.Linear) and type(module).forward is nn.Linear.forward
+            if not plain or attr not in ("weight", "bias"):
+                return None
+            index = next((i for i, m in enumerate(modules) if m is module), None)
+            if index is None:
+                modules.append(module)
+                index = len(modules) - 1
+            segments.append((index, attr))
+        return cls(modules, segments)
+
+
+class _LinearCapture:
+    """Records the input and output of each layout module during one forward pass (``with capture: ...``)."""
+
+    def __init__(self, layout: _LinearLayout):
+        self.layout = layout
+        self.calls: list[list[tuple[Tensor, Tensor]]] = [[] for _ in layout.modules]
+        self._handles = []
+
+    def __enter__(self) -> "_LinearCapture":
+        for index, module in enumerate(self.layout.modules):
+
+            def hook(module, args, kwargs, output, index=index):
+                value = args[0] if args else kwargs.get("input")
+                self.calls[index].append((value, output))
+
+            self._handles.append(module.register_forward_hook(hook, with_kwargs=True))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for handle in self._handles:
+            handle.remove()
+        self._handles.clear()
+
+    def result(self, num_samples: int) -> tuple[list[Tensor] | None, list[Tensor] | None]:
+        """``(inputs [N, in], outputs [N, out])`` per layer, or ``(None, None)`` if a layer ran other than once on ``[N, in]``."""
+        inputs, outputs = [], []
+        for module, calls in zip(self.layout.modules, self.calls):
+            if len(calls) != 1:
+                return None, None
+            h, z = calls[0]
+            if not (isinstance(h, Tensor) and isinstance(z, Tensor)):
+                return None, None
+            if h.shape != (num_samples, module.in_features) or z.shape != (num_samples, module.out_features):
+                return None, None
+            if not z.requires_grad:
+                return None, None
+            inputs.append(h)
+            outputs.append(z)
+        return inputs, outputs
+
+
 class _BatchContext:
     """Everything one update needs about one batch at the current parameters ``w``."""
 
     def __init__(self):
-        self.num_fvp = 0
+        self.num_fvp = 0  # vectors multiplied by the Fisher
+        self.num_fvp_calls = 0  # evaluations of the Fisher product (a block of rows counts once)
         self.last_surrogate = None  # (scaled, raw) surrogates at the last evaluated point
 
 
@@ -89,6 +158,17 @@ class TrustRegionUpdaterBase:
     commensurate for NCR-PG's ``lambda`` (the simplex QP is not scale-invariant across heads).
     The batch must hold *sampled* actions: a ``ProbabilisticActor`` returns the mode unless its
     ``default_interaction_type`` or ``set_exploration_type`` says RANDOM (collectors set it).
+
+    Fisher products (Eq. 5). When every trainable parameter is the weight or bias of a plain
+    ``nn.Linear`` (the MLP actors of this package), the per-sample score Jacobian is used in closed
+    form (:class:`~dsmop_torchrl.objectives.functional.LinearScoreJacobian`): all head gradients in
+    one product, and the score Fisher on a whole block of vectors per matmul, with about half the
+    arithmetic of autograd's double-backward product. Each update first checks it against autograd
+    (one backward pass with a fixed random weighting); where it does not apply (other parameters,
+    such as a state-independent log-std; samples that interact, such as batch norm) autograd does
+    the products, one vector at a time. ``closed_form=False`` forces autograd. ``fisher="kl"``
+    always uses autograd for the Fisher. The diagnostics ``fisher_closed_form`` say which ran,
+    ``num_fvp`` counts vectors multiplied and ``num_fvp_calls`` product evaluations (a block once).
     """
 
     _KL_SAMPLES = 16  # actions per state for the Monte Carlo KL of distributions without closed form
@@ -123,6 +203,7 @@ class TrustRegionUpdaterBase:
         line_search_decay: float = 0.5,
         accept_ratio: float = 0.0,
         normalize_advantage: bool = True,
+        closed_form: bool = True,
     ):
         if not hasattr(actor, "get_dist"):
             raise TypeError(
@@ -157,6 +238,9 @@ class TrustRegionUpdaterBase:
             raise ValueError("actor has no parameters that require grad")
         self._param_names = [name for name, _ in named]
         self._params = [p for _, p in named]
+        # actors made of nn.Linear layers get Eq. 5 in closed form (checked against autograd per update)
+        self.closed_form = bool(closed_form)
+        self._linear_layout = _LinearLayout.of(self._dist_of, self._param_names) if self.closed_form else None
         self.tensor_keys = self.default_keys()
         self.num_calls = 0
         self.num_accepted = 0
@@ -274,35 +358,76 @@ class TrustRegionUpdaterBase:
                 ctx.kl_old_log_prob = _per_sample(ctx.old_dist.log_prob(ctx.kl_actions), num_samples, 1)
 
         flat = ctx.flat0.clone().requires_grad_(True)
-        dist = self._distribution(flat, ctx.td_in)
+        capture = _LinearCapture(self._linear_layout) if self._linear_layout is not None else None
+        if capture is None:
+            dist = self._distribution(flat, ctx.td_in)
+        else:
+            with capture:
+                dist = self._distribution(flat, ctx.td_in)
         log_prob = _per_sample(dist.log_prob(ctx.action), num_samples)
         ratio = torch.exp(log_prob - ctx.behaviour_log_prob)
         ctx.surrogate0 = (ratio.detach()[:, None] * ctx.advantage).mean(0)
         ctx.raw_surrogate0 = (ratio.detach()[:, None] * ctx.raw_advantage).mean(0)
         weights = ratio.detach()[:, None] * ctx.advantage / num_samples  # grad f_i = J^T weights_i
-        ctx.grads = torch.stack(
-            [torch.autograd.grad(log_prob, flat, w, retain_graph=True)[0] for w in weights.unbind(1)]
-        )
-        ctx.finite = bool(
-            torch.isfinite(ctx.grads).all()
-            and torch.isfinite(ctx.surrogate0).all()
-            and torch.isfinite(log_prob.detach()).all()
-        )
+        ctx.finite = bool(torch.isfinite(ctx.surrogate0).all() and torch.isfinite(log_prob.detach()).all())
+        ctx.jacobian = None
+        if ctx.finite and capture is not None:
+            ctx.jacobian = self._closed_form_jacobian(capture, log_prob, flat, num_samples)
+        if ctx.jacobian is not None:  # all heads in one closed-form product
+            ctx.grads = ctx.jacobian.vjp(weights)
+        else:
+            ctx.grads = torch.stack(
+                [torch.autograd.grad(log_prob, flat, w, retain_graph=True)[0] for w in weights.unbind(1)]
+            )
+        ctx.finite = ctx.finite and bool(torch.isfinite(ctx.grads).all())
         ctx.mvp = None
         if not ctx.finite:  # the caller skips the step; no Fisher graph needed
             return ctx
-        if self.fisher == "score":
+        if self.fisher == "score" and ctx.jacobian is not None:
+            fvp = ctx.jacobian.fisher_product(self.cg_damping)
+        elif self.fisher == "score":
             fvp = make_fisher_vector_product(log_prob, flat, kind="score", damping=self.cg_damping)
         else:
             kl = _per_sample(torch.distributions.kl_divergence(ctx.old_dist, dist), num_samples)
             fvp = make_fisher_vector_product(kl, flat, kind="kl", damping=self.cg_damping)
 
-        def counted_fvp(v: Tensor) -> Tensor:
-            ctx.num_fvp += 1
+        def counted_fvp(v: Tensor) -> Tensor:  # v [n] or a block [c, n] of rows
+            ctx.num_fvp += 1 if v.ndim == 1 else v.shape[0]
+            ctx.num_fvp_calls += 1
             return fvp(v).detach()
 
         ctx.mvp = counted_fvp
         return ctx
+
+    def _closed_form_jacobian(
+        self, capture: "_LinearCapture", log_prob: Tensor, flat: Tensor, num_samples: int
+    ) -> LinearScoreJacobian | None:
+        """The per-sample score Jacobian from the captured ``nn.Linear`` inputs, or ``None`` (use autograd).
+
+        ``None`` unless every captured layer ran once on a ``[N, in]`` input and the closed form's
+        ``J^T u`` agrees with autograd's for a fixed random ``u`` on every parameter tensor: that
+        rules out samples that influence each other (batch statistics) and parameters used outside
+        their layer. The check costs one backward pass.
+        """
+        inputs, outputs = capture.result(num_samples)
+        if inputs is None:
+            return None
+        grads = torch.autograd.grad(
+            log_prob, outputs, torch.ones_like(log_prob), retain_graph=True, allow_unused=True
+        )
+        deltas = [torch.zeros_like(z) if g is None else g for z, g in zip(outputs, grads)]
+        jacobian = LinearScoreJacobian([h.detach() for h in inputs], [d.detach() for d in deltas],
+                                       self._linear_layout.segments)
+        generator = torch.Generator(device=log_prob.device).manual_seed(0)  # leaves the global RNG alone
+        probe = torch.rand(num_samples, generator=generator, device=log_prob.device, dtype=log_prob.dtype) + 0.5
+        (expected,) = torch.autograd.grad(log_prob, flat, probe, retain_graph=True)
+        closed = jacobian.vjp(probe)
+        tol = max(1e-8, 1e4 * torch.finfo(log_prob.dtype).eps)  # 1.2e-3 in float32
+        scale = float(expected.norm()) / max(1, len(jacobian.sizes))
+        for e, c in zip(expected.split(jacobian.sizes), closed.split(jacobian.sizes)):
+            if not float((e - c).norm()) <= tol * (float(e.norm()) + 1e-3 * scale):
+                return None
+        return jacobian
 
     # ------------------------------------------------------------------ evaluation, line search
     def _mean_kl(self, ctx: _BatchContext, dist: torch.distributions.Distribution) -> Tensor:
@@ -385,6 +510,8 @@ class TrustRegionUpdaterBase:
             "cg_residual": 0.0,
             "cg_iterations": 0,
             "num_fvp": 0,
+            "num_fvp_calls": 0,
+            "fisher_closed_form": False,
             "line_search_steps": 0,
             "accepted": False,
             "skip_reason": int(SkipReason.OK),
@@ -401,6 +528,8 @@ class TrustRegionUpdaterBase:
             self.num_accepted += 1
         if ctx is not None:
             out["num_fvp"] = ctx.num_fvp
+            out["num_fvp_calls"] = ctx.num_fvp_calls
+            out["fisher_closed_form"] = getattr(ctx, "jacobian", None) is not None and self.fisher == "score"
         return TensorDict(
             {k: torch.as_tensor(v).detach().clone() for k, v in out.items()}, batch_size=[]
         )
@@ -424,12 +553,15 @@ class NaturalGradientUpdater(TrustRegionUpdaterBase):
         line_search_steps, line_search_decay, accept_ratio: see
             :func:`~dsmop_torchrl.objectives.functional.backtracking_line_search`.
         normalize_advantage: standardise the advantage over the batch (mean 0, std 1).
+        closed_form: use the closed-form score Jacobian of ``nn.Linear`` actors where it applies
+            (see :class:`TrustRegionUpdaterBase`); ``False`` forces autograd products.
 
     ``update(batch)`` returns a TensorDict of diagnostics: ``kl``, ``step_size`` (``beta`` times the
     accepted fraction), ``expected_improvement``, ``target_improvement`` (sign-adjusted, scaled-advantage
     units), ``head_improvement`` ``[1]`` (raw change of ``E[ratio * A]``), ``grad_norm``,
-    ``cg_residual``, ``cg_iterations``, ``num_fvp``, ``line_search_steps``, ``accepted``,
-    ``skip_reason`` (:class:`SkipReason`).
+    ``cg_residual``, ``cg_iterations``, ``num_fvp`` (vectors multiplied by the Fisher),
+    ``num_fvp_calls`` (product evaluations), ``fisher_closed_form``, ``line_search_steps``,
+    ``accepted``, ``skip_reason`` (:class:`SkipReason`).
 
     Example:
         >>> import torch
