@@ -436,6 +436,76 @@ def test_failed_line_search_zero_gradient_and_degenerate_fisher_keep_params(monk
     assert updater.state_dict() == {"num_calls": 2, "num_accepted": 0, "num_rectified": 0}
 
 
+def test_integer_actions_and_misshaped_log_probs_raise_naming_the_key():
+    """Issue 13's probes: these gave an accepted step before; now a ValueError before any work."""
+    gaussian = _gaussian_actor(seed=22)
+    batch = _batch(gaussian, seed=23)
+    truncated = batch.clone()
+    truncated["action"] = truncated["action"].round().long()
+    before = _params(gaussian)
+    for update in (NCRPGUpdater(gaussian), lambda b: NCRPGUpdater(gaussian)(b, rectify=0),
+                   NaturalGradientUpdater(gaussian, advantage_head=0)):
+        with pytest.raises(ValueError, match="action at key 'action' has dtype torch.int64.*continuous"):
+            update(truncated)
+    categorical = _linear_actor(seed=24)
+    batch = _batch(categorical, seed=25)
+    wide = batch.clone()
+    wide["action_log_prob"] = torch.stack([wide["action_log_prob"]] * 2, -1)  # [N, 2] where [N] is expected
+    with pytest.raises(ValueError, match=r"sample_log_prob at key 'action_log_prob' has shape \(512, 2\)"):
+        NCRPGUpdater(categorical)(wide)
+    integer = batch.clone()
+    integer["action_log_prob"] = integer["action_log_prob"].long()
+    with pytest.raises(ValueError, match="sample_log_prob at key 'action_log_prob' must be a float"):
+        NCRPGUpdater(categorical)(integer)
+    pairs = batch.clone()
+    pairs["action"] = torch.stack([pairs["action"]] * 2, -1)  # two indices per sample for a Categorical
+    with pytest.raises(ValueError, match=r"action at key 'action'.*shape \(512, 2\)"):
+        NaturalGradientUpdater(categorical, advantage_head=1)(pairs)
+    renamed = batch.clone().rename_key_("action", "act")
+    renamed["act"] = renamed["act"].float()[:, None]  # the message names the renamed key
+    updater = NCRPGUpdater(categorical)
+    updater.set_keys(action="act")
+    with pytest.raises(ValueError, match="action at key 'act'"):
+        updater(renamed)
+    assert torch.equal(_params(gaussian), before)
+    # what is right stays accepted: integer indices for a Categorical, float actions with per-dimension
+    # log-probs [N, 2] for a Normal without Independent (both are the batches of the other tests)
+    assert bool(NCRPGUpdater(categorical)(batch)["accepted"])
+    assert bool(NCRPGUpdater(gaussian)(_batch(gaussian, seed=26))["accepted"])
+
+
+@pytest.mark.parametrize(
+    "setting, value",
+    [
+        ("cg_damping", float("nan")),
+        ("cg_damping", -0.1),
+        ("cg_damping", float("inf")),
+        ("max_kl", 0.0),
+        ("max_kl", -0.01),
+        ("max_kl", float("nan")),
+        ("max_kl", float("inf")),
+        ("cg_iters", 0),
+        ("cg_iters", 2.5),
+        ("cg_iters", True),
+        ("cg_tol", float("nan")),
+        ("cg_tol", -1e-10),
+        ("accept_ratio", float("nan")),
+    ],
+)
+def test_bad_trust_region_settings_raise_at_construction_naming_the_argument(setting, value):
+    actor = _linear_actor()
+    for cls in (NCRPGUpdater, NaturalGradientUpdater):
+        with pytest.raises(ValueError, match=f"^{setting} must be"):
+            cls(actor, **{setting: value})
+
+
+def test_bad_ncr_regularisers_raise_at_construction():
+    actor = _linear_actor()
+    for psi in ({"psi1": float("nan")}, {"psi2": float("nan")}, {"psi2": -0.1}, {"psi1": 0.0, "psi2": 0.0}):
+        with pytest.raises(ValueError, match="psi1 >= 0, psi2 >= 0"):
+            NCRPGUpdater(actor, **psi)
+
+
 # ---------------------------------------------------------------------------------------------
 # keys, shapes, state
 # ---------------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """NCR-PG with constraint rectification: the DSR-MOPO policy step (paper Eq. 3-10)."""
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -120,8 +121,9 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         self.xi = torch.ones(num_objectives) if xi is None else torch.as_tensor(xi, dtype=torch.get_default_dtype())
         if self.xi.shape != (num_objectives,) or not bool((self.xi > 0).all()):
             raise ValueError(f"xi must hold {num_objectives} positive weights (one per objective head), got {xi}")
-        if psi1 < 0 or psi2 < 0 or psi1 == psi2 == 0:
-            raise ValueError(f"need psi1 >= 0, psi2 >= 0, not both zero; got psi1={psi1}, psi2={psi2}")
+        finite = all(math.isfinite(float(psi)) for psi in (psi1, psi2))
+        if not finite or psi1 < 0 or psi2 < 0 or psi1 == psi2 == 0:
+            raise ValueError(f"need finite psi1 >= 0, psi2 >= 0, not both zero; got psi1={psi1}, psi2={psi2}")
         self.psi1 = float(psi1)
         self.psi2 = float(psi2)
         self.num_rectified = 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import enum
 import math
+import numbers
 from dataclasses import dataclass, fields
 from typing import Sequence
 
@@ -58,6 +59,11 @@ class _DistributionOf(nn.Module):
 
     def forward(self, td: TensorDictBase) -> torch.distributions.Distribution:
         return self.actor.get_dist(td.copy())  # shallow copy: the actor's writes stay off the batch
+
+
+def _is_real(value) -> bool:
+    """A real number (not a bool, not NaN); infinities pass (callers bound them)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and not math.isnan(value)
 
 
 def _per_sample(values: Tensor, num_samples: int, sample_dims: int = 0) -> Tensor:
@@ -158,6 +164,9 @@ class TrustRegionUpdaterBase:
     commensurate for NCR-PG's ``lambda`` (the simplex QP is not scale-invariant across heads).
     The batch must hold *sampled* actions: a ``ProbabilisticActor`` returns the mode unless its
     ``default_interaction_type`` or ``set_exploration_type`` says RANDOM (collectors set it).
+    Actions and behaviour log-probabilities are checked against the actor's distribution (integer
+    actions for a continuous distribution, or a log-probability shaped neither ``[N]`` nor like the
+    distribution's own, raise ``ValueError`` naming the key).
 
     Fisher products (Eq. 5). When every trainable parameter is the weight or bias of a plain
     ``nn.Linear`` (the MLP actors of this package), the per-sample score Jacobian is used in closed
@@ -209,12 +218,16 @@ class TrustRegionUpdaterBase:
             raise TypeError(
                 f"actor must be a tensordict.nn probabilistic module with get_dist(), got {type(actor).__name__}"
             )
-        if not max_kl > 0:
-            raise ValueError(f"max_kl must be > 0, got {max_kl}")
-        if cg_iters < 1:
-            raise ValueError(f"cg_iters must be >= 1, got {cg_iters}")
-        if cg_damping < 0:
-            raise ValueError(f"cg_damping must be >= 0, got {cg_damping}")
+        if not (_is_real(max_kl) and 0 < max_kl < math.inf):
+            raise ValueError(f"max_kl must be a finite number > 0, got {max_kl!r}")
+        if not (isinstance(cg_iters, numbers.Integral) and not isinstance(cg_iters, bool) and cg_iters >= 1):
+            raise ValueError(f"cg_iters must be an integer >= 1, got {cg_iters!r}")
+        if not (_is_real(cg_damping) and 0 <= cg_damping < math.inf):
+            raise ValueError(f"cg_damping must be a finite number >= 0, got {cg_damping!r}")
+        if not (_is_real(cg_tol) and 0 <= cg_tol < math.inf):
+            raise ValueError(f"cg_tol must be a finite number >= 0, got {cg_tol!r}")
+        if not (_is_real(accept_ratio) and 0 <= accept_ratio < math.inf):
+            raise ValueError(f"accept_ratio must be a finite number >= 0, got {accept_ratio!r}")
         if fisher not in ("score", "kl"):
             raise ValueError(f"fisher must be 'score' (Eq. 5) or 'kl' (KL Hessian), got {fisher!r}")
         if line_search_steps < 1 or not 0 < line_search_decay < 1:
@@ -329,9 +342,13 @@ class TrustRegionUpdaterBase:
         ctx.num_samples = num_samples
         ctx.td_in = batch.select(*self.actor.in_keys).detach()  # the graph starts at the actor's parameters
         ctx.action = self._read(batch, self.tensor_keys.action, "action")
-        ctx.behaviour_log_prob = _per_sample(
-            self._read(batch, self.tensor_keys.sample_log_prob, "sample_log_prob").detach(), num_samples
-        )
+        stored_log_prob = self._read(batch, self.tensor_keys.sample_log_prob, "sample_log_prob").detach()
+        if not torch.is_floating_point(stored_log_prob):
+            raise ValueError(
+                f"sample_log_prob at key {self.tensor_keys.sample_log_prob!r} must be a float tensor, "
+                f"got dtype {stored_log_prob.dtype}"
+            )
+        ctx.behaviour_log_prob = _per_sample(stored_log_prob, num_samples)
         advantage = self._read(batch, self.tensor_keys.advantage, "advantage").detach()
         ctx.raw_advantage = self._select_advantages(advantage, heads, num_samples).to(ctx.behaviour_log_prob.dtype)
         ctx.advantage = ctx.raw_advantage
@@ -343,6 +360,7 @@ class TrustRegionUpdaterBase:
         ctx.flat0 = self._flat_params()
         with torch.no_grad():
             ctx.old_dist = self._distribution(ctx.flat0, ctx.td_in)
+            self._check_action_and_log_prob(ctx.old_dist, ctx.action, stored_log_prob, num_samples)
         ctx.analytic_kl = True
         try:
             torch.distributions.kl_divergence(ctx.old_dist, ctx.old_dist)
@@ -398,6 +416,42 @@ class TrustRegionUpdaterBase:
 
         ctx.mvp = counted_fvp
         return ctx
+
+    def _check_action_and_log_prob(
+        self, dist: torch.distributions.Distribution, action: Tensor, stored_log_prob: Tensor, num_samples: int
+    ) -> None:
+        """Refuses actions or behaviour log-probabilities that would give a silently wrong surrogate."""
+        action_key, log_prob_key = self.tensor_keys.action, self.tensor_keys.sample_log_prob
+        try:
+            discrete = bool(dist.support.is_discrete)
+        except Exception:  # support undeclared (or broken: torchrl 0.11's TanhNormal.support raises TypeError)
+            discrete = False if dist.has_rsample else None  # reparametrised samples are continuous
+        if discrete is False and not torch.is_floating_point(action):
+            raise ValueError(
+                f"action at key {action_key!r} has dtype {action.dtype}, but {type(dist).__name__} is a continuous "
+                "distribution: store the sampled float actions (an integer cast truncates them)"
+            )
+        try:
+            log_prob = dist.log_prob(action)
+        except (RuntimeError, ValueError) as error:
+            raise ValueError(
+                f"action at key {action_key!r} (shape {tuple(action.shape)}, dtype {action.dtype}) does not fit "
+                f"{type(dist).__name__} (batch shape {tuple(dist.batch_shape)}, event shape "
+                f"{tuple(dist.event_shape)}): {error}"
+            ) from error
+        if log_prob.ndim == 0 or log_prob.shape[0] != num_samples or log_prob.shape != dist.batch_shape:
+            raise ValueError(
+                f"action at key {action_key!r} has shape {tuple(action.shape)}: {type(dist).__name__} gives "
+                f"log-probabilities of shape {tuple(log_prob.shape)}, expected its batch shape "
+                f"{tuple(dist.batch_shape)} (one action of event shape {tuple(dist.event_shape)} per sample)"
+            )
+        if stored_log_prob.shape not in (torch.Size([num_samples]), log_prob.shape):
+            expected = {(num_samples,), tuple(log_prob.shape)}
+            raise ValueError(
+                f"sample_log_prob at key {log_prob_key!r} has shape {tuple(stored_log_prob.shape)}; expected "
+                f"{' or '.join(str(s) for s in sorted(expected))}: one behaviour log-probability per sample "
+                f"(or per action dimension, as the distribution gives them)"
+            )
 
     def _closed_form_jacobian(
         self, capture: "_LinearCapture", log_prob: Tensor, flat: Tensor, num_samples: int
