@@ -6,7 +6,7 @@
     python recipes/merge_baselines.py algo=sac_lag      # SAC-Lagrangian
     python recipes/merge_baselines.py algo=crpo         # CRPO
     python recipes/merge_baselines.py algo=npg          # NPG (TRPO), Table II's "Baseline (NPG)"
-    python recipes/merge_baselines.py algo=ppo_lag resume=runs/ppo_lag/seed0   # continue a killed run
+    python recipes/merge_baselines.py algo=ppo_lag resume=outputs/ppo_lag/seed0   # continue a killed run, in its directory
 
 Same env, transform, frames per epoch, epochs, collectors, per-epoch seeding, metric names,
 checkpoint format and final evaluation as recipes/merge_dsmop.py. One epoch: collect -> the agent's

@@ -3,7 +3,7 @@
     python recipes/merge_dsmop.py                                   # the paper's setup (250 epochs)
     python recipes/merge_dsmop.py algo=dsmop_no_jepa                # ablation: w/o DC-JEPA
     python recipes/merge_dsmop.py algo=dsmop_no_dsrmopo             # ablation: w/o DSR-MOPO
-    python recipes/merge_dsmop.py resume=runs/dsmop/seed0           # continue a killed run
+    python recipes/merge_dsmop.py resume=outputs/dsmop/seed0        # continue a killed run, in its directory
     python recipes/merge_dsmop.py epochs=2 collector.frames_per_epoch=256 eval.episodes=2 logger.backend=none
 
 One epoch follows the paper's three stages (Sec. III-A, Fig. 1):

@@ -31,7 +31,8 @@ from dsmop_torchrl.checkpoint import (
     ACTOR_FORMAT, ACTOR_NAME, CHECKPOINT_NAME, load_checkpoint, save_run_checkpoint, set_rng_state,
 )
 from dsmop_torchrl.train.checkpoint import check_resume_compatible
-from dsmop_torchrl.train.config import ConfigError, check_output_dir, resolve_workers
+from dsmop_torchrl.train.config import ConfigError, resolve_workers
+from dsmop_torchrl.train.outputs import prepare_output_dir, resolve_output_dir
 from dsmop_torchrl.train.metrics import episode_metrics
 from dsmop_torchrl.train.run_logger import RunLogger
 
@@ -39,22 +40,31 @@ ACTOR_BUILDER = "dsmop_torchrl.modules:make_actor"
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-def prepare(cfg, validate: Callable) -> tuple[dict, Path, dict | None]:
+def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tuple[dict, Path, dict | None]:
     """``(config dict, output dir, checkpoint to resume or None)``; a config error exits with status 2.
-    On resume the config wins or the run refuses
-    (:func:`~dsmop_torchrl.train.checkpoint.check_resume_compatible`)."""
+
+    Everything is checked before any work: the config (``validate``), the run directory
+    (:mod:`dsmop_torchrl.train.outputs`: an existing run is refused unless ``resume=`` or
+    ``overwrite=true``; ``resume=`` writes only into the resumed run's directory), the checkpoint
+    and its config (:func:`~dsmop_torchrl.train.checkpoint.check_resume_compatible`: the config
+    wins or the run refuses). Only then does ``overwrite=true`` delete the previous run's files.
+    ``output_dir_given``: see :func:`~dsmop_torchrl.train.outputs.resolve_output_dir`."""
     try:
         c = validate(cfg)
-        out = check_output_dir(c["output_dir"])
-        ckpt = load_checkpoint(c["resume"]) if c["resume"] else None
-        if ckpt is not None:
+        out, resume = resolve_output_dir(c, output_dir_given)
+        ckpt = None
+        if resume is not None:
+            ckpt = load_checkpoint(resume)
             if ckpt["format"] == ACTOR_FORMAT:
-                raise ValueError(f"{c['resume']}: an actor-only export holds no training state; resume= needs the "
+                raise ValueError(f"{resume}: an actor-only export holds no training state; resume= needs the "
                                  f"run's {CHECKPOINT_NAME}")
             check_resume_compatible(ckpt["config"], c)
+        out = prepare_output_dir(out, overwrite=c.get("overwrite", False))
     except (ConfigError, FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    if ckpt is not None:
+        print(f"resuming {resume} (epoch {ckpt['epoch']}) in {out}", file=sys.stderr)
     return c, out, ckpt
 
 

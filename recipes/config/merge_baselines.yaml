@@ -10,8 +10,9 @@ defaults:
 # | npg (TRPO on the scalar utility: Table II's "Baseline (NPG)")
 algo: ppo
 seed: 0                      # training seeds must stay below 1000 (evaluation seeds start at 1e9)
-output_dir: runs/${algo}/seed${seed}
-resume: null                 # path of a checkpoint (or a run directory) to continue
+output_dir: outputs/${algo}/seed${seed}   # gitignored; a directory holding a run is refused (see overwrite)
+resume: null                 # a run directory (or its checkpoint.pt) to continue, in that directory
+overwrite: false             # true: replace the run already in output_dir
 epochs: 250                  # [paper]
 device: cpu
 

@@ -1,0 +1,139 @@
+"""Where a run writes (dsmop_torchrl.train.outputs) and what resume= may change, through both recipes
+at tiny budgets: an existing run is refused unless resume= or overwrite=true, resume= writes only
+into the resumed directory, a changed cost limit on resume is refused, and a default run leaves
+`git status` clean."""
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+from recipe_helpers import ROOT, metrics
+
+from dsmop_torchrl.train.config import ConfigError
+from dsmop_torchrl.train.outputs import resolve_output_dir
+
+DSMOP = ROOT / "recipes" / "merge_dsmop.py"
+BASELINES = ROOT / "recipes" / "merge_baselines.py"
+TINY = {
+    DSMOP: ["epochs=1", "collector.frames_per_epoch=64", "collector.workers=1", "logger.backend=none",
+            "logger.video=false", "progress=false", "model.critic_hidden=[32]", "model.latent_dim=16",
+            "critic.k_v=1", "eval.run=false"],
+    BASELINES: ["algo=ppo_lag", "epochs=1", "collector.frames_per_epoch=64", "collector.workers=1",
+                "logger.backend=none", "logger.video=false", "progress=false", "model.critic_hidden=[32]",
+                "model.latent_dim=16", "model.head_hidden=[]", "critic.epochs=1", "ppo.epochs=1", "eval.run=false"],
+}
+NAMES = {DSMOP: "dsmop", BASELINES: "ppo_lag"}
+
+
+def run(recipe, args, cwd, check=True, timeout=300):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_SILENT": "true"}
+    proc = subprocess.run([sys.executable, str(recipe), *TINY[recipe], *args], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=cwd)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"recipe failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def _files(root):
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+
+
+@pytest.mark.parametrize("recipe", [DSMOP, BASELINES], ids=["merge_dsmop", "merge_baselines"])
+def test_existing_run_resume_and_overwrite(tmp_path, recipe):
+    """In a scratch working directory: the default output_dir, refusals, resume=, overwrite=true."""
+    run_dir = tmp_path / "outputs" / NAMES[recipe] / "seed0"
+    run(recipe, [], cwd=tmp_path)  # the default output_dir, relative to the working directory
+    assert [r["epoch"] for r in metrics(run_dir)] == [0]
+    assert {"checkpoint.pt", "actor.pt", "metrics.jsonl"} <= set(_files(run_dir))
+
+    # the same command again: refused before any work, the run untouched
+    before = (run_dir / "metrics.jsonl").read_text()
+    proc = run(recipe, ["epochs=2"], cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and "already holds a run" in proc.stderr and "resume=" in proc.stderr
+    assert "overwrite=true" in proc.stderr and (run_dir / "metrics.jsonl").read_text() == before
+
+    # resume= without output_dir continues in the resumed directory and writes nowhere else
+    elsewhere = tmp_path / "elsewhere"
+    shutil.move(run_dir, elsewhere)
+    run(recipe, ["epochs=2", f"resume={elsewhere}"], cwd=tmp_path)
+    assert [r["epoch"] for r in metrics(elsewhere)] == [0, 1]
+    assert not run_dir.exists()
+    # resume= with an output_dir naming another directory: refused
+    proc = run(recipe, ["epochs=3", f"resume={elsewhere}", f"output_dir={tmp_path / 'other'}"], cwd=tmp_path,
+               check=False)
+    assert proc.returncode == 2 and "resume= continues the run in its own directory" in proc.stderr
+    assert not (tmp_path / "other").exists() and len(metrics(elsewhere)) == 2
+    # resume= and overwrite=true together: refused
+    proc = run(recipe, ["epochs=3", f"resume={elsewhere}", "overwrite=true"], cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and "give only one of them" in proc.stderr
+
+    # overwrite=true replaces the run
+    run(recipe, [f"output_dir={elsewhere}", "overwrite=true", "seed=1"], cwd=tmp_path)
+    rows = metrics(elsewhere)
+    assert [r["epoch"] for r in rows] == [0] and rows[0]["seed"] == 1
+
+
+@pytest.mark.parametrize("recipe", [DSMOP, BASELINES], ids=["merge_dsmop", "merge_baselines"])
+def test_resume_with_a_changed_cost_limit_is_refused(tmp_path, recipe):
+    """The config wins or the run refuses: a resumed run would keep the checkpoint's learned state
+    (multiplier, critics) trained against the old limit, so a new limit is refused, naming the key."""
+    out = tmp_path / "run"
+    run(recipe, [f"output_dir={out}"], cwd=tmp_path)
+    before = (out / "checkpoint.pt").read_bytes()
+    proc = run(recipe, ["epochs=2", f"resume={out}", "constraint.cost_limit=0.5", "constraint.tolerance=0.2"],
+               cwd=tmp_path, check=False)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "constraint.cost_limit: checkpoint 0.2 vs now 0.5" in proc.stderr
+    assert "constraint.tolerance: checkpoint 0.05 vs now 0.2" in proc.stderr
+    assert (out / "checkpoint.pt").read_bytes() == before and len(metrics(out)) == 1
+    # settings that do not shape the learned state may change
+    run(recipe, ["epochs=2", f"resume={out}", "checkpoint.every=5", "progress=false"], cwd=tmp_path)
+    assert [r["epoch"] for r in metrics(out)] == [0, 1]
+
+
+def test_resolve_output_dir_rules(tmp_path):
+    base = {"output_dir": str(tmp_path / "run"), "resume": None, "overwrite": False}
+    assert resolve_output_dir(dict(base), False) == (tmp_path / "run", None)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "metrics.jsonl").write_text("{}\n")
+    with pytest.raises(ConfigError, match="already holds a run"):
+        resolve_output_dir(dict(base), False)
+    assert resolve_output_dir({**base, "overwrite": True}, True)[1] is None
+    with pytest.raises(ConfigError, match="overwrite must be true or false"):
+        resolve_output_dir({**base, "overwrite": "yes"}, False)
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        resolve_output_dir({**base, "resume": str(tmp_path / "run")}, False)  # no checkpoint.pt there
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")
+    c = {**base, "output_dir": "outputs/dsmop/seed0", "resume": str(tmp_path / "run" / "checkpoint.pt")}
+    assert resolve_output_dir(c, False) == (tmp_path / "run", tmp_path / "run" / "checkpoint.pt")
+    assert c["output_dir"] == str(tmp_path / "run")  # the config (and so the logs) say where it writes
+    with pytest.raises(ConfigError, match="names another"):
+        resolve_output_dir({**c, "output_dir": str(tmp_path / "x")}, True)
+
+
+def test_a_default_run_leaves_git_status_clean():
+    """`bash scripts/train.sh` at a tiny budget (default output_dir, every writer on: csv logger,
+    video, final evaluation) from the repository root writes only to ignored paths."""
+    if not (ROOT / ".git").exists() or shutil.which("git") is None:
+        pytest.skip("not a git checkout")
+
+    def status():
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=ROOT,
+                             capture_output=True, text=True, check=True).stdout
+        return set(out.splitlines())
+
+    seed = 997  # a seed no real run uses: its default directory is outputs/dsmop/seed997
+    run_dir = ROOT / "outputs" / "dsmop" / f"seed{seed}"
+    shutil.rmtree(run_dir, ignore_errors=True)
+    before = status()
+    try:
+        run(DSMOP, [f"seed={seed}", "logger.backend=csv", "logger.video=true", "eval.run=true", "eval.episodes=1",
+                    "eval.levels=[high]", "eval.workers=1"], cwd=ROOT)
+        assert (run_dir / "results.json").is_file() and (run_dir / "eval_episode.gif").is_file()
+        new = status() - before
+        assert not new, f"the run wrote tracked or unignored paths: {sorted(new)}"
+        ignored = subprocess.run(["git", "check-ignore", "-q", str(run_dir.relative_to(ROOT))], cwd=ROOT)
+        assert ignored.returncode == 0
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
