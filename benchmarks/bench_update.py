@@ -4,20 +4,27 @@ All methods see the same batch and the same actor (obs 7x5 flattened = 35 featur
 5 discrete actions, batch 2048 by default) in one process, so the ratios are measured side by side.
 
 What is measured:
-- time: median wall time of ``--repeats`` updates after one warm-up, one CPU thread; the actor's
-  parameters are restored before every update (outside the timed region).
+- time: the methods run interleaved, one update each per round, for ``--repeats`` rounds after one
+  warm-up round, one CPU thread; the actor's parameters are restored before every update (outside
+  the timed region). The table gives each method's median; the NCR-PG / NPG ratio is the median of
+  the per-round ratios, which a load change on a shared machine moves little (both updates of a
+  round see about the same load).
+- Fisher products: ``num_fvp`` (vectors multiplied by the Fisher) and ``num_fvp_calls`` (product
+  evaluations; NCR-PG multiplies its m = 3 CG rows as one [3, n] block per iteration).
+- Fisher path: the closed-form score Jacobian of the actor's ``nn.Linear`` layers (the default where
+  it applies) or autograd products (``closed_form=False``, one vector at a time, as before batching),
+  both timed, so each NCR-PG / NPG ratio compares two updates on the same path.
 - peak memory: peak of the running sum of tensor allocations minus frees made by torch's CPU
   allocator during one update, from ``torch.profiler.profile(profile_memory=True)`` events sorted by
   time, relative to the start of the update. Python objects and allocator caching are not counted,
   and temporaries allocated and freed inside one aten op are netted out.
-- Fisher-vector products (FVP) and line-search evaluations (forward passes), as reported by the
-  updaters' diagnostics.
+- line-search evaluations (forward passes), as reported by the updaters' diagnostics.
 
 PPO is ``torchrl.objectives.ClipPPOLoss`` (actor loss only, no critic, no entropy bonus: the other
 updaters do not train a value either) with Adam (lr 3e-4), run two ways: one full-batch step, and
 10 epochs x 4 minibatches of 512 (40 steps).
 
-Usage: ``OMP_NUM_THREADS=1 python benchmarks/bench_update.py [--batch 2048] [--repeats 5]``
+Usage: ``OMP_NUM_THREADS=1 python benchmarks/bench_update.py [--batch 2048] [--hidden 256] [--repeats 7]``
 """
 from __future__ import annotations
 
@@ -98,7 +105,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--batch", type=int, default=2048)
     parser.add_argument("--hidden", type=int, default=256)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--cg-iters", type=int, default=10)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -107,50 +114,84 @@ def main() -> None:
     actor = make_actor(obs_dim, num_actions, args.hidden)
     batch = make_batch(actor, args.batch, obs_dim)
     initial = {k: v.clone() for k, v in actor.state_dict().items()}
-    ncr = NCRPGUpdater(actor, max_kl=0.01, psi2=0.01, cg_iters=args.cg_iters)
-    npg = NaturalGradientUpdater(actor, advantage_head=0, max_kl=0.01, cg_iters=args.cg_iters)
+    common = dict(max_kl=0.01, cg_iters=args.cg_iters)
+    ncr = NCRPGUpdater(actor, psi2=0.01, **common)
+    npg = NaturalGradientUpdater(actor, advantage_head=0, **common)
+    ncr_autograd = NCRPGUpdater(actor, psi2=0.01, closed_form=False, **common)
+    npg_autograd = NaturalGradientUpdater(actor, advantage_head=0, closed_form=False, **common)
 
     def as_dict(info):
-        return {"num_fvp": int(info["num_fvp"]), "line_search_steps": int(info["line_search_steps"]),
-                "accepted": bool(info["accepted"])}
+        return {
+            "num_fvp": int(info["num_fvp"]),
+            "num_fvp_calls": int(info["num_fvp_calls"]),
+            "closed_form": bool(info["fisher_closed_form"]),
+            "line_search_steps": int(info["line_search_steps"]),
+            "accepted": bool(info["accepted"]),
+        }
 
     methods = {
         "NCR-PG, 3 objectives (Eq. 8-9)": lambda: as_dict(ncr(batch)),
         "NCR-PG rectification (Eq. 10)": lambda: as_dict(ncr(batch, rectify=0)),
         "NPG/TRPO, 1 head": lambda: as_dict(npg(batch)),
+        "NCR-PG, 3 objectives, autograd Fisher": lambda: as_dict(ncr_autograd(batch)),
+        "NPG/TRPO, 1 head, autograd Fisher": lambda: as_dict(npg_autograd(batch)),
         "PPO, 1 full-batch step": lambda: ppo_update(actor, batch, 1, 1),
         "PPO, 10 epochs x 4 minibatches": lambda: ppo_update(actor, batch, 10, 4),
     }
-    results = {}
-    for name, fn in methods.items():
-        actor.load_state_dict(initial)
-        info = fn()  # warm-up
-        times = []
-        for _ in range(args.repeats):
+    infos = {}
+    times = {name: [] for name in methods}
+    for round_index in range(args.repeats + 1):  # round 0 is the warm-up
+        for name, fn in methods.items():
             actor.load_state_dict(initial)
             start = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - start)
+            info = fn()
+            elapsed = time.perf_counter() - start
+            if round_index == 0:
+                infos[name] = info
+            else:
+                times[name].append(elapsed)
+    peaks = {}
+    for name, fn in methods.items():
         actor.load_state_dict(initial)
-        results[name] = (statistics.median(times), peak_tensor_bytes(fn), info)
+        peaks[name] = peak_tensor_bytes(fn)
     actor.load_state_dict(initial)
 
     num_params = sum(p.numel() for p in actor.parameters())
     print(
         f"torch {torch.__version__}, {platform.processor() or platform.machine()}, 1 thread; actor MLP "
         f"{obs_dim}-{args.hidden}-{args.hidden}-{num_actions} ({num_params} parameters), batch {args.batch}, "
-        f"cg_iters {args.cg_iters}, median of {args.repeats}\n"
+        f"cg_iters {args.cg_iters}, {args.repeats} interleaved rounds\n"
     )
-    t_npg = results["NPG/TRPO, 1 head"][0]
-    t_ppo = results["PPO, 1 full-batch step"][0]
-    print("| update | time (ms) | x NPG/TRPO | x PPO 1 step | peak tensor memory (MiB) | FVPs | line-search evals |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    for name, (seconds, peak, info) in results.items():
+    median = {name: statistics.median(t) for name, t in times.items()}
+    t_npg, t_ppo = median["NPG/TRPO, 1 head"], median["PPO, 1 full-batch step"]
+    print(
+        "| update | Fisher | time (ms) | x NPG/TRPO | x PPO 1 step | peak tensor memory (MiB) "
+        "| FVPs (vectors) | Fisher calls | line-search evals |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for name, info in infos.items():
+        fisher = "-" if "closed_form" not in info else ("closed form" if info["closed_form"] else "autograd")
         evals = info["line_search_steps"] if "accepted" in info else "-"
         print(
-            f"| {name} | {seconds * 1e3:.1f} | {seconds / t_npg:.2f} | {seconds / t_ppo:.2f} | "
-            f"{peak / 2**20:.1f} | {info['num_fvp']} | {evals} |"
+            f"| {name} | {fisher} | {median[name] * 1e3:.1f} | {median[name] / t_npg:.2f} | "
+            f"{median[name] / t_ppo:.2f} | {peaks[name] / 2**20:.1f} | {info['num_fvp']} | "
+            f"{info.get('num_fvp_calls', 0)} | {evals} |"
         )
+
+    def ratio(a: str, b: str) -> str:
+        per_round = [x / y for x, y in zip(times[a], times[b])]
+        return f"{statistics.median(per_round):.2f} (per-round range {min(per_round):.2f}-{max(per_round):.2f})"
+
+    print()
+    print(f"NCR-PG / NPG, closed-form Fisher: {ratio('NCR-PG, 3 objectives (Eq. 8-9)', 'NPG/TRPO, 1 head')}")
+    print(
+        "NCR-PG / NPG, autograd Fisher:    "
+        f"{ratio('NCR-PG, 3 objectives, autograd Fisher', 'NPG/TRPO, 1 head, autograd Fisher')}"
+    )
+    print(
+        "NCR-PG closed form / NPG autograd: "
+        f"{ratio('NCR-PG, 3 objectives (Eq. 8-9)', 'NPG/TRPO, 1 head, autograd Fisher')}"
+    )
 
 
 if __name__ == "__main__":
