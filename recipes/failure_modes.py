@@ -1,6 +1,6 @@
 """Where a checkpoint's deterministic policy fails: the ramp's dead end, or another vehicle.
 
-    python recipes/failure_modes.py runs/dsmop/seed0 runs/crpo/seed0 --level medium --episodes 100
+    python recipes/failure_modes.py reference/dsmop/seed0 reference/crpo/seed0 --level medium --episodes 100
 
 Runs the evaluation protocol's first ``--episodes`` seeds of ``--level`` (the same episodes as
 ``recipes/evaluate.py``, a prefix of its 400) and sorts every episode into: success; crash into the

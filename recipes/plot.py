@@ -1,8 +1,8 @@
 """Fig. 2 panels from training logs: average reward, crash ratio and cost per epoch, mean ± std over seeds.
 
-    python recipes/plot.py runs/dsmop/seed* runs/ppo_lag/seed* --out fig2.png
-    python recipes/plot.py runs/*/seed* --out fig2b.png --x frames --smooth 5 --curves-json curves.json
-    python recipes/plot.py runs/ppo/seed0 runs/ppo_lag/seed0 --log-y train/episode_cost --out fig2a.png
+    python recipes/plot.py reference/dsmop/seed* reference/ppo_lag/seed* --out fig2.png
+    python recipes/plot.py reference/*/seed* --out fig2b.png --x frames --smooth 5 --curves-json curves.json
+    python recipes/plot.py reference/ppo/seed0 reference/ppo_lag/seed0 --log-y train/episode_cost --out fig2a.png
 
 Each RUN_DIR holds ``metrics.jsonl`` (written by the recipes' RunLogger): one JSON object per line
 with at least ``epoch``, and (on training lines) ``frames``, ``algo``, ``seed`` and the ``train/*``

@@ -1,8 +1,8 @@
 """Table I / II of the paper with this project's evaluations beside the paper's numbers.
 
-    python recipes/tables.py --table 1 "DSMOP-Drive=runs/dsmop/seed0/results.json" "PPO=runs/ppo/seed0/results.json"
-    python recipes/tables.py --table 2 "Full=runs/dsmop/seed0/results.json" "w/o DC-JEPA=runs/dsmop_no_jepa/seed0/results.json"
-    python recipes/tables.py --paper brackets "PPO=runs/ppo/seed0/results.json" ...   # ours (paper) per cell
+    python recipes/tables.py --table 1 "DSMOP-Drive=reference/dsmop/seed0/results.json" "PPO=reference/ppo/seed0/results.json"
+    python recipes/tables.py --table 2 "Full=reference/dsmop/seed0/results.json" "w/o DC-JEPA=reference/dsmop_no_jepa/seed0/results.json"
+    python recipes/tables.py --paper brackets "PPO=reference/ppo/seed0/results.json" ...   # ours (paper) per cell
 
 Each ``NAME=PATH`` is one of our columns (a results.json of recipes/evaluate.py, or an aggregate
 over seeds); the paper's column of the same method follows it when ``NAME`` is one of the paper's

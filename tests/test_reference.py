@@ -1,0 +1,72 @@
+"""The shipped reference results (reference/): actor-only exports that load weights-only, carry a
+valid checksum and the env they were trained on, agree with their results.json, and act as recorded.
+
+The full check (each actor's 400 x 3 evaluation reproduces its results.json exactly) takes ~4 min
+per run: ``python recipes/evaluate.py reference/<run>/seed0 --weights-only --out outputs/eval/<run>``
+(reference/README.md). Here, each actor replays the first evaluation episode of every density level
+and must match tests/data/reference_episodes.json exactly: records of those episodes played by the
+runs' training checkpoints, before they left git.
+"""
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from dsmop_torchrl.checkpoint import (
+    ACTOR_FORMAT,
+    CheckpointPolicy,
+    env_config_from_checkpoint,
+    env_id_from_checkpoint,
+    load_checkpoint,
+    payload_sha256,
+)
+from dsmop_torchrl.eval.protocol import LEVEL_ORDER, eval_seed, make_eval_env, run_episode
+
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = ROOT / "reference"
+EPISODES = json.loads((ROOT / "tests" / "data" / "reference_episodes.json").read_text())
+RUNS = sorted(str(p.parent.relative_to(REFERENCE)) for p in REFERENCE.rglob("actor.pt"))
+NOT_EVALUATED = {"archive/dsmop_limit0.5_stocksim_seed0"}  # run A: stopped at epoch 102, never evaluated
+
+
+def test_every_reference_is_listed():
+    assert len(RUNS) == 12 and set(RUNS) == set(EPISODES)
+    assert not list(REFERENCE.rglob("checkpoint.pt"))  # actors only
+    for run in RUNS:
+        assert (REFERENCE / run / "metrics.jsonl").is_file(), run
+        assert (REFERENCE / run / "results.json").is_file() == (run not in NOT_EVALUATED), run
+
+
+@pytest.mark.parametrize("run", RUNS)
+def test_reference_actor_loads_weights_only_and_matches_its_results(run):
+    path = REFERENCE / run / "actor.pt"
+    assert path.stat().st_size < 64 * 1024
+    raw = torch.load(path, weights_only=True)  # plain data: no allow-list, no full unpickle
+    assert raw["format"] == ACTOR_FORMAT and raw["sha256"] == payload_sha256(raw)
+    ckpt = load_checkpoint(path, trusted=False)
+    assert env_id_from_checkpoint(ckpt) == "dsmop/MergeRamp-v0" == ckpt["config"]["env"]["id"]
+    rows = [json.loads(line) for line in (REFERENCE / run / "metrics.jsonl").read_text().splitlines()]
+    assert rows[0]["epoch"] == 0 and rows[-1]["algo"] == ckpt["algo"]
+    if run in NOT_EVALUATED:
+        return
+    results = json.loads((REFERENCE / run / "results.json").read_text())
+    assert results["algo"] == ckpt["algo"] and results["epoch"] == ckpt["epoch"] == 249
+    assert results["frames"] == ckpt["frames"] and results["seed"] == ckpt["config"]["seed"]
+    # evaluated on the env config it was trained with (utility settings of its reward config included)
+    assert env_config_from_checkpoint(ckpt) == results["env_config"]
+    assert results["episodes"] == 400 and set(results["levels"]) == set(LEVEL_ORDER)
+
+
+@pytest.mark.parametrize("run", RUNS)
+def test_reference_actor_replays_its_recorded_episodes(run):
+    path = REFERENCE / run / "actor.pt"
+    ckpt = load_checkpoint(path, trusted=False)
+    policy = CheckpointPolicy(path, trusted=False)()
+    for level in LEVEL_ORDER:
+        env = make_eval_env(env_config_from_checkpoint(ckpt), level, env_id_from_checkpoint(ckpt))
+        try:
+            record = run_episode(env, policy, eval_seed(level, 0))
+        finally:
+            env.close()
+        assert json.loads(json.dumps(record)) == EPISODES[run][level], (run, level)
