@@ -4,6 +4,11 @@
     python recipes/evaluate.py outputs/dsmop/seed0 --episodes 50 --levels high --workers 2
     python recipes/evaluate.py reference/dsmop/seed0 --weights-only --out outputs/eval/dsmop   # a shipped actor
     python recipes/evaluate.py --aggregate outputs/dsmop/seed*/results.json --name DSMOP --out outputs/dsmop
+    python recipes/evaluate.py --expert --env-id dsmop/MergeRamp-v1 --out outputs/expert_v1
+
+``--expert`` evaluates the privileged gap-acceptance expert (``dsmop_torchrl.eval.expert``, no
+checkpoint) on ``--env-id``: the ceiling row "Expert (privileged)" of Table I.  A checkpoint is
+evaluated on the env id its config records (``env.id``; none: ``dsmop/MergeRamp-v0``).
 
 Evaluation writes ``results.json`` (levels -> metrics, plus the checkpoint path, algo, epoch,
 frames, the seeds and episodes) and ``results.md`` (a markdown table row) into ``--out`` (default:
@@ -24,7 +29,8 @@ import time
 from pathlib import Path
 
 from dsmop_torchrl.checkpoint import checkpoint_path
-from dsmop_torchrl.envs import DENSITY_LEVELS
+from dsmop_torchrl.checkpoint import env_id_from_checkpoint
+from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V1, ENV_IDS
 from dsmop_torchrl.eval import (
     DEFAULT_EPISODES,
     CheckpointPolicy,
@@ -54,9 +60,17 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "checkpoints and actor exports this package writes all load so)")
     parser.add_argument("--aggregate", nargs="+", default=None, metavar="RESULTS_JSON",
                         help="aggregate these results.json files (mean ± std) instead of evaluating")
+    parser.add_argument("--expert", action="store_true",
+                        help="evaluate the privileged gap-acceptance expert (no checkpoint) on --env-id")
+    parser.add_argument("--env-id", default=None, choices=sorted(ENV_IDS),
+                        help=f"scenario of --expert (default {ENV_ID_V1}); a checkpoint uses its own")
     args = parser.parse_args(argv)
-    if (args.checkpoint is None) == (args.aggregate is None):
-        parser.error("give either a checkpoint or --aggregate RESULTS_JSON ...")
+    if sum((args.checkpoint is not None, args.aggregate is not None, args.expert)) != 1:
+        parser.error("give exactly one of a checkpoint, --aggregate RESULTS_JSON ... or --expert")
+    if args.env_id is not None and not args.expert:
+        parser.error("--env-id goes with --expert; a checkpoint is evaluated on the env id it was trained on")
+    if args.expert and args.out is None:
+        parser.error("--expert needs --out")
     if args.aggregate is not None and args.out is None:
         parser.error("--aggregate needs --out")
     if args.workers < 1:
@@ -89,29 +103,54 @@ def run_aggregate(args: argparse.Namespace) -> dict:
     return agg
 
 
+def _env_override(args: argparse.Namespace) -> dict:
+    if not args.env_override:
+        return {}
+    try:
+        override = json.loads(args.env_override)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--env-override is not valid JSON: {exc}") from exc
+    if not isinstance(override, dict):
+        raise ValueError(f"--env-override must be a JSON object, got {args.env_override!r}")
+    return override
+
+
+def run_expert(args: argparse.Namespace) -> dict:
+    from dsmop_torchrl.eval.expert import GapAcceptanceExpert
+
+    env_id = args.env_id or ENV_ID_V1
+    name = args.name or "Expert (privileged)"
+    t0 = time.perf_counter()
+    results = evaluate(GapAcceptanceExpert(), _env_override(args), levels=tuple(args.levels),
+                       episodes=args.episodes, workers=args.workers, max_steps=args.max_steps, env_id=env_id)
+    wall = time.perf_counter() - t0
+    json_path, md_path = write_results(
+        results, args.out, name, algo="expert", env_id=env_id, episodes=args.episodes,
+        seeds={level: m["seeds"] for level, m in results["levels"].items()}, workers=args.workers,
+        wall_s=round(wall, 2),
+    )
+    print(format_markdown_table([(name, results)]), end="")
+    print(f"wrote {json_path} and {md_path} ({wall:.1f} s)")
+    return results
+
+
 def run_evaluate(args: argparse.Namespace) -> dict:
     ckpt_path = checkpoint_path(args.checkpoint)  # a directory: its checkpoint.pt, else its actor.pt
     ckpt = load_checkpoint(ckpt_path, trusted=not args.weights_only)
     env_config = env_config_from_checkpoint(ckpt)
-    if args.env_override:
-        try:
-            override = json.loads(args.env_override)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--env-override is not valid JSON: {exc}") from exc
-        if not isinstance(override, dict):
-            raise ValueError(f"--env-override must be a JSON object, got {args.env_override!r}")
-        env_config.update(override)
+    env_config.update(_env_override(args))
     config = ckpt["config"]
+    env_id = env_id_from_checkpoint(ckpt)
     name = args.name or str(ckpt["algo"])
     out = Path(args.out) if args.out else ckpt_path.parent
     t0 = time.perf_counter()
     results = evaluate(CheckpointPolicy(str(ckpt_path), trusted=not args.weights_only), env_config,
                        levels=tuple(args.levels), episodes=args.episodes, workers=args.workers,
-                       max_steps=args.max_steps)
+                       max_steps=args.max_steps, env_id=env_id)
     wall = time.perf_counter() - t0
     json_path, md_path = write_results(
         results, out, name, checkpoint=ckpt_path, algo=ckpt["algo"], epoch=ckpt.get("epoch"),
-        frames=ckpt.get("frames"), seed=config.get("seed"), episodes=args.episodes,
+        frames=ckpt.get("frames"), seed=config.get("seed"), env_id=env_id, episodes=args.episodes,
         seeds={level: m["seeds"] for level, m in results["levels"].items()},
         workers=args.workers, wall_s=round(wall, 2),
     )
@@ -123,6 +162,8 @@ def run_evaluate(args: argparse.Namespace) -> dict:
 def main(argv=None) -> dict:
     args = parse_args(argv)
     try:
+        if args.expert:
+            return run_expert(args)
         return run_aggregate(args) if args.aggregate is not None else run_evaluate(args)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -17,6 +17,7 @@ from collections import Counter
 from pathlib import Path
 
 import dsmop_torchrl  # noqa: F401  (registers the env id)
+from dsmop_torchrl.checkpoint import env_id_from_checkpoint
 from dsmop_torchrl.envs.merge_ramp import MAIN_ROAD_EDGES, ACCEL_LANE
 from dsmop_torchrl.eval.protocol import (
     CheckpointPolicy, env_config_from_checkpoint, eval_seeds, load_checkpoint, make_eval_env, run_episode,
@@ -42,7 +43,8 @@ def classify(env, record: dict) -> str:
 def failure_modes(checkpoint: str | Path, level: str = "medium", episodes: int = 100) -> dict:
     """``{"episodes", "rates": {kind: fraction}, "crash_cost", "action_cost"}`` (costs per episode)."""
     policy = CheckpointPolicy(checkpoint)()
-    env = make_eval_env(env_config_from_checkpoint(load_checkpoint(checkpoint)), level)
+    ckpt = load_checkpoint(checkpoint)
+    env = make_eval_env(env_config_from_checkpoint(ckpt), level, env_id_from_checkpoint(ckpt))
     counts: Counter = Counter()
     crash_cost = action_cost = 0.0
     try:

@@ -111,6 +111,9 @@ _PROHIBITED_MANEUVERS = ("action_label", "behaviour")
 #: [m/s^2] mean acceleration over a step above which the ego counts as gaining speed (the speed
 #: controller settles on a target speed with residual accelerations of ~1e-3)
 END_ZONE_ACCEL_TOL = 0.1
+#: [m/s] the speed controller settles on a target speed from either side: below ramp_min_speed
+#: means below it by more than this
+SPEED_TOL = 0.5
 
 
 def _check_scenario_keys(config: dict) -> None:
@@ -118,7 +121,8 @@ def _check_scenario_keys(config: dict) -> None:
     mode = config["prohibited_maneuvers"]
     if mode not in _PROHIBITED_MANEUVERS:
         raise ValueError(f"prohibited_maneuvers must be one of {list(_PROHIBITED_MANEUVERS)}, got {mode!r}")
-    for key, lo in (("barrier_margin", 0.0), ("stopped_speed", 0.0), ("end_zone_brake", 1e-6)):
+    for key, lo in (("barrier_margin", 0.0), ("stopped_speed", 0.0), ("end_zone_brake", 1e-6),
+                    ("ramp_min_speed", 0.0)):
         value = config[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < lo:
             raise ValueError(f"{key} must be a finite number >= {lo}, got {value!r}")
@@ -187,6 +191,7 @@ class MergeRampEnv(MergeEnv):
                 "prohibited_maneuvers": "action_label",
                 "barrier_margin": 1.0,  # [m] lateral offset towards a barrier beyond which drifting is prohibited
                 "stopped_speed": 0.5,  # [m/s] below this the ego counts as stopped (not moving to the dead end)
+                "ramp_min_speed": 0.0,  # [m/s] (v1: 10) slower, on the ramp or the acceleration lane before its end zone, is prohibited
                 "end_zone_brake": 5.0,  # [m/s^2] the deceleration the ego must be able to stop at (IDM's comfortable -5)
                 # v1: a lane-change command while a lane change is in progress is ignored (a driver
                 # finishes one lane change before starting the next); v0 stacks them (stock highway-env).
@@ -390,6 +395,10 @@ class MergeRampEnv(MergeEnv):
           same lane, so that a lane transition is never mistaken for a drift);
         * ``accel_lane`` (barrier on the right, +y): the same, towards the right barrier only (moving
           left is the merge);
+        * ``ramp`` and ``accel_lane``: also driving slower than ``ramp_min_speed`` (less
+          ``SPEED_TOL``) without speeding up again (mean acceleration <= ``END_ZONE_ACCEL_TOL``):
+          stopping or crawling where the ramp must flow; the place to wait for a gap is the end of
+          the acceleration lane;
         * ``accel_lane_end`` (the last ``end_zone_length`` m before the dead end), unless the ego is
           merging away (a lane change to the left in progress, or done): gaining speed towards the
           dead end (mean realized acceleration over the step > ``END_ZONE_ACCEL_TOL``), or ending the
@@ -410,6 +419,9 @@ class MergeRampEnv(MergeEnv):
             v = float(ego.speed)
             too_fast = v >= self.config["stopped_speed"] and v * v > 2.0 * self.config["end_zone_brake"] * room
             return bool(mean_accel > END_ZONE_ACCEL_TOL or too_fast)
+        mean_accel = float(np.mean(self._frame_accel)) if self._frame_accel else 0.0
+        if float(ego.speed) < self.config["ramp_min_speed"] - SPEED_TOL and mean_accel <= END_ZONE_ACCEL_TOL:
+            return True
         if ego.lane_index != lane_before:
             return False
         lat = self._lateral_offset()
@@ -618,6 +630,7 @@ class MergeRampV1Env(MergeRampEnv):
                 "observation": {**V1_OBSERVATION, "features_range": dict(V1_OBSERVATION["features_range"])},
                 "action": {"type": "DiscreteMetaAction", "target_speeds": list(V1_TARGET_SPEEDS)},
                 "prohibited_maneuvers": "behaviour",
+                "ramp_min_speed": 10.0,
                 "lane_change_lock": True,
             }
         )

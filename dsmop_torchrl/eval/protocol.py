@@ -67,7 +67,7 @@ from dsmop_torchrl.checkpoint import (
     policy_from_checkpoint,
     resolve_callable,
 )
-from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID
+from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V0, check_env_id
 
 EVAL_SEED_BASE = 1_000_000_000
 LEVEL_SEED_STRIDE = 100_000
@@ -134,17 +134,26 @@ def _check_episodes(episodes) -> None:
 
 
 # ---------------------------------------------------------------------------------------- episodes
-def make_eval_env(env_config: Mapping[str, Any], level: str):
-    """The raw gymnasium env of ``level``: ``env_config`` with the level's ``density_range``."""
+def make_eval_env(env_config: Mapping[str, Any], level: str, env_id: str = ENV_ID_V0):
+    """The raw gymnasium env ``env_id`` of ``level``: ``env_config`` with the level's ``density_range``."""
     import gymnasium as gym
 
+    import dsmop_torchrl  # noqa: F401  (registers the ids inside spawned workers)
+
     _level_index(level)
-    return gym.make(ENV_ID, config={**dict(env_config), "density_range": DENSITY_LEVELS[level]})
+    check_env_id(env_id)
+    return gym.make(env_id, config={**dict(env_config), "density_range": DENSITY_LEVELS[level]})
 
 
 def run_episode(env, policy: Callable[[np.ndarray], Any], seed: int, max_steps: int | None = None) -> dict:
-    """One episode reset with ``seed``; returns its record (see the module docstring)."""
+    """One episode reset with ``seed``; returns its record (see the module docstring).
+
+    A privileged policy (one with a ``bind_env`` method, e.g. the expert of
+    :mod:`dsmop_torchrl.eval.expert`) is bound to ``env`` after the reset."""
     obs, info = env.reset(seed=int(seed))
+    bind = getattr(policy, "bind_env", None)
+    if bind is not None:
+        bind(env)
     length = 0
     cost = crash_cost = ret = speed = 0.0
     obj = dict.fromkeys(OBJECTIVE_NAMES, 0.0)
@@ -187,8 +196,10 @@ def run_episode(env, policy: Callable[[np.ndarray], Any], seed: int, max_steps: 
 class _Runner:
     """Builds the policy once and one env per level; runs episodes."""
 
-    def __init__(self, policy_factory, env_config: Mapping[str, Any], max_steps: int | None) -> None:
+    def __init__(self, policy_factory, env_config: Mapping[str, Any], max_steps: int | None,
+                 env_id: str = ENV_ID_V0) -> None:
         self.policy = policy_factory()
+        self.env_id = env_id
         if not callable(self.policy):
             raise TypeError(f"policy_factory() must return a callable policy(obs) -> action, got {self.policy!r}")
         self.env_config = dict(env_config)
@@ -198,7 +209,7 @@ class _Runner:
     def run(self, level: str, seeds: Sequence[int]) -> list[dict]:
         env = self.envs.get(level)
         if env is None:
-            env = self.envs[level] = make_eval_env(self.env_config, level)
+            env = self.envs[level] = make_eval_env(self.env_config, level, self.env_id)
         return [run_episode(env, self.policy, seed, self.max_steps) for seed in seeds]
 
     def close(self) -> None:
@@ -210,13 +221,14 @@ class _Runner:
 _WORKER_RUNNER: tuple[str, _Runner] | None = None
 
 
-def _worker_run(token: str, policy_factory, env_config, max_steps, level: str, seeds: list[int]) -> list[dict]:
+def _worker_run(token: str, policy_factory, env_config, max_steps, env_id: str, level: str,
+                seeds: list[int]) -> list[dict]:
     """Task of a spawned worker: (re)uses the worker's runner of this ``evaluate`` call."""
     global _WORKER_RUNNER
     if _WORKER_RUNNER is None or _WORKER_RUNNER[0] != token:
         if _WORKER_RUNNER is not None:
             _WORKER_RUNNER[1].close()
-        _WORKER_RUNNER = (token, _Runner(policy_factory, env_config, max_steps))
+        _WORKER_RUNNER = (token, _Runner(policy_factory, env_config, max_steps, env_id))
         torch = sys.modules.get("torch")
         if torch is not None:  # one thread per worker: the workers already use the cores
             torch.set_num_threads(1)
@@ -236,6 +248,7 @@ def evaluate(
     workers: int = 1,
     max_steps: int | None = None,
     return_episodes: bool = False,
+    env_id: str = ENV_ID_V0,
 ) -> dict:
     """Evaluate a deterministic policy over the density levels with the fixed evaluation seeds.
 
@@ -248,6 +261,8 @@ def evaluate(
         workers: processes (spawn); 1 runs in this process. The results do not depend on it.
         max_steps: optional cap on the steps of an episode (a capped episode counts as a timeout).
         return_episodes: also return every episode record under ``"episodes"``.
+        env_id: the gymnasium id of the scenario (``dsmop/MergeRamp-v0`` or ``-v1``); a checkpoint's
+            id is :func:`env_id_from_checkpoint`.
 
     Returns:
         ``{"protocol": {...}, "env_config": {...}, "policy": repr, "levels": {level: metrics}}``
@@ -275,12 +290,13 @@ def evaluate(
         isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1
     ):
         raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+    check_env_id(env_id)
     env_config = {k: v for k, v in dict(env_config).items() if k != "density_range"}
 
     seeds = {level: eval_seeds(level, episodes) for level in levels}
     records: dict[str, list[dict]] = {}
     if workers == 1:
-        runner = _Runner(policy_factory, env_config, max_steps)
+        runner = _Runner(policy_factory, env_config, max_steps, env_id)
         try:
             for level in levels:
                 records[level] = runner.run(level, seeds[level])
@@ -299,7 +315,7 @@ def evaluate(
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
             futures = [
-                pool.submit(_worker_run, token, policy_factory, env_config, max_steps, level, chunk)
+                pool.submit(_worker_run, token, policy_factory, env_config, max_steps, env_id, level, chunk)
                 for level, chunk in tasks
             ]
             for level in levels:
@@ -316,6 +332,7 @@ def evaluate(
             "level_seed_stride": LEVEL_SEED_STRIDE,
             "episodes": int(episodes),
             "max_steps": max_steps,
+            "env_id": env_id,
             "deterministic": True,
             "avg_step_reward": "per-episode mean: mean over episodes of the episode's mean step utility",
             "std": "sample std (ddof=1) over episodes; se = std / sqrt(n)",

@@ -70,9 +70,10 @@ def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tu
 
 def env_factory(c: dict):
     """``(make_env, observation shape, action spec)``: a picklable env constructor and the specs it gives."""
-    from dsmop_torchrl.envs import make_merge_env
+    from dsmop_torchrl.envs import env_id_of_config, make_merge_env
 
-    make_env = functools.partial(make_merge_env, c["env"]["density"], config=c["env"]["config"], reward=c["reward"])
+    make_env = functools.partial(make_merge_env, c["env"]["density"], config=c["env"]["config"], reward=c["reward"],
+                                 env_id=env_id_of_config(c))
     proto = make_env()
     obs_shape, action_spec = proto.observation_spec["observation"].shape, proto.action_spec
     proto.close()
@@ -206,9 +207,12 @@ def record_video(actor, c: dict, logger: RunLogger, out: Path) -> None:
     """One deterministic episode at high density rendered offscreen (render_mode="rgb_array")."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from dsmop_torchrl.envs import make_merge_env
+    from dsmop_torchrl.envs import env_id_of_config, make_merge_env
+    from dsmop_torchrl.envs.offscreen import quiet_offscreen_rendering
 
-    env = make_merge_env("high", config=c["env"]["config"], reward=c["reward"], seed=123_456, render_mode="rgb_array")
+    quiet_offscreen_rendering()  # SDL: no "XDG_RUNTIME_DIR is invalid" line
+    env = make_merge_env("high", config=c["env"]["config"], reward=c["reward"], seed=123_456, render_mode="rgb_array",
+                         env_id=env_id_of_config(c))
     frames = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
@@ -224,12 +228,15 @@ def record_video(actor, c: dict, logger: RunLogger, out: Path) -> None:
 
 def run_evaluation(c: dict, ckpt_path: Path, out: Path) -> dict:
     """The Table I protocol on the saved checkpoint (deterministic policy, fixed evaluation seeds)."""
+    from dsmop_torchrl.envs import env_id_of_config
     from dsmop_torchrl.eval import CheckpointPolicy, env_config_from_checkpoint, evaluate, write_results
 
     e = c["eval"]
+    env_id = env_id_of_config(c)
     results = evaluate(CheckpointPolicy(str(ckpt_path)), env_config_from_checkpoint(c), levels=tuple(e["levels"]),
-                       episodes=e["episodes"], workers=resolve_workers(e["workers"]))
-    write_results(results, out, name=c["algo"], checkpoint=str(ckpt_path))
+                       episodes=e["episodes"], workers=resolve_workers(e["workers"], key="eval.workers"),
+                       env_id=env_id)
+    write_results(results, out, name=c["algo"], checkpoint=str(ckpt_path), env_id=env_id)
     return results
 
 

@@ -17,6 +17,7 @@ epochs: 250                  # [paper]
 device: cpu
 
 env:
+  id: dsmop/MergeRamp-v1     # the calibrated scenario (docs/environment.md); dsmop/MergeRamp-v0: the first one
   density: medium            # training density level (low | medium | high), as merge_dsmop.yaml
   config:
     fast_simulation: true

@@ -16,6 +16,7 @@ epochs: 250                  # [paper]
 device: cpu
 
 env:
+  id: dsmop/MergeRamp-v1     # the calibrated scenario (docs/environment.md); dsmop/MergeRamp-v0: the first one
   density: medium            # training density level (low | medium | high); medium spans 0.5-0.9
   config: {}                 # MergeRampEnv overrides (validated against MergeRampEnv.default_config);
                              # its default fast_simulation=true gives stock-identical trajectories
