@@ -125,7 +125,8 @@ def test_a_default_run_leaves_git_status_clean():
 
     seed = 997  # a seed no real run uses: its default directory is outputs/dsmop/seed997
     run_dir = ROOT / "outputs" / "dsmop" / f"seed{seed}"
-    shutil.rmtree(run_dir, ignore_errors=True)
+    if run_dir.exists():
+        pytest.skip(f"{run_dir} exists: not touching it")
     before = status()
     try:
         run(DSMOP, [f"seed={seed}", "logger.backend=csv", "logger.video=true", "eval.run=true", "eval.episodes=1",
