@@ -272,6 +272,7 @@ CONTINUOUS = "+env.config.action={type: ContinuousAction}"
 
 @pytest.mark.parametrize("algo, continuous", [(algo, False) for algo in ALGO_METRICS] + [("sac_lag", True)])
 def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path, algo, continuous):
+    from dsmop_torchrl.checkpoint import env_id_from_checkpoint
     from dsmop_torchrl.eval import CheckpointPolicy, make_eval_env
 
     out = tmp_path / algo
@@ -287,7 +288,8 @@ def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path
     assert ckpt["format"] == "dsmop-torchrl/2" and ckpt["epoch"] == 1 and ckpt["algo"] == algo
     assert ckpt["actor_builder"] == "dsmop_torchrl.modules:make_actor"
     assert ckpt["config"]["reward"]["crash_penalty"] == (1.0 if algo in ("ppo", "sac", "npg") else 0.0)
-    env = make_eval_env(ckpt["config"]["env"]["config"], "high")
+    assert ckpt["config"]["env"]["id"] == "dsmop/MergeRamp-v1"  # the recipes' default scenario, recorded
+    env = make_eval_env(ckpt["config"]["env"]["config"], "high", env_id_from_checkpoint(ckpt))
     obs, _ = env.reset(seed=0)
     action = CheckpointPolicy(str(out / "checkpoint.pt"))()(obs)
     if continuous:  # SACLoss on a Gaussian actor (acceleration, steering)
