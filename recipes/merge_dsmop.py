@@ -80,7 +80,8 @@ def build(c: dict, obs_shape, action_spec):
         updater.set_keys(advantage="advantage_scalarized")
     else:
         updater = NCRPGUpdater(actor, xi=c["reward"]["xi"], psi1=u["psi1"], psi2=u["psi2"], **common)
-    check = ConstraintCheck(cost_limits=c["constraint"]["cost_limit"], tolerance=c["constraint"]["tolerance"])
+    k = c["constraint"]
+    check = ConstraintCheck(cost_limits=k["cost_limit"], tolerance=k["tolerance"], window=k["window"], z=k["z"])
     return dict(actor=actor, actor_kwargs=actor_kwargs, value_loss=value_loss, jepa_loss=jepa_loss,
                 optimizer=optimizer, params=params, value_target=value_target, jepa_target=jepa_target,
                 updater=updater, check=check)

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -136,3 +137,105 @@ def test_set_keys_relative_with_next_implied():
     assert check.tensor_keys.cost == "cost"
     with pytest.raises(KeyError, match=r"\('next', 'cost'\).*set_keys\(cost=...\)"):
         check(b)
+
+
+# ---------------------------------------------------------------------------------------------
+# The windowed estimate and its standard error
+def episodes_batch(episode_costs):
+    """A flat batch in which each given episode (k costs) finishes on its own step."""
+    costs = [list(c) for c in episode_costs]
+    return batch_from(costs, [True] * len(costs), episode_cost=costs, step_count=[10] * len(costs))
+
+
+BATCHES = [[[0.0, 1.0], [2.0, 0.0]], [[0.0, 0.0], [0.0, 3.0], [4.0, 0.0]], [[2.0, 2.0]], [[1.0, 0.0], [0.0, 0.0]]]
+
+
+def test_window_pools_the_last_k_batches_and_the_se_is_std_over_sqrt_n():
+    check = ConstraintCheck(cost_limits=[1.0, 1.0], window=2)
+    reports = [check(episodes_batch(b)) for b in BATCHES]
+    for i, r in enumerate(reports):
+        pooled = np.array([e for b in BATCHES[max(0, i - 1):i + 1] for e in b])  # the last 2 batches, by hand
+        assert r.n_episodes == len(pooled) and r.n_batch_episodes == len(BATCHES[i])
+        np.testing.assert_allclose(r.j_cost.numpy(), pooled.mean(0), rtol=1e-6)
+        np.testing.assert_allclose(r.std_error.numpy(), pooled.std(0, ddof=1) / np.sqrt(len(pooled)), rtol=1e-6)
+        np.testing.assert_allclose(r.j_batch.numpy(), np.array(BATCHES[i]).mean(0), rtol=1e-6)
+        logged = r.to_dict()
+        assert logged["constraint/j_se_1"] == pytest.approx(float(r.std_error[1]))
+        assert logged["constraint/j_batch_0"] == pytest.approx(float(r.j_batch[0]))
+        assert logged["constraint/n_episodes"] == len(pooled)
+
+
+def test_window_1_and_z_0_are_the_single_batch_check():
+    check = ConstraintCheck(cost_limits=[1.0, 1.0], tolerance=0.05)
+    assert (check.window, check.z) == (1, 0.0)
+    for b in BATCHES:
+        r = check(episodes_batch(b))
+        mean = torch.tensor(b, dtype=torch.float64).mean(0)
+        assert torch.equal(r.j_cost, mean.float()) and torch.equal(r.j_batch, r.j_cost)
+        assert r.violated.tolist() == (mean - 1.0 > 0.05).tolist()
+    assert torch.isnan(check(episodes_batch([[3.0, 0.0]])).std_error).all()  # one episode: no SE
+
+
+def test_the_standard_error_margin_flips_the_decision():
+    # J = 0.3 over 4 episodes (0, 0, 0.6, 0.6): SE = 0.3464 / 2 = 0.1732; d + tol = 0.25
+    batch = episodes_batch([[0.0], [0.0], [0.6], [0.6]])
+    point = ConstraintCheck(cost_limits=0.2, tolerance=0.05)(batch)
+    assert point.j_cost.item() == pytest.approx(0.3) and point.most_violated == 0
+    assert point.std_error.item() == pytest.approx(np.std([0, 0, 0.6, 0.6], ddof=1) / 2, rel=1e-6)
+    careful = ConstraintCheck(cost_limits=0.2, tolerance=0.05, z=1.0)(batch)  # 0.3 - 0.173 < 0.25: holds
+    assert careful.most_violated is None and not careful.any_violated
+    assert careful.violation.item() == pytest.approx(0.1)  # the reported violation stays J - d
+    clear = ConstraintCheck(cost_limits=0.2, tolerance=0.05, z=1.0)(episodes_batch([[0.6], [0.6], [0.8], [0.6]]))
+    assert clear.most_violated == 0  # far above the limit: violated with the margin too
+    # no SE (one episode): the margin is 0, the point estimate decides
+    assert ConstraintCheck(cost_limits=0.2, z=3.0)(episodes_batch([[1.0]])).most_violated == 0
+
+
+def test_most_violated_ranks_by_the_confidence_adjusted_violation():
+    # constraint 0: J = 1.5 from noisy episodes (SE 1.5); constraint 1: J = 1.2 from steady ones (SE 0)
+    batch = episodes_batch([[0.0, 1.2], [3.0, 1.2]])
+    assert ConstraintCheck(cost_limits=[0.0, 0.0])(batch).most_violated == 0
+    assert ConstraintCheck(cost_limits=[0.0, 0.0], z=1.0)(batch).most_violated == 1
+
+
+def test_window_uses_earlier_episodes_when_the_batch_has_none():
+    check = ConstraintCheck(cost_limits=1.0, window=3, default_horizon=50)
+    check(episodes_batch([[2.0], [4.0]]))
+    r = check(batch_from([[0.1]] * 4, [False] * 4))
+    assert r.estimate == "episodes" and r.n_episodes == 2 and r.j_cost.item() == pytest.approx(3.0)
+    assert r.n_batch_episodes == 0 and r.j_batch.item() == pytest.approx(0.1 * 10)  # rate x horizon (10 steps)
+    fresh = ConstraintCheck(cost_limits=1.0, window=3, default_horizon=50)(batch_from([[0.1]] * 4, [False] * 4))
+    assert fresh.estimate == "per_step_rate" and fresh.j_cost.item() == pytest.approx(5.0)
+
+
+def test_window_buffer_round_trips_through_state_dict_and_resume_is_exact():
+    def make():
+        return ConstraintCheck(cost_limits=[1.0, 1.0], window=3, z=1.0)
+
+    full = make()
+    expected = [full(episodes_batch(b)).to_dict() for b in BATCHES]
+    first = make()
+    first(episodes_batch(BATCHES[0]))
+    first(episodes_batch(BATCHES[1]))
+    resumed = make()
+    resumed.load_state_dict(first.state_dict())
+    got = [resumed(episodes_batch(b)).to_dict() for b in BATCHES[2:]]
+    assert got == expected[2:]
+    # a state dict from before the window existed: the buffer starts empty
+    old = first.state_dict()
+    del old["window"]
+    for r in old["history"]:
+        for name in ("std_error", "j_batch", "n_batch_episodes"):
+            del r[name]
+    legacy = make()
+    legacy.load_state_dict(old)
+    assert len(legacy._window) == 0 and "constraint/j_se_0" not in legacy.last.to_dict()
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"window": 0}, "window must be an integer >= 1"), ({"window": 2.0}, "window"), ({"window": True}, "window"),
+    ({"z": -1.0}, "z must be a finite number >= 0"), ({"z": float("nan")}, "z must be"), ({"z": "1"}, "z must be"),
+])
+def test_bad_window_and_z_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ConstraintCheck(cost_limits=1.0, **kwargs)

@@ -125,7 +125,13 @@ def test_baseline_config_shares_the_dsmop_setting():
     assert base.epochs == dsmop.epochs
     assert base.collector.frames_per_epoch == dsmop.collector.frames_per_epoch
     assert base.env.density == dsmop.env.density
-    assert OmegaConf.to_container(base.constraint) == OmegaConf.to_container(dsmop.constraint)
+    for key in ("cost_limit", "tolerance"):
+        assert base.constraint[key] == dsmop.constraint[key], f"constraint.{key}"
+    # the baselines' check has no window: DSMOP-Drive's default must be the same single-batch check
+    extra = set(dsmop.constraint) - set(base.constraint)
+    assert extra <= {"window", "z"}, extra
+    if extra:
+        assert dsmop.constraint.window == 1 and dsmop.constraint.z == 0.0
     for key in ("w_steer", "lambda_c", "xi", "v_max", "flow_scale"):
         assert base.reward[key] == dsmop.reward[key], f"reward.{key}"
     assert list(base.model.actor_hidden) == list(dsmop.model.actor_hidden)

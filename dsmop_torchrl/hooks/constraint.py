@@ -1,4 +1,5 @@
-"""``ConstraintCheck``: J_cost per constraint from a collected batch, violations and j* (Eq. 10)."""
+"""``ConstraintCheck``: J_cost per constraint over a window of collected batches, its standard error,
+violations and j* (Eq. 10)."""
 from __future__ import annotations
 
 import math
@@ -36,16 +37,27 @@ class ConstraintKeys:
 
 @dataclass
 class ConstraintReport:
-    """What one check found.  ``most_violated`` is j* = argmax_j (J_j - d_j) over the violated
-    constraints, ``None`` when every constraint holds within its tolerance."""
+    """What one check found.  ``most_violated`` is j* = argmax_j (J_j - z SE_j - d_j) over the
+    violated constraints, ``None`` when every constraint holds within its tolerance.
+
+    ``j_cost`` is the estimate the decision used (over the check's window of batches); ``j_batch``
+    and ``n_batch_episodes`` are the current batch's own estimate and episode count (equal to
+    ``j_cost`` and ``n_episodes`` for ``window=1``). ``std_error`` is the standard error of
+    ``j_cost`` from the per-episode costs, nan where it is undefined (fewer than 2 episodes, or the
+    per-step-rate fallback). Reports restored from checkpoints written before the window existed
+    have ``None`` in the last three fields.
+    """
 
     j_cost: torch.Tensor  # [k] estimated expected episodic cost per constraint
     limits: torch.Tensor  # [k] d_j
     violation: torch.Tensor  # [k] J_j - d_j
-    violated: torch.Tensor  # [k] bool, J_j > d_j + tolerance_j
+    violated: torch.Tensor  # [k] bool, J_j - z SE_j > d_j + tolerance_j
     most_violated: int | None
     n_episodes: int  # finished episodes the estimate is from (0: the fallback estimate)
     estimate: str = field(default="episodes")  # "episodes" or "per_step_rate"
+    std_error: torch.Tensor | None = None  # [k] SE of j_cost (nan: undefined)
+    j_batch: torch.Tensor | None = None  # [k] the current batch's own estimate
+    n_batch_episodes: int | None = None  # episodes that finished in the current batch
 
     @property
     def any_violated(self) -> bool:
@@ -55,22 +67,42 @@ class ConstraintReport:
         """Flat scalars for a logger."""
         out: dict[str, float] = {"constraint/any_violated": float(self.any_violated),
                                  "constraint/n_episodes": float(self.n_episodes)}
+        if self.n_batch_episodes is not None:
+            out["constraint/n_batch_episodes"] = float(self.n_batch_episodes)
         for j in range(self.j_cost.numel()):
             out[f"constraint/j_cost_{j}"] = float(self.j_cost[j])
             out[f"constraint/violation_{j}"] = float(self.violation[j])
+            if self.std_error is not None:
+                out[f"constraint/j_se_{j}"] = float(self.std_error[j])
+            if self.j_batch is not None:
+                out[f"constraint/j_batch_{j}"] = float(self.j_batch[j])
         out["constraint/most_violated"] = -1.0 if self.most_violated is None else float(self.most_violated)
         return out
 
 
 class ConstraintCheck(TrainerHookBase):
-    """Estimates each constraint's J_cost = E[sum_t c_t] from a batch and names the most violated.
+    """Estimates each constraint's J_cost = E[sum_t c_t] over the last ``window`` batches, with its
+    standard error, and names the most violated constraint.
 
-    J_j is the mean, over the episodes that *finished* in the batch, of their episodic cost (read
-    from ``episode_cost_key`` — RewardSum's running sum, so episodes that began in an earlier batch
-    count whole — or, when that key is absent, summed from ``cost_key`` within the batch).  When no
-    episode finished, J_j is estimated as (mean per-step cost in the batch) x ``horizon``, where
-    ``horizon`` is the mean length of the finished episodes seen so far (or ``default_horizon``
-    before any); ``report.estimate`` says which estimate was used.
+    Each call takes the episodes that *finished* in its batch, with their episodic cost (read from
+    ``episode_cost_key`` — RewardSum's running sum, so episodes that began in an earlier batch count
+    whole — or, when that key is absent, summed from ``cost_key`` within the batch), and keeps them
+    in a buffer of the last ``window`` batches. J_j is the mean episodic cost over all episodes in
+    the buffer (n of them), and SE_j = std_j / sqrt(n) (sample std, ddof 1; nan for n < 2).
+
+    Decision: constraint j is violated iff ``J_j - z * SE_j > d_j + tolerance_j`` (the margin
+    ``z * SE_j`` is 0 where SE_j is nan). ``z = 0`` rectifies on the point estimate; ``z > 0``
+    rectifies only when the window shows the limit exceeded beyond its noise (one-sided confidence
+    about Phi(z): 84% for z = 1). ``window=1, z=0`` (the defaults) is the single-batch check of
+    earlier versions, value for value.
+
+    When no episode finished in the whole window, J_j is estimated as (mean per-step cost in the
+    current batch) x ``horizon``, where ``horizon`` is the mean length of the finished episodes seen
+    so far (or ``default_horizon`` before any); ``report.estimate`` says which estimate was used.
+
+    The buffer is learned state: :meth:`state_dict` holds it, so a resumed run decides as the
+    uninterrupted one would. The window trades noise for lag: the episodes of the last ``window``
+    batches come from the last ``window`` policies, and the SE treats them as one i.i.d. sample.
 
     Usable as a plain callable (``report = check(batch)``) or as a TorchRL trainer hook
     (``check.register(trainer)`` runs it at ``batch_process``; the last report is ``check.last``).
@@ -82,9 +114,12 @@ class ConstraintCheck(TrainerHookBase):
 
     Args:
         cost_limits: d_j per constraint (a float for one constraint).
-        tolerance: slack per constraint: violated iff J_j > d_j + tolerance_j.
+        tolerance: slack per constraint: violated iff J_j - z SE_j > d_j + tolerance_j.
         history: how many past reports ``history`` keeps.
         default_horizon: episode length (steps) assumed before any episode finished.
+        window: how many of the most recent batches (calls) the estimate pools; 1: this batch only.
+        z: how many standard errors the estimate must exceed the limit (plus tolerance) by; 0: the
+            point estimate decides.
 
     Example:
         >>> import torch
@@ -96,6 +131,11 @@ class ConstraintCheck(TrainerHookBase):
         >>> report.j_cost.tolist(), report.most_violated
         ([1.5], 0)
         >>> check.set_keys(cost="cost_total")   # reads ("next", "cost_total") from now on
+        >>> windowed = ConstraintCheck(cost_limits=1.0, tolerance=0.1, window=2, z=1.0)
+        >>> _ = windowed(batch)                   # episodes 1, 2
+        >>> report = windowed(batch)              # episodes 1, 2, 1, 2: J = 1.5, SE = 0.577 / 2
+        >>> round(float(report.j_cost), 3), round(float(report.std_error), 3), report.most_violated
+        (1.5, 0.289, 0)
     """
 
     def __init__(
@@ -104,6 +144,8 @@ class ConstraintCheck(TrainerHookBase):
         tolerance: float | Sequence[float] = 0.0,
         history: int = 100,
         default_horizon: float = 100.0,
+        window: int = 1,
+        z: float = 0.0,
     ) -> None:
         limits = torch.as_tensor(cost_limits, dtype=torch.float64).reshape(-1)
         tol = torch.as_tensor(tolerance, dtype=torch.float64).reshape(-1).expand_as(limits).clone()
@@ -115,7 +157,14 @@ class ConstraintCheck(TrainerHookBase):
             raise ValueError(f"default_horizon must be a finite number > 0, got {default_horizon!r}")
         if isinstance(history, bool) or not isinstance(history, int) or history < 1:
             raise ValueError(f"history must be an integer >= 1, got {history!r}")
+        if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+            raise ValueError(f"window must be an integer >= 1 (batches), got {window!r}")
+        if isinstance(z, bool) or not isinstance(z, (int, float)) or not math.isfinite(z) or z < 0:
+            raise ValueError(f"z must be a finite number >= 0 (standard errors), got {z!r}")
         self.limits, self.tolerance = limits, tol
+        self.window, self.z = window, float(z)
+        # per-episode costs [n_b, k] (float64) of the last `window` batches: learned state
+        self._window: deque[torch.Tensor] = deque(maxlen=window)
         self.tensor_keys = ConstraintKeys()
         self.default_horizon = float(default_horizon)
         self.history: deque[ConstraintReport] = deque(maxlen=history)
@@ -184,11 +233,11 @@ class ConstraintCheck(TrainerHookBase):
                 "J_cost cannot be judged against the limits"
             )
 
-    def estimate(self, batch: TensorDictBase) -> tuple[torch.Tensor, int, str]:
-        """(J [k], number of finished episodes, estimate kind) for ``batch`` ([*, T] or flat [T])."""
+    def _episodes(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """(episodic costs ``[n, k]`` float64 of the episodes that finished in ``batch``, per-step
+        cost ``[R, T, k]``); counts the finished episodes' lengths for the fallback horizon."""
         cost, done = self._shaped(batch)
         self._check_finite("cost", _next(self.tensor_keys.cost), cost)
-        k = self.num_constraints
         episode_cost = self._get(batch, "episode_cost", required=False)
         if episode_cost is not None:
             if episode_cost.numel() != cost.numel():
@@ -217,16 +266,42 @@ class ConstraintCheck(TrainerHookBase):
                 steps = steps.reshape(done.shape)
                 self._finished_steps += float(steps[done].sum())
                 self._finished_count += n
-            return episode_cost[done].mean(0), n, "episodes"
-        return cost.reshape(-1, k).mean(0) * self.horizon, 0, "per_step_rate"
+        return episode_cost[done], cost
+
+    def _rate_estimate(self, cost: torch.Tensor) -> torch.Tensor:
+        return cost.reshape(-1, self.num_constraints).mean(0) * self.horizon
+
+    def estimate(self, batch: TensorDictBase) -> tuple[torch.Tensor, int, str]:
+        """(J [k], number of finished episodes, estimate kind) of ``batch`` alone ([*, T] or flat
+        [T]), whatever the window; it does not enter the window."""
+        episodes, cost = self._episodes(batch)
+        if episodes.shape[0]:
+            return episodes.mean(0), episodes.shape[0], "episodes"
+        return self._rate_estimate(cost), 0, "per_step_rate"
 
     def __call__(self, batch: TensorDictBase) -> ConstraintReport:
-        j_cost, n, kind = self.estimate(batch)
+        episodes, cost = self._episodes(batch)
+        n_batch = episodes.shape[0]
+        j_batch = episodes.mean(0) if n_batch else self._rate_estimate(cost)
+        self._window.append(episodes)
+        pooled = torch.cat(list(self._window)) if len(self._window) > 1 else episodes
+        n = pooled.shape[0]
+        if n:
+            j_cost, kind = pooled.mean(0), "episodes"
+        else:
+            j_cost, kind = j_batch, "per_step_rate"
+        std_error = pooled.std(0, correction=1) / math.sqrt(n) if n >= 2 else torch.full_like(j_cost, math.nan)
         violation = j_cost - self.limits
-        violated = violation > self.tolerance
-        most = int(torch.where(violated, violation, torch.full_like(violation, -torch.inf)).argmax()) \
+        if self.z:
+            margin = torch.where(torch.isfinite(std_error), self.z * std_error, torch.zeros_like(std_error))
+            judged = violation - margin
+        else:  # the point estimate decides (bit for bit the single-batch rule for window=1)
+            judged = violation
+        violated = judged > self.tolerance
+        most = int(torch.where(violated, judged, torch.full_like(judged, -torch.inf)).argmax()) \
             if violated.any() else None
-        report = ConstraintReport(j_cost.float(), self.limits.float(), violation.float(), violated, most, n, kind)
+        report = ConstraintReport(j_cost.float(), self.limits.float(), violation.float(), violated, most, n, kind,
+                                  std_error.float(), j_batch.float(), n_batch)
         self.history.append(report)
         return report
 
@@ -245,24 +320,27 @@ class ConstraintCheck(TrainerHookBase):
             "tolerance": self.tolerance.clone(),
             "finished_steps": self._finished_steps,
             "finished_count": self._finished_count,
-            "history": [
-                {k: getattr(r, k) for k in ("j_cost", "limits", "violation", "violated", "most_violated",
-                                             "n_episodes", "estimate")}
-                for r in self.history
-            ],
+            "window": [episodes.clone() for episodes in self._window],
+            "history": [{f.name: getattr(r, f.name) for f in fields(ConstraintReport)} for r in self.history],
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        """Restore the running statistics (episode lengths, report history). The configuration
-        (``cost_limits``, ``tolerance``) is the constructor's: the state dict's ``limits`` and
-        ``tolerance`` record what the saved check used and only their number is checked, so a
-        resumed run applies the limits it was built with (one owner: the config)."""
+        """Restore the learned state: the window's per-episode costs, the episode lengths and the
+        report history. The configuration (``cost_limits``, ``tolerance``, ``window``, ``z``) is the
+        constructor's: the state dict's ``limits`` and ``tolerance`` record what the saved check used
+        and only their number is checked, so a resumed run applies the settings it was built with
+        (one owner: the config); the buffer keeps its last ``window`` batches. A state dict written
+        before the window existed has none: the buffer starts empty."""
         if state_dict["limits"].shape != self.limits.shape:
             raise ValueError(
                 f"checkpoint has {state_dict['limits'].numel()} constraints, this check has {self.num_constraints}"
             )
         self._finished_steps = float(state_dict["finished_steps"])
         self._finished_count = int(state_dict["finished_count"])
+        k = self.num_constraints
+        self._window.clear()
+        for episodes in state_dict.get("window", []):
+            self._window.append(torch.as_tensor(episodes, dtype=torch.float64).reshape(-1, k).clone())
         self.history.clear()
         for r in state_dict["history"]:
             self.history.append(ConstraintReport(**r))

@@ -192,6 +192,8 @@ RANGES: dict[str, Range] = {
     "lagrangian.d_delay": _COUNT,
     "constraint.cost_limit": _NON_NEGATIVE,
     "constraint.tolerance": _NON_NEGATIVE,
+    "constraint.window": _COUNT,
+    "constraint.z": _NON_NEGATIVE,
     "logger.video": _BOOL,
     "checkpoint.every": _COUNT,
     "eval.episodes": _COUNT,

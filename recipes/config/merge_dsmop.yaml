@@ -73,6 +73,12 @@ constraint:
   # crash ratio on the constraint boundary (docs/results.md).
   cost_limit: 0.2
   tolerance: 0.05
+  # J over the episodes of the last `window` epochs, with its standard error SE; violated iff
+  # J - z * SE > cost_limit + tolerance (docs/environment.md, "The constraint check").  1 and 0: the
+  # single-batch point estimate of the shipped runs and of the baselines (whose check has no window);
+  # one batch's SE is ~0.18, the size of the limit.  The values for the main run: issue 11's study.
+  window: 1
+  z: 0.0
 
 logger:
   backend: wandb             # wandb | csv | tensorboard | none
