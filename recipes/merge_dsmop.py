@@ -46,6 +46,9 @@ def validate(cfg: DictConfig) -> dict:
         raise ConfigError(f"critic.head_rewards must be one of {HEAD_REWARDS}, got {c['critic']['head_rewards']!r}")
     if not 0 <= c["critic"]["target_keep"] < 1 or not 0 <= c["jepa"]["tau"] < 1:
         raise ConfigError("critic.target_keep and jepa.tau must lie in [0, 1)")
+    if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["entropy_coef"]:
+        raise ConfigError("updater.entropy_coef applies to NCR-PG only: algo=dsmop_no_dsrmopo takes a plain "
+                          "natural-gradient step (NaturalGradientUpdater) without an entropy term; set it to 0")
     return c
 
 
@@ -79,7 +82,8 @@ def build(c: dict, obs_shape, action_spec):
         updater = NaturalGradientUpdater(actor, **common)
         updater.set_keys(advantage="advantage_scalarized")
     else:
-        updater = NCRPGUpdater(actor, xi=c["reward"]["xi"], psi1=u["psi1"], psi2=u["psi2"], **common)
+        updater = NCRPGUpdater(actor, xi=c["reward"]["xi"], psi1=u["psi1"], psi2=u["psi2"],
+                               entropy_coef=u["entropy_coef"], **common)
     k = c["constraint"]
     check = ConstraintCheck(cost_limits=k["cost_limit"], tolerance=k["tolerance"], window=k["window"], z=k["z"])
     return dict(actor=actor, actor_kwargs=actor_kwargs, value_loss=value_loss, jepa_loss=jepa_loss,

@@ -90,6 +90,10 @@ def test_the_shipped_configs_pass(name):
     ("merge_dsmop", "logger.video=yes", "logger.video must be true or false, got 'yes'"),
     ("merge_dsmop", "logger.backend=mlflow", "logger.backend must be one of"),
     ("merge_dsmop", "updater.fisher=exact", r"updater.fisher must be one of \['score', 'kl'\]"),
+    ("merge_dsmop", "updater.entropy_coef=-0.1", "updater.entropy_coef must be a finite number >= 0"),
+    ("merge_dsmop", "constraint.window=0", "constraint.window must be an integer >= 1"),
+    ("merge_dsmop", "constraint.window=2.5", "constraint.window must be an integer >= 1"),
+    ("merge_dsmop", "constraint.z=-1", "constraint.z must be a finite number >= 0"),
     # confusing before: a TypeError escaped validation
     ("merge_dsmop", "constraint.cost_limit=abc", "constraint.cost_limit must be a finite number >= 0, got 'abc'"),
     ("merge_baselines", "constraint.tolerance=abc", "constraint.tolerance must be a finite number >= 0, got 'abc'"),
@@ -145,3 +149,11 @@ def test_no_type_error_escapes_for_any_ranged_setting(name):
                 check_run_config(c, ref, (RECIPES[name],))
         checked += 1
     assert checked >= 20
+
+
+def test_entropy_coef_is_refused_where_no_updater_reads_it():
+    """dsmop_no_dsrmopo's plain natural-gradient step has no entropy term: > 0 would be silently ignored."""
+    with pytest.raises(ConfigError, match="updater.entropy_coef applies to NCR-PG only"):
+        validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.entropy_coef=0.01"])
+    validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.entropy_coef=0"])
+    validate("merge_dsmop", ["updater.entropy_coef=0.01"])

@@ -637,3 +637,117 @@ def test_constrained_bandit_ends_feasible_with_improved_objectives():
     assert (objectives_end > objectives_start).all(), (objectives_start, objectives_end)
     assert 1 in branches and 0 in branches  # both the rectification and the NCR-PG branch ran
     assert max(kls) <= max_kl
+
+
+# ---------------------------------------------------------------------------------------------
+# entropy regularisation (entropy_coef: a deviation from the paper, 0 by default)
+# ---------------------------------------------------------------------------------------------
+def _mean_entropy(actor, batch):
+    with torch.no_grad():
+        return float(actor.get_dist(batch.select("observation").copy()).entropy().mean())
+
+
+def _near_deterministic_actor(seed):
+    actor = _linear_actor(seed=seed)
+    with torch.no_grad():
+        linear = actor.module[0].module
+        linear.weight.mul_(0.3)
+        linear.bias.copy_(torch.tensor([4.0, 0.0, 0.0, -1.0]))  # p(action 0) ~ 0.95
+    return actor
+
+
+def _softmax_entropy_gradient(actor, obs):
+    """d E_s[H(pi(.|s))] / d(weight, bias) of a linear-softmax policy: dH/dz_k = -p_k (log p_k + H)."""
+    linear = actor.module[0].module
+    with torch.no_grad():
+        p = torch.softmax(linear(obs), -1).double()
+    entropy = -(p * p.log()).sum(-1, keepdim=True)
+    dz = -p * (p.log() + entropy)
+    return torch.cat([(dz[:, :, None] * obs.double()[:, None, :]).mean(0).reshape(-1), dz.mean(0)])
+
+
+@pytest.mark.parametrize("rectify", [None, 0])
+def test_entropy_coef_raises_the_entropy_of_a_near_deterministic_policy(rectify):
+    plain, regularised = _near_deterministic_actor(30), _near_deterministic_actor(30)
+    batch = _batch(plain, n=1024, seed=31)
+    h0 = _mean_entropy(plain, batch)
+    info0 = NCRPGUpdater(plain, max_kl=0.01)(batch.clone(), rectify=rectify)
+    info = NCRPGUpdater(regularised, max_kl=0.01, entropy_coef=0.5)(batch.clone(), rectify=rectify)
+    assert bool(info0["accepted"]) and bool(info["accepted"])
+    assert float(info["entropy"]) == pytest.approx(h0, rel=1e-5) == float(info0["entropy"])
+    h_plain, h_regularised = _mean_entropy(plain, batch), _mean_entropy(regularised, batch)
+    assert h_regularised > h_plain + 0.01 and h_regularised > h0
+    assert float(info["entropy_improvement"]) == pytest.approx(h_regularised - h0, rel=1e-3)
+    assert float(info0["entropy_improvement"]) == 0.0  # not measured without the term
+    assert float(info["kl"]) <= 0.01
+
+
+def test_entropy_regularised_ncr_step_equals_dense_reference():
+    """Eq. 6-9 solved on g_i + beta grad H, with grad H of a linear-softmax policy in closed form."""
+    actor = _linear_actor(seed=32)
+    batch = _batch(actor, seed=33)
+    max_kl, damping, psi1, psi2, beta = 0.01, 0.01, 1.0, 0.2, 0.3
+    xi = torch.tensor([1.0, 0.5, 2.0])
+    updater = NCRPGUpdater(actor, xi=xi, psi1=psi1, psi2=psi2, max_kl=max_kl, cg_damping=damping, cg_iters=60,
+                           normalize_advantage=False, entropy_coef=beta)
+    J, F = _linear_softmax_reference(actor, batch, damping)
+    G = (batch["advantage"][:, :3].double().T @ J) / len(J) + beta * _softmax_entropy_gradient(actor, batch["observation"])
+    XG = xi.double()[:, None] * G
+    M = psi1 * F + psi2 * torch.eye(F.shape[0], dtype=torch.float64)
+    v0 = (xi.double() / xi.sum()) @ G
+    minv = torch.linalg.solve(M, XG.T)
+    lam_ref = _slsqp_simplex((XG @ minv).numpy(), (psi2 * v0 @ minv).numpy())
+    d_ref = torch.linalg.solve(M, lam_ref @ XG + psi2 * v0)
+    before = _params(actor)
+    info = updater(batch)
+    assert bool(info["accepted"]) and int(info["branch"]) == 0
+    torch.testing.assert_close(info["lambda"].double(), lam_ref, atol=1e-4, rtol=0)
+    _assert_parallel(_params(actor) - before, d_ref)
+    # the line search target is the lambda*-weighted regularised surrogate sum_i lambda_i xi_i (f_i + beta H)
+    weights = info["lambda"] * xi
+    target = float(weights @ info["objective_improvement"] + beta * weights.sum() * info["entropy_improvement"])
+    assert float(info["target_improvement"]) == pytest.approx(target, rel=1e-4)
+
+
+def test_entropy_regularised_rectification_is_natural_descent_of_cost_minus_beta_entropy():
+    actor = _linear_actor(seed=34)
+    batch = _batch(actor, seed=35)
+    damping, beta = 0.01, 0.3
+    updater = NCRPGUpdater(actor, max_kl=0.005, cg_damping=damping, cg_iters=60, normalize_advantage=False,
+                           entropy_coef=beta)
+    J, F = _linear_softmax_reference(actor, batch, damping)
+    grad = -(batch["advantage"][:, 3].double() @ J) / len(J) + beta * _softmax_entropy_gradient(actor, batch["observation"])
+    before = _params(actor)
+    info = updater(batch, rectify=0)
+    assert bool(info["accepted"]) and int(info["branch"]) == 1
+    _assert_parallel(_params(actor) - before, torch.linalg.solve(F, grad))
+    target = float(-info["cost_improvement"][0] + beta * info["entropy_improvement"])
+    assert float(info["target_improvement"]) == pytest.approx(target, rel=1e-4)
+
+
+@pytest.mark.parametrize("rectify", [None, 0])
+def test_entropy_coef_zero_runs_no_entropy_code_and_is_bit_identical(monkeypatch, rectify):
+    a, b = _gaussian_actor(seed=36), _gaussian_actor(seed=36)
+    batch = _batch(a, seed=37)
+    info_default = NCRPGUpdater(a, psi2=0.1)(batch.clone(), rectify=rectify)
+
+    def boom(*args, **kwargs):
+        raise AssertionError("the entropy term ran with entropy_coef=0")
+
+    monkeypatch.setattr(NCRPGUpdater, "_with_entropy_head", boom)
+    info_zero = NCRPGUpdater(b, psi2=0.1, entropy_coef=0.0)(batch.clone(), rectify=rectify)
+    assert torch.equal(_params(a), _params(b))
+    assert all(torch.equal(info_default[k], info_zero[k]) for k in info_default.keys())
+
+
+def test_entropy_coef_is_checked_and_needs_a_distribution_with_entropy():
+    for bad in (-0.1, float("nan"), float("inf"), True, "0.1"):
+        with pytest.raises(ValueError, match="entropy_coef must be a finite number >= 0"):
+            NCRPGUpdater(_linear_actor(), entropy_coef=bad)
+    actor = _gaussian_actor(seed=38, distribution_class=TanhNormal)  # no entropy() in closed form
+    batch = _batch(actor, seed=39)
+    assert math.isnan(float(NCRPGUpdater(actor)(batch)["entropy"]))
+    before = _params(actor)
+    with pytest.raises(ValueError, match=r"entropy_coef=0.1 needs the policy entropy.*TanhNormal"):
+        NCRPGUpdater(actor, entropy_coef=0.1)(batch)
+    assert torch.equal(_params(actor), before)

@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from dsmop_torchrl.objectives.functional import gradient_cosine_matrix, ncr_direction
-from dsmop_torchrl.objectives.trpo import SkipReason, TrustRegionUpdaterBase, _Skip
+from dsmop_torchrl.objectives.trpo import SkipReason, TrustRegionUpdaterBase, _per_sample, _Skip
 
 __all__ = ["NCRPGUpdater"]
 
@@ -29,6 +29,18 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
     - ``rectify=j`` (constraint ``cost_heads[j]`` is the most violated one) -> Eq. 10:
       natural-gradient step ``-beta F^+ grad E[ratio * A_cost_j]`` under the same KL bound and line
       search (accepted only if that cost surrogate decreases).
+
+    Entropy regularisation (``entropy_coef = beta > 0``; a deviation from the paper, whose default
+    ``0`` is Eq. 6-10 as written): every objective of a branch is replaced by itself plus ``beta H``,
+    ``H(w) = E_batch[H(pi_w(.|s))]`` the mean policy entropy on the batch's states. NCR-PG solves
+    Eq. 6-9 on ``g_i + beta grad H`` (so ``lambda*``, ``v0``, ``d*`` and the equal-gain property all
+    refer to the regularised objectives ``f_i + beta H``) and its line search accepts a larger
+    ``sum_i lambda*_i xi_i (f_i + beta H)``; the rectification ascends ``-g_cost_j + beta grad H``
+    and accepts a smaller ``f_cost_j - beta H``. Adding the term to each objective rather than to
+    the final direction keeps the step the solution of the minimax problem it reports, and keeps
+    the line search's target the objective the step was computed for. With standardised advantages
+    (the default) ``beta`` is in the units of PPO's entropy coefficient. ``entropy_coef=0`` runs
+    none of this: the step is bit for bit the one without the argument.
 
     A non-finite input or gradient, a degenerate Fisher or a failed line search leaves the actor's
     parameters untouched and is reported in ``skip_reason`` (:class:`~dsmop_torchrl.objectives.trpo.SkipReason`).
@@ -51,6 +63,9 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         normalize_advantage: standardise each advantage head over the batch (mean 0, std 1).
         closed_form: use the closed-form score Jacobian of ``nn.Linear`` actors where it applies
             (:class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`); ``False`` forces autograd.
+        entropy_coef: ``beta >= 0``, the weight of the mean policy entropy added to every objective
+            of both branches (above); 0 (the paper) by default. Needs a distribution with
+            ``entropy()`` (Categorical, OneHotCategorical, Normal, IndependentNormal; not TanhNormal).
 
     The ``m`` solves of ``M`` run together (:func:`~dsmop_torchrl.objectives.functional.batched_conjugate_gradient`):
     one Fisher product on the ``[m, n]`` block of the rows still running per CG iteration, each row
@@ -68,7 +83,10 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
     ``grad_cosine`` ``[m, m]``, ``grad_cosine_cost`` ``[k, m]``, ``cg_residual`` (largest),
     ``cg_iterations`` (total over the solves), ``num_fvp`` (vectors multiplied by the Fisher: ``m x
     cg_iters + 1`` here), ``num_fvp_calls`` (product evaluations: ``cg_iters + 1``),
-    ``fisher_closed_form``, ``line_search_steps``, ``accepted``, ``skip_reason``.
+    ``fisher_closed_form``, ``line_search_steps``, ``accepted``, ``skip_reason``, ``entropy`` (mean
+    policy entropy on the batch before the step, nats; nan where the distribution has no
+    ``entropy()``) and ``entropy_improvement`` (its change at the applied step; measured only when
+    ``entropy_coef > 0``, else 0).
 
     Example:
         >>> import torch
@@ -104,6 +122,7 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         psi2: float = 0.01,
         objective_heads: Sequence[int] = (0, 1, 2),
         cost_heads: Sequence[int] = (3,),
+        entropy_coef: float = 0.0,
         **trust_region,
     ):
         # max_kl, cg_*, fisher, line_search_*, accept_ratio, normalize_advantage: TrustRegionUpdaterBase
@@ -126,6 +145,10 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
             raise ValueError(f"need finite psi1 >= 0, psi2 >= 0, not both zero; got psi1={psi1}, psi2={psi2}")
         self.psi1 = float(psi1)
         self.psi2 = float(psi2)
+        if isinstance(entropy_coef, bool) or not isinstance(entropy_coef, (int, float)) \
+                or not math.isfinite(entropy_coef) or entropy_coef < 0:
+            raise ValueError(f"entropy_coef must be a finite number >= 0, got {entropy_coef!r}")
+        self.entropy_coef = float(entropy_coef)
         self.num_rectified = 0
 
     def state_dict(self) -> dict:
@@ -145,30 +168,88 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
                 "weighted_gain": torch.zeros(m),
                 "grad_cosine": torch.zeros(m, m),
                 "grad_cosine_cost": torch.zeros(k, m),
+                "entropy": math.nan,
+                "entropy_improvement": 0.0,
             }
         )
         ctx = skip = None
         try:
             ctx = self._prepare(batch, self.objective_heads + self.cost_heads)
+            out["entropy"] = self._entropy_of(ctx.old_dist, ctx.num_samples)
             if not ctx.finite:
                 raise _Skip(SkipReason.NON_FINITE)
             objective_grads, cost_grads = ctx.grads[:m], ctx.grads[m:]
             out["grad_cosine"] = gradient_cosine_matrix(objective_grads)
             out["grad_cosine_cost"] = gradient_cosine_matrix(cost_grads, objective_grads)
-            head_weights = torch.zeros(m + k, dtype=ctx.grads.dtype)
+            if self.entropy_coef:  # the mean entropy becomes one more surrogate head, [m + k]
+                entropy_grad = self._with_entropy_head(ctx, out["entropy"])
+                head_weights = torch.zeros(m + k + 1, dtype=ctx.grads.dtype)
+            else:
+                head_weights = torch.zeros(m + k, dtype=ctx.grads.dtype)
             if rectify is None:
+                if self.entropy_coef:
+                    objective_grads = objective_grads + self.entropy_coef * entropy_grad
                 self._ncr_step(ctx, objective_grads, head_weights, out)
             else:
                 head_weights[m + rectify] = -1.0  # Eq. 10 descends the cost surrogate
-                self._natural_gradient_ascent(ctx, -cost_grads[rectify], head_weights, out)
+                grad = -cost_grads[rectify]
+                if self.entropy_coef:
+                    head_weights[m + k] = self.entropy_coef
+                    grad = grad + self.entropy_coef * entropy_grad
+                self._natural_gradient_ascent(ctx, grad, head_weights, out)
                 self.num_rectified += 1
         except _Skip as caught:
             skip = caught
         result = self._finish(out, ctx, skip)
-        result["objective_improvement"] = result["head_improvement"][:m]
-        result["cost_improvement"] = result["head_improvement"][m:]
+        improvement = result["head_improvement"]
+        result["objective_improvement"] = improvement[:m]
+        result["cost_improvement"] = improvement[m:m + k]
+        if improvement.numel() > m + k:  # the entropy head of an accepted regularised step
+            result["entropy_improvement"] = improvement[m + k]
         del result["head_improvement"]
         return result
+
+    # ------------------------------------------------------------------ entropy regularisation
+    @staticmethod
+    def _entropy_of(dist: torch.distributions.Distribution, num_samples: int) -> float:
+        """Mean entropy over the batch's states (nats), nan if the distribution has no ``entropy()``."""
+        try:
+            with torch.no_grad():
+                return float(_per_sample(dist.entropy(), num_samples).mean())
+        except NotImplementedError:
+            return math.nan
+
+    def _with_entropy_head(self, ctx, entropy0: float) -> torch.Tensor:
+        """Appends the mean entropy to the context's surrogates (evaluated by :meth:`_evaluate`) and
+        returns its gradient ``grad H`` ``[n]`` at ``w``."""
+        if not math.isfinite(entropy0):
+            raise ValueError(
+                f"entropy_coef={self.entropy_coef} needs the policy entropy, but {type(ctx.old_dist).__name__} "
+                "has no entropy() (or it is not finite); use entropy_coef=0 with this actor"
+            )
+        flat = ctx.flat0.clone().requires_grad_(True)
+        entropy = _per_sample(self._distribution(flat, ctx.td_in).entropy(), ctx.num_samples).mean()
+        (grad,) = torch.autograd.grad(entropy, flat)
+        if not bool(torch.isfinite(grad).all()):
+            raise _Skip(SkipReason.NON_FINITE)
+        h0 = entropy.detach().reshape(1).to(ctx.surrogate0.dtype)
+        ctx.surrogate0 = torch.cat([ctx.surrogate0, h0])
+        ctx.raw_surrogate0 = torch.cat([ctx.raw_surrogate0, h0])
+        ctx.entropy_head = True
+        return grad.detach().to(ctx.grads.dtype)
+
+    def _evaluate(self, ctx, step: torch.Tensor):
+        """The base surrogates at ``w + step``, plus the mean entropy as a last head when regularised."""
+        if not getattr(ctx, "entropy_head", False):
+            return super()._evaluate(ctx, step)
+        with torch.no_grad():
+            dist = self._distribution(ctx.flat0 + step, ctx.td_in)
+            log_prob = _per_sample(dist.log_prob(ctx.action), ctx.num_samples)
+            ratio = torch.exp(log_prob - ctx.behaviour_log_prob)[:, None]
+            entropy = _per_sample(dist.entropy(), ctx.num_samples).mean().reshape(1).to(ratio.dtype)
+            surrogate = torch.cat([(ratio * ctx.advantage).mean(0), entropy])
+            raw = torch.cat([(ratio * ctx.raw_advantage).mean(0), entropy])
+            return surrogate, raw, self._mean_kl(ctx, dist)
 
     def _ncr_step(self, ctx, objective_grads: torch.Tensor, head_weights: torch.Tensor, out: dict) -> None:
         m = objective_grads.shape[0]
@@ -185,5 +266,7 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         out["cg_iterations"] = int(info["cg_iterations"].sum())
         step = self._scaled_step(ctx, direction, out)
         head_weights[:m] = lam * xi
+        if head_weights.numel() > ctx.grads.shape[0]:  # the entropy head: beta H inside every f_i
+            head_weights[-1] = self.entropy_coef * (lam * xi).sum()
         expected = float(head_weights[:m] @ (objective_grads @ step.step))
         self._search_and_apply(ctx, step.step, head_weights, expected, out)

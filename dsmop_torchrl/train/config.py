@@ -155,6 +155,7 @@ RANGES: dict[str, Range] = {
     "updater.fisher": Range("choice", choices=("score", "kl")),
     "updater.line_search_steps": _COUNT,
     "updater.scalarized_cost_weight": _NON_NEGATIVE,
+    "updater.entropy_coef": _NON_NEGATIVE,
     "trpo.max_kl": _POSITIVE,
     "trpo.cg_iters": _COUNT,
     "trpo.cg_damping": _NON_NEGATIVE,

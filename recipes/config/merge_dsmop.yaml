@@ -65,6 +65,11 @@ updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq
   cg_damping: 0.1
   fisher: score              # Eq. 5
   line_search_steps: 10
+  # beta: + beta * grad H (mean policy entropy on the batch) in every objective of both branches,
+  # NCR-PG (Eq. 6-9) and rectification (Eq. 10).  0: the paper, no entropy term (a deviation when
+  # > 0, docs/method_map.md); the shipped run ended at 0.17-0.30 nats of max 1.61.  NCR-PG only:
+  # dsmop_no_dsrmopo's plain natural-gradient step has no entropy term and refuses > 0.
+  entropy_coef: 0.0
   scalarized_cost_weight: 1.0  # only for dsmop_no_dsrmopo: A = sum xi_i A_i - w A_cost
 
 constraint:
