@@ -23,14 +23,18 @@ from dsmop_torchrl import rewards
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.modules import ActionEncoder, LatentPredictor, make_actor, make_value_module
 from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
+from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
 from dsmop_torchrl.train import ConfigError
-from dsmop_torchrl.train.config import check_run_config
+from dsmop_torchrl.train.config import RANGES, check_run_config
 from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
 from dsmop_torchrl.train.metrics import diagnostics_metrics
 
 ALGOS = ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")
-HEAD_REWARDS = ("raw", "normalized")
+HEAD_REWARDS = RANGES["critic.head_rewards"].choices  # raw | normalized | absorbing
 NORMALIZED_OBJECTIVES = ("next", "objectives_normalized")
+ABSORBING_OBJECTIVES = ("next", "objectives_absorbing")
+#: per-step bounds of the normalized objectives (rewards.normalized_objectives clips to [0, 1])
+NORMALIZED_BOUNDS = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
 
@@ -42,14 +46,46 @@ def validate(cfg: DictConfig) -> dict:
     for key in ("lr", "k_v", "minibatch", "gamma"):
         if not c["critic"][key] > 0:
             raise ConfigError(f"critic.{key} must be positive, got {c['critic'][key]!r}")
-    if c["critic"]["head_rewards"] not in HEAD_REWARDS:
-        raise ConfigError(f"critic.head_rewards must be one of {HEAD_REWARDS}, got {c['critic']['head_rewards']!r}")
     if not 0 <= c["critic"]["target_keep"] < 1 or not 0 <= c["jepa"]["tau"] < 1:
         raise ConfigError("critic.target_keep and jepa.tau must lie in [0, 1)")
     if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["entropy_coef"]:
         raise ConfigError("updater.entropy_coef applies to NCR-PG only: algo=dsmop_no_dsrmopo takes a plain "
                           "natural-gradient step (NaturalGradientUpdater) without an entropy term; set it to 0")
     return c
+
+
+def episode_horizon(c: dict) -> int:
+    """The most decisions an episode of the run's env can have: time_limit x policy_frequency."""
+    from dsmop_torchrl.envs import ENV_ID_V1, MergeRampEnv, MergeRampV1Env, env_id_of_config
+
+    cls = MergeRampV1Env if env_id_of_config(c) == ENV_ID_V1 else MergeRampEnv
+    env_config = {**cls.default_config(), **c["env"]["config"]}
+    return max(1, round(env_config["time_limit"] * env_config["policy_frequency"]))
+
+
+def head_objectives(batch, c: dict, horizon: int) -> None:
+    """Writes the objective heads' rewards that ``critic.head_rewards`` asks for into ``batch``.
+
+    ``raw``: nothing (the heads read ``("next", "objectives")``, Eq. 11-13). ``normalized``: the [0, 1]
+    normalized objectives of the utility. ``absorbing``: those, plus the value of an absorbing end at
+    terminal steps (``absorbing_terminal_rewards``): a success continues at the best per-step reward
+    (1) to the horizon, a crash or off-road end at the worst (0), so no head prefers a crash to a
+    success, nor dawdling to succeeding (docs/method_map.md, "Episode ends").
+    """
+    mode = c["critic"]["head_rewards"]
+    if mode == "raw":
+        return
+    r = c["reward"]
+    raw = batch["next", "objectives"]
+    normalized = torch.stack(rewards.normalized_objectives(
+        raw[..., 0], raw[..., 1], raw[..., 2], r["v_max"], r["flow_scale"], r["w_steer"]), -1)
+    if mode == "normalized":
+        batch[NORMALIZED_OBJECTIVES] = normalized
+        return
+    nxt = batch["next"]
+    batch[ABSORBING_OBJECTIVES] = absorbing_terminal_rewards(
+        normalized, nxt["terminated"], nxt["is_success"], nxt["step_count"], low=NORMALIZED_BOUNDS[0],
+        high=NORMALIZED_BOUNDS[1], horizon=horizon, gamma=c["critic"]["gamma"])
 
 
 def build(c: dict, obs_shape, action_spec):
@@ -62,8 +98,9 @@ def build(c: dict, obs_shape, action_spec):
     value_module = make_value_module(tuple(obs_shape), num_heads=4, latent_dim=m["latent_dim"],
                                      encoder_hidden=tuple(m["critic_hidden"]), head_hidden=tuple(m["head_hidden"]))
     value_loss = MultiHeadValueLoss(value_module, reward_scale=c["critic"]["reward_scale"])
-    if c["critic"]["head_rewards"] == "normalized":
-        value_loss.set_keys(objectives=NORMALIZED_OBJECTIVES[1])  # relative: "next" implied
+    if c["critic"]["head_rewards"] != "raw":  # relative keys: "next" implied
+        value_loss.set_keys(objectives={"normalized": NORMALIZED_OBJECTIVES, "absorbing": ABSORBING_OBJECTIVES}[
+            c["critic"]["head_rewards"]][1])
     value_loss.make_value_estimator(gamma=c["critic"]["gamma"], lmbda=c["critic"]["lmbda"])
     action_dim = action_spec.shape[-1]
     jepa_coef = 0.0 if c["algo"] == "dsmop_no_jepa" else c["jepa"]["coef"]
@@ -88,7 +125,7 @@ def build(c: dict, obs_shape, action_spec):
     check = ConstraintCheck(cost_limits=k["cost_limit"], tolerance=k["tolerance"], window=k["window"], z=k["z"])
     return dict(actor=actor, actor_kwargs=actor_kwargs, value_loss=value_loss, jepa_loss=jepa_loss,
                 optimizer=optimizer, params=params, value_target=value_target, jepa_target=jepa_target,
-                updater=updater, check=check)
+                updater=updater, check=check, horizon=episode_horizon(c))
 
 
 def stateful(parts: dict) -> dict:
@@ -104,11 +141,7 @@ def standardize(x: torch.Tensor) -> torch.Tensor:
 def policy_evaluation(batch, parts: dict, c: dict) -> dict:
     """Stage A: K_v passes of L = L_V + lambda_JEPA L_JEPA over minibatches (Eq. 2, 17, 18)."""
     value_loss, jepa_loss, optimizer = parts["value_loss"], parts["jepa_loss"], parts["optimizer"]
-    if c["critic"]["head_rewards"] == "normalized":
-        r = c["reward"]
-        raw = batch["next", "objectives"]
-        batch[NORMALIZED_OBJECTIVES] = torch.stack(rewards.normalized_objectives(
-            raw[..., 0], raw[..., 1], raw[..., 2], r["v_max"], r["flow_scale"], r["w_steer"]), -1)
+    head_objectives(batch, c, parts["horizon"])
     value_loss.compute_advantage(batch)  # targets R = A + V(s; phi_targ), the lagged critic
     flat = batch.reshape(-1)
     n, mb = flat.numel(), min(c["critic"]["minibatch"], flat.numel())

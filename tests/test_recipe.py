@@ -135,3 +135,46 @@ def test_baseline_config_shares_the_dsmop_setting():
     for key in ("w_steer", "lambda_c", "xi", "v_max", "flow_scale"):
         assert base.reward[key] == dsmop.reward[key], f"reward.{key}"
     assert list(base.model.actor_hidden) == list(dsmop.model.actor_hidden)
+
+
+def load_recipe():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("recipe_merge_dsmop", RECIPE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def default_config():
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "merge_dsmop.yaml")
+    return {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in ("defaults", "hydra")}
+
+
+def test_absorbing_head_rewards_in_the_recipe(tmp_path):
+    """critic.head_rewards=absorbing: normalized objectives plus the absorbing end, over the env's horizon."""
+    from tensordict import TensorDict
+
+    from dsmop_torchrl import rewards
+    from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
+
+    recipe, c = load_recipe(), default_config()
+    assert c["critic"]["head_rewards"] == "raw"  # the default is unchanged (the study chooses)
+    assert recipe.episode_horizon(c) == 150  # 30 s at 5 decisions per second
+    c["critic"]["head_rewards"] = "absorbing"
+    objectives = torch.tensor([[[20.0, -2.0, -0.1], [25.0, -1.0, 0.0], [10.0, -8.0, -1.0]]])
+    flags = {"terminated": [[[False], [True], [True]]], "is_success": [[[False], [True], [False]]]}
+    batch = TensorDict({"next": {"objectives": objectives, "step_count": torch.tensor([[[1], [2], [3]]]),
+                                 **{k: torch.tensor(v) for k, v in flags.items()}}}, [1, 3])
+    recipe.head_objectives(batch, c, horizon=150)
+    normalized = torch.stack(rewards.normalized_objectives(*objectives.unbind(-1), 30.0, 10.0, 0.5), -1)
+    expected = absorbing_terminal_rewards(normalized, batch["next", "terminated"], batch["next", "is_success"],
+                                          batch["next", "step_count"], low=[0.0] * 3, high=[1.0] * 3, horizon=150,
+                                          gamma=c["critic"]["gamma"])
+    torch.testing.assert_close(batch["next", "objectives_absorbing"], expected)
+    assert batch["next", "objectives_absorbing"][0, 1, 0] > 50  # the success: 1 per step for 148 steps, discounted
+    out = tmp_path / "run"
+    run([*TINY, f"output_dir={out}", "critic.head_rewards=absorbing", "critic.reward_scale=[1,1,1,1]"])
+    assert all(r["critic/loss_value"] == r["critic/loss_value"] for r in metrics(out))  # finite, not nan

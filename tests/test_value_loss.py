@@ -282,3 +282,97 @@ def test_k_constraints_need_head_names():
     out = loss(td)
     assert td["value_target"].shape == (3, 9, 5)
     assert "explained_variance_cost_action" in out.keys()
+
+
+# ---------------------------------------------------------------------------------------------
+# Episode ends: absorbing terminal values (critic.head_rewards=absorbing)
+from dsmop_torchrl import rewards  # noqa: E402
+from dsmop_torchrl.objectives.value import absorbing_terminal_rewards  # noqa: E402
+
+HORIZON = 12
+RAW_STEP = (20.0, -2.0, -0.1)  # r_eff, r_flow, r_comf of every step: the same driving in every episode
+
+
+def ending_batch(ends, t=6, seed=5):
+    """Rows [n, t] with identical observations and objectives; row i ends at step ends[i] = (step, how)
+    with how "crash" | "success" (terminated) and is continued by a fresh episode afterwards."""
+    n = len(ends)
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(t + 1, *OBS_SHAPE, generator=g).expand(n, t + 1, *OBS_SHAPE).clone()
+    terminated = torch.zeros(n, t, 1, dtype=torch.bool)
+    success = torch.zeros(n, t, 1, dtype=torch.bool)
+    step_count = torch.zeros(n, t, 1, dtype=torch.long)
+    for i, (step, how) in enumerate(ends):
+        terminated[i, step - 1] = True
+        success[i, step - 1] = how == "success"
+        step_count[i, :step, 0] = torch.arange(1, step + 1)
+        step_count[i, step:, 0] = torch.arange(1, t - step + 1)  # the next episode
+    objectives = torch.tensor(RAW_STEP).expand(n, t, 3).clone()
+    return TensorDict({"observation": obs[:, :-1], "next": {
+        "observation": obs[:, 1:], "objectives": objectives, "cost": torch.zeros(n, t, 1),
+        "done": terminated.clone(), "terminated": terminated, "is_success": success, "step_count": step_count,
+    }}, batch_size=[n, t], names=[None, "time"])
+
+
+def returns_at_step_0(td, mode, lmbda=LMBDA, seed=0):
+    """Each head's lambda-return R^0 = A_0 + V(s_0) [n, 4] under head_rewards=mode, a random critic."""
+    nxt = td["next"]
+    normalized = torch.stack(rewards.normalized_objectives(*nxt["objectives"].unbind(-1), 30.0, 10.0, 0.5), -1)
+    if mode == "normalized":
+        nxt["objectives_mode"] = normalized
+    elif mode == "absorbing":
+        nxt["objectives_mode"] = absorbing_terminal_rewards(
+            normalized, nxt["terminated"], nxt["is_success"], nxt["step_count"],
+            low=[0.0] * 3, high=[1.0] * 3, horizon=HORIZON, gamma=GAMMA)
+    else:
+        nxt["objectives_mode"] = nxt["objectives"]
+    loss = MultiHeadValueLoss(make_value(seed)).make_value_estimator(gamma=GAMMA, lmbda=lmbda)
+    loss.set_keys(objectives="objectives_mode")
+    loss.compute_advantage(td, use_target=False)  # the online critic (the same as its target here)
+    return td["value_target"][:, 0]
+
+
+@pytest.mark.parametrize("step", [1, 3, 6])
+def test_absorbing_heads_value_a_crash_below_a_success_at_the_same_step(step):
+    """The hand-built pair: a crash at step t and a success at step t, same states and objectives."""
+    td = ending_batch([(step, "crash"), (step, "success")])
+    absorbing = returns_at_step_0(td.clone(), "absorbing")
+    assert (absorbing[0, :3] < absorbing[1, :3]).all(), absorbing  # every objective head tells them apart
+    assert absorbing[0, 3] == absorbing[1, 3]  # the cost head is left as it was
+    for mode in ("raw", "normalized"):  # neither tells a success from a crash
+        other = returns_at_step_0(td.clone(), mode)
+        torch.testing.assert_close(other[0], other[1])
+
+
+def test_absorbing_heads_prefer_no_early_crash_and_no_dawdling():
+    """Monte Carlo returns (lambda = 1): an earlier crash is worth less than a later success, and an
+    earlier success no less than a later one, for every objective head; raw and normalized fail one each."""
+    td = ending_batch([(2, "crash"), (6, "success"), (3, "success")])
+    absorbing = returns_at_step_0(td.clone(), "absorbing", lmbda=1.0)[:, :3]
+    assert (absorbing[0] < absorbing[1]).all() and (absorbing[2] >= absorbing[1]).all(), absorbing
+    raw = returns_at_step_0(td.clone(), "raw", lmbda=1.0)
+    assert (raw[0, 1:3] > raw[1, 1:3]).all()  # raw flow and comfort heads prefer the early crash
+    normalized = returns_at_step_0(td.clone(), "normalized", lmbda=1.0)
+    assert (normalized[1, :3] > normalized[2, :3]).all()  # normalized heads prefer the later success
+
+
+def test_absorbing_terminal_rewards_adds_the_discounted_bound_for_the_steps_left():
+    reward = torch.tensor([[0.2, 0.4], [0.2, 0.4], [0.2, 0.4], [0.2, 0.4]])
+    terminated = torch.tensor([[True], [True], [False], [True]])
+    success = torch.tensor([[True], [False], [True], [True]])
+    steps = torch.tensor([[7], [7], [7], [15]])  # the last: at (past) the horizon, nothing left
+    out = absorbing_terminal_rewards(reward, terminated, success, steps, low=[-1.0, 0.0], high=[1.0, 2.0],
+                                     horizon=10, gamma=0.9)
+    left = 0.9 * sum(0.9 ** k for k in range(3))  # gamma * (1 + gamma + gamma^2) for R = 3
+    expected = reward.double() + torch.tensor([[left, 2 * left], [-left, 0.0], [0.0, 0.0], [0.0, 0.0]],
+                                              dtype=torch.float64)
+    torch.testing.assert_close(out.double(), expected, rtol=1e-6, atol=1e-6)
+    undiscounted = absorbing_terminal_rewards(reward, terminated, success, steps, low=[0.0, 0.0],
+                                              high=[1.0, 1.0], horizon=10, gamma=1.0)
+    assert undiscounted[0].tolist() == pytest.approx([0.2 + 3, 0.4 + 3])
+    for kwargs, message in [({"low": [0.0], "high": [1.0, 1.0]}, "one bound per head"),
+                            ({"low": [2.0, 0.0], "high": [1.0, 1.0]}, "low <= high"),
+                            ({"horizon": 0}, "horizon"), ({"gamma": 0.0}, "gamma")]:
+        args = {"low": [0.0, 0.0], "high": [1.0, 1.0], "horizon": 10, "gamma": 0.9, **kwargs}
+        with pytest.raises(ValueError, match=message):
+            absorbing_terminal_rewards(reward, terminated, success, steps, **args)

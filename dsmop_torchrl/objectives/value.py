@@ -337,3 +337,77 @@ class MultiHeadValueLoss(LossModule):
         for i, name in enumerate(self.head_names):
             result[f"explained_variance_{name}"] = explained[i]
         return TensorDict(result, batch_size=[])
+
+
+def absorbing_terminal_rewards(
+    reward: torch.Tensor,
+    terminated: torch.Tensor,
+    success: torch.Tensor,
+    step_count: torch.Tensor,
+    *,
+    low: Sequence[float] | torch.Tensor,
+    high: Sequence[float] | torch.Tensor,
+    horizon: int,
+    gamma: float,
+) -> torch.Tensor:
+    r"""Per-head rewards ``[*, H]`` with the value of an absorbing end added at terminal steps.
+
+    A head whose per-step reward lies in ``[low_i, high_i]`` is told how an episode ended: a
+    *success* termination gets the best continuation, ``high_i`` for each of the ``R`` steps left
+    to the horizon, a *failure* termination (crash, off-road: terminated and not a success) the
+    worst, ``low_i`` for each, both discounted and added to the terminal step's reward:
+
+    .. math::  r'_T = r_T + \gamma\, b_i \sum_{k=0}^{R-1} \gamma^k = r_T + \gamma\, b_i \frac{1-\gamma^R}{1-\gamma},
+       \qquad R = \max(\text{horizon} - \text{step\_count}_T, 0),\ b_i \in \{\text{low}_i, \text{high}_i\}.
+
+    The GAE then zeroes the bootstrap at the termination as before; truncations and ordinary steps
+    are unchanged. Every episode's return is thereby one over the full horizon, so for each head:
+    a failure at step t is worth no more than any continuation from t (a crash never pays), and a
+    success at t no less (dawdling never pays); in particular a crash at t is worth no more than a
+    success at t, strictly less where ``low_i < high_i`` and R > 0. ``low = high = 0`` leaves a
+    head as it was (the cost head: crashes are already costed per step).
+
+    Args:
+        reward: per-head rewards ``[*, H]``.
+        terminated, success: ``[*]`` or ``[*, 1]`` bools of the step (``("next", "terminated")``,
+            ``("next", "is_success")``).
+        step_count: ``[*]`` or ``[*, 1]`` steps taken in the episode including this one
+            (``("next", "step_count")`` of TorchRL's ``StepCounter``).
+        low, high: per-step bounds of each head, ``[H]`` (``low <= high``).
+        horizon: the most steps an episode can have (time limit x decisions per second).
+        gamma: the discount of the value estimator.
+
+    Example:
+        >>> r = torch.tensor([[0.5], [0.5]])   # two terminal steps, one head in [0, 1]
+        >>> out = absorbing_terminal_rewards(r, torch.tensor([True, True]), torch.tensor([True, False]),
+        ...                                  torch.tensor([8, 8]), low=[0.0], high=[1.0], horizon=10, gamma=0.5)
+        >>> out.squeeze(-1).tolist()   # success: 0.5 + 0.5 * (1 + 0.5); crash: 0.5 + 0
+        [1.25, 0.5]
+    """
+    low_t = torch.as_tensor(low, dtype=reward.dtype, device=reward.device).reshape(-1)
+    high_t = torch.as_tensor(high, dtype=reward.dtype, device=reward.device).reshape(-1)
+    heads = reward.shape[-1] if reward.ndim else 0
+    if low_t.shape != (heads,) or high_t.shape != (heads,):
+        raise ValueError(f"low and high need one bound per head ({heads}), got {tuple(low_t.shape)} and "
+                         f"{tuple(high_t.shape)}")
+    if not (torch.isfinite(low_t).all() and torch.isfinite(high_t).all()) or bool((low_t > high_t).any()):
+        raise ValueError(f"need finite bounds with low <= high, got low={low_t.tolist()} high={high_t.tolist()}")
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon must be an integer >= 1 (steps), got {horizon!r}")
+    if not 0 < gamma <= 1:
+        raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
+
+    def flag(x: torch.Tensor, name: str) -> torch.Tensor:
+        if x.shape == reward.shape[:-1] + (1,):
+            x = x.squeeze(-1)
+        if x.shape != reward.shape[:-1]:
+            raise ValueError(f"{name} has shape {tuple(x.shape)}, expected {tuple(reward.shape[:-1])} [+ 1]")
+        return x
+
+    terminated, success = flag(terminated, "terminated").bool(), flag(success, "success").bool()
+    left = (horizon - flag(step_count, "step_count").to(torch.float64)).clamp(min=0)
+    # gamma * sum_{k < R} gamma^k, in float64 (gamma = 1: R)
+    steps_value = gamma * (left if gamma == 1 else (1 - gamma ** left) / (1 - gamma))
+    bound = torch.where(success[..., None], high_t, low_t)
+    bonus = torch.where(terminated[..., None], steps_value[..., None].to(reward.dtype) * bound, 0.0)
+    return reward + bonus

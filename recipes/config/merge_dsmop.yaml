@@ -50,7 +50,11 @@ critic:                      # policy evaluation (Eq. 1-2) + DC-JEPA (Eq. 15-18)
   reward_scale: [0.0333, 0.1, 1.0, 1.0]   # eff / 30 m/s, flow / 10 m/s: heads on comparable scales
   # raw: the heads learn Eq. 11-13 as they are.  normalized: they learn the [0, 1] normalized
   # objectives of the utility instead (docs/environment.md); r_flow and r_comf are <= 0 per step,
-  # so raw heads value an early end of the episode (a crash) -- see docs/results.md, run C.
+  # so raw heads value an early end of the episode (a crash) -- see docs/results.md, run C -- and
+  # normalized ones (>= 0) value dawdling.  absorbing: normalized, and a terminal step continues to
+  # the horizon at the best per-step reward (1) after a success, the worst (0) after a crash or
+  # off-road end: no head prefers a crash to a success (docs/method_map.md, "Episode ends").
+  # normalized and absorbing want reward_scale [1, 1, 1, 1].  raw stays the default until the study.
   head_rewards: raw
   max_grad_norm: 1.0
 jepa:
