@@ -220,6 +220,14 @@ def test_fast_road_is_exact_on_v1(level, monkeypatch):
     test_fast_sim.assert_same_episode(stock, fast)
 
 
+def test_fast_road_is_exact_on_v1_continuous(monkeypatch):
+    monkeypatch.setattr(test_fast_sim, "ENV_ID", ENV_ID_V1)
+    config = {"density_range": DENSITY_LEVELS["high"], "action": {"type": "ContinuousAction"}, "offroad_terminal": False}
+    stock, fast = test_fast_sim.both(config, 2, test_fast_sim.random_continuous, steps=90)
+    assert len(stock.records) > 20
+    test_fast_sim.assert_same_episode(stock, fast)
+
+
 def test_fast_road_is_exact_on_v1_expert_episodes(monkeypatch):
     """The expert merges, so this covers lane changes into dense traffic, unlike random actions."""
     monkeypatch.setattr(test_fast_sim, "ENV_ID", ENV_ID_V1)
