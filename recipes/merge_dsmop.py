@@ -27,7 +27,7 @@ from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
 from dsmop_torchrl.train import ConfigError
 from dsmop_torchrl.train.config import RANGES, check_run_config
 from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
-from dsmop_torchrl.train.metrics import diagnostics_metrics
+from dsmop_torchrl.train.metrics import diagnostics_metrics, ncrpg_metrics, policy_entropy
 
 ALGOS = ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")
 HEAD_REWARDS = RANGES["critic.head_rewards"].choices  # raw | normalized | absorbing
@@ -174,7 +174,12 @@ def policy_evaluation(batch, parts: dict, c: dict) -> dict:
 
 
 def policy_improvement(batch, parts: dict, c: dict) -> dict:
-    """Advantages from the refined critic, ConstraintCheck, then NCR-PG or rectification (Eq. 3-10)."""
+    """Advantages from the refined critic, ConstraintCheck, then NCR-PG or rectification (Eq. 3-10).
+
+    Logs ``constraint/*`` (the report), ``policy/*`` (the updater's diagnostics) and, per epoch,
+    ``policy/entropy`` (the policy's mean entropy on the batch, before the step) and for DSR-MOPO
+    ``policy/ncr_share`` and ``policy/lambda_<head>`` (``ncrpg_metrics``).
+    """
     parts["value_loss"].compute_advantage(batch, use_target=False)
     report = parts["check"](batch)
     metrics = report.to_dict()
@@ -182,10 +187,13 @@ def policy_improvement(batch, parts: dict, c: dict) -> dict:
         adv = standardize(batch["advantage"])
         xi = torch.tensor(c["reward"]["xi"], dtype=adv.dtype)
         batch["advantage_scalarized"] = (adv[..., :3] * xi).sum(-1) - c["updater"]["scalarized_cost_weight"] * adv[..., 3]
+        metrics["policy/entropy"] = policy_entropy(parts["actor"], batch)
         diag = parts["updater"].update(batch)
+        metrics.update(diagnostics_metrics(diag, "policy/"))
     else:
         diag = parts["updater"].update(batch, rectify=report.most_violated)
-    metrics.update(diagnostics_metrics(diag, "policy/"))
+        metrics.update(diagnostics_metrics(diag, "policy/"))  # policy/entropy: the updater's, before the step
+        metrics.update(ncrpg_metrics(diag, parts["check"].history))
     return metrics
 
 

@@ -3,6 +3,7 @@
     python recipes/plot.py reference/dsmop/seed* reference/ppo_lag/seed* --out fig2.png
     python recipes/plot.py reference/*/seed* --out fig2b.png --x frames --smooth 5 --curves-json curves.json
     python recipes/plot.py reference/ppo/seed0 reference/ppo_lag/seed0 --log-y train/episode_cost --out fig2a.png
+    python recipes/plot.py outputs/dsmop/seed0 --panels ncrpg --smooth 5 --out ncrpg.png
 
 Each RUN_DIR holds ``metrics.jsonl`` (written by the recipes' RunLogger): one JSON object per line
 with at least ``epoch``, and (on training lines) ``frames``, ``algo``, ``seed`` and the ``train/*``
@@ -12,9 +13,15 @@ metrics.  Lines of the same epoch are merged (a later line's keys win), so the e
 (ddof=1; no band where one run has the epoch).  Missing or non-finite values (an epoch in which no
 episode finished logs NaN) are left out of that epoch's statistics.
 
-Panels (``--metrics`` changes them): "Average Reward" = ``train/avg_step_reward`` (each finished
-episode's mean step utility, averaged), "Crash Ratio" = ``train/crash_ratio``, "Cost" =
-``train/episode_cost`` (mean episodic C_total).
+Panels (``--panels`` picks a set, ``--metrics`` any keys): ``fig2`` (the default): "Average Reward" =
+``train/avg_step_reward`` (each finished episode's mean step utility, averaged), "Crash Ratio" =
+``train/crash_ratio``, "Cost" = ``train/episode_cost`` (mean episodic C_total). ``ncrpg``: what
+DSR-MOPO's policy step did, per epoch (recipes/merge_dsmop.py): the share of NCR-PG decisions over
+the last 100 epochs (``policy/ncr_share``), lambda* of each objective head on NCR-PG epochs
+(``policy/lambda_eff``, ``_flow``, ``_comf``; NaN, so left out, on rectification epochs) and the policy
+entropy on the batch (``policy/entropy``, nats). ``constraint``: the windowed J and its standard
+error (``constraint/j_cost_0``, ``constraint/j_se_0``) beside the batch's own J. A panel whose metric a
+run logs only as NaN stays empty; a metric no run logs at all is an error.
 """
 from __future__ import annotations
 
@@ -34,6 +41,22 @@ PANELS: tuple[tuple[str, str], ...] = (
     ("train/episode_cost", "Cost"),
 )
 METRICS_FILE = "metrics.jsonl"
+#: ``--panels`` sets
+PRESETS: dict[str, tuple[tuple[str, str], ...]] = {
+    "fig2": PANELS,
+    "ncrpg": (
+        ("policy/ncr_share", "NCR-PG share (last 100 epochs)"),
+        ("policy/lambda_eff", "λ* efficiency (NCR-PG epochs)"),
+        ("policy/lambda_flow", "λ* flow (NCR-PG epochs)"),
+        ("policy/lambda_comf", "λ* comfort (NCR-PG epochs)"),
+        ("policy/entropy", "Policy entropy (nats)"),
+    ),
+    "constraint": (
+        ("constraint/j_cost_0", "J (window)"),
+        ("constraint/j_se_0", "SE of J"),
+        ("constraint/j_batch_0", "J (this batch)"),
+    ),
+}
 
 
 def load_run(path: str | Path) -> dict:
@@ -137,12 +160,16 @@ def smooth_curve(curve: Mapping[str, np.ndarray], window: int) -> dict[str, np.n
 
 
 def compute_curves(groups: Mapping[str, Sequence], panels=PANELS, x: str = "epoch", smooth: int = 1) -> dict:
-    """``{metric: {group: curve}}`` for every panel; a metric no run logs raises ``ValueError``."""
+    """``{metric: {group: curve}}`` for every panel. A metric that no run logs at all raises
+    ``ValueError``; one logged only as NaN (e.g. lambda* of a run that never took NCR-PG) gives
+    empty curves."""
     curves: dict[str, dict] = {}
     for metric, _ in panels:
         per_group = {g: smooth_curve(compute_curve(runs, metric, x), smooth) for g, runs in groups.items()}
         if all(len(c["mean"]) == 0 for c in per_group.values()):
-            raise ValueError(f"no run has a finite value of the metric {metric!r}")
+            logged = any(metric in rec for runs in groups.values() for run in runs for rec in run["records"].values())
+            if not logged:
+                raise ValueError(f"no run has a finite value of the metric {metric!r}")
         curves[metric] = per_group
     return curves
 
@@ -186,9 +213,9 @@ def plot_fig2(curves: Mapping[str, Mapping[str, Mapping]], out: str | Path, pane
     return out
 
 
-def _parse_metrics(specs: Sequence[str] | None):
+def _parse_metrics(specs: Sequence[str] | None, preset: str = "fig2"):
     if not specs:
-        return PANELS
+        return PRESETS[preset]
     panels = []
     for spec in specs:
         key, _, label = spec.partition("=")
@@ -205,15 +232,18 @@ def main(argv=None) -> dict:
     parser.add_argument("--group-by", default="algo", help="metrics.jsonl key whose value names a curve")
     parser.add_argument("--x", default="epoch", choices=("epoch", "frames"))
     parser.add_argument("--smooth", type=int, default=1, help="moving-average window in points (default 1: none)")
+    parser.add_argument("--panels", default="fig2", choices=sorted(PRESETS),
+                        help="a set of panels: fig2 (default: the three Fig. 2 panels), ncrpg (NCR-PG share, "
+                             "lambda* per head, policy entropy), constraint (windowed J, its SE, the batch's J)")
     parser.add_argument("--metrics", nargs="+", default=None, metavar="KEY[=LABEL]",
-                        help="panels (default: the three Fig. 2 panels)")
+                        help="panels of any metrics.jsonl keys (instead of --panels)")
     parser.add_argument("--title", default=None)
     parser.add_argument("--log-y", nargs="+", default=(), metavar="KEY",
                         help="panels with a symmetric-log y axis, e.g. train/episode_cost")
     parser.add_argument("--curves-json", default=None, help="also write the curves as JSON here")
     args = parser.parse_args(argv)
     try:
-        panels = _parse_metrics(args.metrics)
+        panels = _parse_metrics(args.metrics, args.panels)
         groups = group_runs([load_run(r) for r in args.runs], args.group_by)
         curves = compute_curves(groups, panels, args.x, args.smooth)
         path = plot_fig2(curves, args.out, panels, args.x, args.title, args.log_y)
@@ -227,7 +257,7 @@ def main(argv=None) -> dict:
     for group, runs in groups.items():
         last = ", ".join(
             f"{label} {curves[m][group]['mean'][-1]:.3f}" for m, label in panels if len(curves[m][group]["mean"])
-        )
+        ) or "no finite values"
         print(f"{group}: {len(runs)} run(s); last epoch: {last}")
     print(f"wrote {path}")
     return curves

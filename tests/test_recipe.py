@@ -1,5 +1,6 @@
 """recipes/merge_dsmop.py end to end: outputs, resume, signals, config errors (tiny budgets)."""
 import json
+import math
 import os
 import signal
 import subprocess
@@ -30,9 +31,23 @@ def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
     rows = rows[:2]
     for key in ("train/success_rate", "train/crash_ratio", "train/episode_cost", "train/avg_step_reward",
                 "critic/loss_value", "critic/loss_jepa", "policy/kl", "policy/branch", "policy/lambda_0",
-                "constraint/j_cost_0", "time/frames_per_s", "time/collect_s", "time/update_s"):
+                "constraint/j_cost_0", "time/frames_per_s", "time/collect_s", "time/update_s",
+                # per epoch (issue 11): the branch share, lambda* per head, the entropy, J's standard error
+                "policy/ncr_share", "policy/lambda_eff", "policy/lambda_flow", "policy/lambda_comf",
+                "policy/entropy", "constraint/j_se_0", "constraint/j_batch_0", "constraint/n_batch_episodes"):
         assert key in rows[-1], key
     assert rows[-1]["policy/kl"] <= 0.01 + 1e-6
+    branches = [r["policy/branch"] for r in rows]
+    assert rows[-1]["policy/ncr_share"] == pytest.approx(branches.count(0.0) / len(branches))
+    assert 0 < rows[-1]["policy/entropy"] <= math.log(5) + 1e-6  # 5 meta-actions
+    for r in rows:  # lambda* where solved (on the simplex), NaN on rectification epochs
+        lam = [r[f"policy/lambda_{h}"] for h in ("eff", "flow", "comf")]
+        assert all(v != v for v in lam) or (r["policy/branch"] == 0 and sum(lam) == pytest.approx(1.0))
+    plot = load_recipe("plot")
+    curves = plot.main([str(out), "--panels", "ncrpg", "--out", str(tmp_path / "ncrpg.png")])
+    assert set(curves) == {"policy/ncr_share", "policy/lambda_eff", "policy/lambda_flow", "policy/lambda_comf",
+                           "policy/entropy"}
+    assert (tmp_path / "ncrpg.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     ckpt = torch.load(out / "checkpoint.pt", weights_only=True)  # plain data, checksummed
     assert ckpt["format"] == "dsmop-torchrl/2" and ckpt["epoch"] == 1 and ckpt["frames"] == 256
     assert torch.load(out / "actor.pt", weights_only=True)["format"] == "dsmop-torchrl/actor-1"
@@ -57,6 +72,7 @@ def test_ablations_and_normalized_heads_run(tmp_path, algo):
         assert rows[-1]["critic/loss_jepa"] == 0.0  # lambda_JEPA = 0: no JEPA term
     else:
         assert "policy/lambda_0" not in rows[-1]  # a plain natural-gradient step, no NCR-PG weights
+        assert "policy/ncr_share" not in rows[-1] and 0 < rows[-1]["policy/entropy"] <= math.log(5) + 1e-6
 
 
 def test_resume_reproduces_uninterrupted_run(tmp_path):
@@ -137,10 +153,10 @@ def test_baseline_config_shares_the_dsmop_setting():
     assert list(base.model.actor_hidden) == list(dsmop.model.actor_hidden)
 
 
-def load_recipe():
+def load_recipe(name="merge_dsmop"):
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("recipe_merge_dsmop", RECIPE)
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -178,3 +194,22 @@ def test_absorbing_head_rewards_in_the_recipe(tmp_path):
     out = tmp_path / "run"
     run([*TINY, f"output_dir={out}", "critic.head_rewards=absorbing", "critic.reward_scale=[1,1,1,1]"])
     assert all(r["critic/loss_value"] == r["critic/loss_value"] for r in metrics(out))  # finite, not nan
+
+
+def test_ncrpg_metrics_share_of_decisions_and_lambda_only_on_ncr_epochs():
+    from tensordict import TensorDict
+
+    from dsmop_torchrl.hooks import ConstraintCheck
+    from dsmop_torchrl.train.metrics import ncrpg_metrics
+
+    check = ConstraintCheck(cost_limits=1.0, history=4)
+    for cost in (0.0, 2.0, 0.0, 0.0, 3.0, 0.0):  # violated in the 2nd and 5th: the last 4 hold 1 violation
+        check(TensorDict({"next": {"cost": torch.tensor([[cost]]), "done": torch.tensor([[True]])}}, [1]))
+    ncr = TensorDict({"branch": torch.tensor(0), "lambda": torch.tensor([0.2, 0.3, 0.5])}, [])
+    out = ncrpg_metrics(ncr, check.history)
+    assert out == {"policy/ncr_share": 0.75, "policy/lambda_eff": pytest.approx(0.2),
+                   "policy/lambda_flow": pytest.approx(0.3), "policy/lambda_comf": pytest.approx(0.5)}
+    rect = TensorDict({"branch": torch.tensor(1), "lambda": torch.zeros(3)}, [])
+    assert all(math.isnan(v) for k, v in ncrpg_metrics(rect, []).items())  # no lambda* solved; no history
+    skipped = TensorDict({"branch": torch.tensor(0), "lambda": torch.zeros(3)}, [])  # skipped before the QP
+    assert all(math.isnan(v) for k, v in ncrpg_metrics(skipped, []).items())

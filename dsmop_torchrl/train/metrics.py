@@ -69,3 +69,43 @@ def diagnostics_metrics(diagnostics, prefix: str = "policy/") -> dict[str, float
         else:
             out.update({f"{prefix}{key}_{i}": float(v) for i, v in enumerate(value.reshape(-1))})
     return out
+
+
+#: NCR-PG's objective heads, in advantage-column order (Eq. 11-13)
+OBJECTIVE_HEADS = ("eff", "flow", "comf")
+
+
+def ncrpg_metrics(diagnostics, reports, prefix: str = "policy/", names=OBJECTIVE_HEADS) -> dict[str, float]:
+    """What DSR-MOPO's policy step did this epoch, for plots over a run.
+
+    - ``ncr_share``: the share of NCR-PG (Eq. 6-9) among the branch decisions of ``reports`` (the
+      ConstraintCheck's history, the last 100 epochs by default, this one included): a check that
+      finds no violated constraint sends the epoch to NCR-PG, otherwise to a rectification (Eq. 10).
+      It counts decisions, whether or not the line search then accepted the step.
+    - ``lambda_<name>``: lambda*_i of Eq. 8 per objective head on NCR-PG epochs, NaN where no lambda*
+      was solved (rectification epochs, and an NCR-PG step skipped before the QP; the ``lambda_<i>``
+      keys log 0 there), so a plot's mean is over the solved epochs only.
+
+    The policy entropy of the batch is the updater's ``entropy`` diagnostic (``policy/entropy``).
+    """
+    reports = list(reports)
+    out: dict[str, float] = {}
+    if reports:
+        out[f"{prefix}ncr_share"] = sum(r.most_violated is None for r in reports) / len(reports)
+    lam = diagnostics["lambda"].reshape(-1)
+    solved = int(diagnostics["branch"]) == 0 and float(lam.sum()) > 0  # lambda* lies on the simplex
+    for name, value in zip(names, lam):
+        out[f"{prefix}lambda_{name}"] = float(value) if solved else float("nan")
+    return out
+
+
+def policy_entropy(actor, batch: TensorDictBase) -> float:
+    """Mean entropy (nats) of ``actor``'s action distribution over the batch's states (no grad; the
+    batch is not written to). NaN when the distribution has no ``entropy()``."""
+    with torch.no_grad():
+        dist = actor.get_dist(batch.select(*actor.in_keys).reshape(-1).copy())
+        try:
+            entropy = dist.entropy()
+        except NotImplementedError:
+            return float("nan")
+    return float(entropy.reshape(batch.numel(), -1).sum(-1).mean())
