@@ -75,13 +75,21 @@ def test_ablations_and_normalized_heads_run(tmp_path, algo):
         assert "policy/ncr_share" not in rows[-1] and 0 < rows[-1]["policy/entropy"] <= math.log(5) + 1e-6
 
 
-def test_resume_reproduces_uninterrupted_run(tmp_path):
+ISSUE_11_OPTIONS = ["constraint.window=3", "constraint.z=0.5", "updater.entropy_coef=0.01",
+                    "critic.head_rewards=absorbing", "critic.reward_scale=[1,1,1,1]"]
+
+
+@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS], ids=["defaults", "window_entropy_absorbing"])
+def test_resume_reproduces_uninterrupted_run(tmp_path, options):
+    """With a constraint window the check's episode buffer is learned state: resume must restore it."""
     full, split = tmp_path / "full", tmp_path / "split"
-    run([*TINY, "epochs=3", f"output_dir={full}"])
-    run([*TINY, "epochs=1", f"output_dir={split}"])
-    run([*TINY, "epochs=3", f"output_dir={split}", f"resume={split}"])
+    run([*TINY, *options, "epochs=3", f"output_dir={full}"])
+    run([*TINY, *options, "epochs=1", f"output_dir={split}"])
+    run([*TINY, *options, "epochs=3", f"output_dir={split}", f"resume={split}"])
     assert [r["epoch"] for r in metrics(split)] == [0, 1, 2]
     assert_same_metrics(metrics(full), metrics(split))
+    if options:
+        assert metrics(full)[-1]["constraint/n_episodes"] > metrics(full)[-1]["constraint/n_batch_episodes"]
 
 
 def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
