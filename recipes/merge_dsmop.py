@@ -25,12 +25,11 @@ from dsmop_torchrl.modules import ActionEncoder, LatentPredictor, make_actor, ma
 from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
 from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
 from dsmop_torchrl.train import ConfigError
-from dsmop_torchrl.train.config import RANGES, check_run_config
+from dsmop_torchrl.train.config import check_run_config
 from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
 from dsmop_torchrl.train.metrics import diagnostics_metrics, ncrpg_metrics, policy_entropy
 
 ALGOS = ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")
-HEAD_REWARDS = RANGES["critic.head_rewards"].choices  # raw | normalized | absorbing
 NORMALIZED_OBJECTIVES = ("next", "objectives_normalized")
 ABSORBING_OBJECTIVES = ("next", "objectives_absorbing")
 #: per-step bounds of the normalized objectives (rewards.normalized_objectives clips to [0, 1])
