@@ -12,7 +12,8 @@ evaluated on the env id its config records (``env.id``; none: ``dsmop/MergeRamp-
 
 Evaluation writes ``results.json`` (levels -> metrics, plus the checkpoint path, algo, epoch,
 frames, the seeds and episodes) and ``results.md`` (a markdown table row) into ``--out`` (default:
-the checkpoint's directory).  The env config is the checkpoint's training env config (with the
+the checkpoint's directory, refused if it already holds a results.json, e.g. a shipped
+``reference/`` run: give ``--out``).  The env config is the checkpoint's training env config (with the
 utility settings of its reward config, see ``dsmop_torchrl.eval.env_config_from_checkpoint``);
 each level's density range replaces the training one.  Seeds: ``dsmop_torchrl.eval.protocol``.
 
@@ -143,6 +144,9 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     env_id = env_id_from_checkpoint(ckpt)
     name = args.name or str(ckpt["algo"])
     out = Path(args.out) if args.out else ckpt_path.parent
+    if not args.out and (out / "results.json").exists():
+        # e.g. reference/<run>/seed0: a default must never overwrite what ships
+        raise ValueError(f"{out / 'results.json'} exists; pass --out (the same directory to replace it)")
     t0 = time.perf_counter()
     results = evaluate(CheckpointPolicy(str(ckpt_path), trusted=not args.weights_only), env_config,
                        levels=tuple(args.levels), episodes=args.episodes, workers=args.workers,

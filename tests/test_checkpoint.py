@@ -255,3 +255,16 @@ def test_resume_refuses_changed_settings_and_names_them():
     check_resume_compatible(CONFIG, {**CONFIG, "epochs": 10, "eval": {"episodes": 1}, "progress": False})
     # a key the checkpoint's config lacks counts as a difference
     assert resume_config_diff({k: v for k, v in CONFIG.items() if k != "seed"}, CONFIG) == {"seed": ("<absent>", 0)}
+
+
+def test_resume_of_a_checkpoint_from_before_a_key_existed():
+    """Keys added later (env.id, constraint.window, ...) mean what their absence meant: a v0-era
+    checkpoint resumes with env.id=dsmop/MergeRamp-v0 and the single-batch check, and is refused,
+    naming env.id, with the v1 default."""
+    old = {**CONFIG, "env": {"density": "medium", "config": {"vehicles_count": 3}}}
+    now_v0 = {**CONFIG, "env": {**CONFIG["env"], "id": "dsmop/MergeRamp-v0"},
+              "constraint": {**CONFIG["constraint"], "window": 1, "z": 0.0}, "updater": {"entropy_coef": 0.0}}
+    check_resume_compatible(old, now_v0)
+    assert resume_config_diff(old, CONFIG) == {"env.id": ("dsmop/MergeRamp-v0", "dsmop/MergeRamp-v1")}
+    changed = {**now_v0, "constraint": {**now_v0["constraint"], "window": 5}}
+    assert resume_config_diff(old, changed) == {"constraint.window": (1, 5)}

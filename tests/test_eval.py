@@ -314,6 +314,15 @@ def test_evaluate_recipe_writes_results(tmp_path, capsys):
     assert data["levels"]["low"]["crash_rate"] == 1.0 and data["env_config"] == {"vehicles_count": 0}
     md = (run / "results.md").read_text()
     assert "| idle | 0.00% |" in md
+    # the default --out must not overwrite an existing results.json (a shipped reference/ run)
+    with pytest.raises(SystemExit):
+        recipe.main([str(run), "--episodes", "2", "--levels", "low", "--workers", "1"])
+    assert "results.json exists; pass --out" in capsys.readouterr().err
+    # the privileged expert needs no checkpoint and records the scenario
+    recipe.main(["--expert", "--episodes", "1", "--levels", "high", "--workers", "1", "--out", str(tmp_path / "ex")])
+    expert = json.loads((tmp_path / "ex" / "results.json").read_text())
+    assert expert["name"] == "Expert (privileged)" and expert["env_id"] == "dsmop/MergeRamp-v1"
+    assert expert["levels"]["high"]["success_rate"] == 1.0
     # aggregation over "seeds"
     out = tmp_path / "agg"
     recipe.main(["--aggregate", str(run / "results.json"), str(run / "results.json"), "--out", str(out)])

@@ -29,6 +29,17 @@ RESUME_FREE_KEYS = ("epochs", "output_dir", "resume", "overwrite", "progress", "
                     "checkpoint", "collector.workers")
 _MISSING = "<absent>"
 
+#: keys added to the configs after checkpoints had been written, with the value their absence
+#: means (the behaviour those checkpoints were trained with): resuming such a checkpoint with these
+#: values is no difference; with others it is, and is named like any difference
+KEYS_ADDED_LATER: dict[str, Any] = {
+    "env.id": "dsmop/MergeRamp-v0",  # issue 10: checkpoints from before v1 ran on v0
+    "constraint.window": 1,  # issue 11: the single-batch check
+    "constraint.z": 0.0,
+    "updater.entropy_coef": 0.0,  # issue 11: no entropy term
+    "overwrite": False,
+}
+
 
 def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
     out = {}
@@ -46,9 +57,14 @@ def _free(key: str) -> bool:
 
 def resume_config_diff(saved_config: Mapping, config: Mapping) -> dict[str, tuple[Any, Any]]:
     """``{dotted key: (checkpoint value, config value)}`` for every key outside
-    :data:`RESUME_FREE_KEYS` whose value differs (a key absent on one side counts)."""
-    a = {k: v for k, v in _flatten(saved_config).items() if not _free(k)}
-    b = {k: v for k, v in _flatten(config).items() if not _free(k)}
+    :data:`RESUME_FREE_KEYS` whose value differs (a key absent on one side counts, except a key of
+    :data:`KEYS_ADDED_LATER` absent from the checkpoint, which takes the value its absence means)."""
+    saved, current = _flatten(saved_config), _flatten(config)
+    for key, absent_means in KEYS_ADDED_LATER.items():
+        if key in current:
+            saved.setdefault(key, absent_means)
+    a = {k: v for k, v in saved.items() if not _free(k)}
+    b = {k: v for k, v in current.items() if not _free(k)}
     return {k: (a.get(k, _MISSING), b.get(k, _MISSING)) for k in sorted(set(a) | set(b))
             if a.get(k, _MISSING) != b.get(k, _MISSING)}
 
