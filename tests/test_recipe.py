@@ -51,7 +51,8 @@ def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
     ckpt = torch.load(out / "checkpoint.pt", weights_only=True)  # plain data, checksummed
     assert ckpt["format"] == "dsmop-torchrl/2" and ckpt["epoch"] == 1 and ckpt["frames"] == 256
     assert torch.load(out / "actor.pt", weights_only=True)["format"] == "dsmop-torchrl/actor-1"
-    assert set(ckpt["state"]) == {"actor", "value_loss", "jepa_loss", "optimizer", "updater", "check"}
+    assert set(ckpt["state"]) == {"actor", "agent"}  # the agent protocol: the actor, and DSMOPAgent.state_dict()
+    assert set(ckpt["state"]["agent"]) == {"value_loss", "jepa_loss", "optimizer", "updater", "check"}
     assert (out / "eval_episode.gif").stat().st_size > 1000
     assert any((out / "csv").rglob("*.csv"))
     results = json.loads((out / "results.json").read_text())
@@ -184,15 +185,17 @@ def test_absorbing_head_rewards_in_the_recipe(tmp_path):
     from dsmop_torchrl import rewards
     from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
 
-    recipe, c = load_recipe(), default_config()
+    from dsmop_torchrl.train.dsmop import HeadRewards, episode_horizon
+
+    c = default_config()
     assert c["critic"]["head_rewards"] == "raw"  # the default is unchanged (the study chooses)
-    assert recipe.episode_horizon(c) == 150  # 30 s at 5 decisions per second
+    assert episode_horizon(c) == 150  # 30 s at 5 decisions per second
     c["critic"]["head_rewards"] = "absorbing"
     objectives = torch.tensor([[[20.0, -2.0, -0.1], [25.0, -1.0, 0.0], [10.0, -8.0, -1.0]]])
     flags = {"terminated": [[[False], [True], [True]]], "is_success": [[[False], [True], [False]]]}
     batch = TensorDict({"next": {"objectives": objectives, "step_count": torch.tensor([[[1], [2], [3]]]),
                                  **{k: torch.tensor(v) for k, v in flags.items()}}}, [1, 3])
-    recipe.head_objectives(batch, c, horizon=150)
+    HeadRewards("absorbing", v_max=30.0, flow_scale=10.0, w_steer=0.5, horizon=150, gamma=c["critic"]["gamma"])(batch)
     normalized = torch.stack(rewards.normalized_objectives(*objectives.unbind(-1), 30.0, 10.0, 0.5), -1)
     expected = absorbing_terminal_rewards(normalized, batch["next", "terminated"], batch["next", "is_success"],
                                           batch["next", "step_count"], low=[0.0] * 3, high=[1.0] * 3, horizon=150,

@@ -10,7 +10,7 @@ progress bar, logging, and the end of the run (video, final evaluation). A recip
     with run:
         for epoch, batch in run.epochs():
             metrics = run.epoch_metrics(batch)
-            metrics.update(<the algorithm's update of this batch>)
+            metrics.update(parts["agent"].update(batch))  # any dsmop_torchrl.train.agent.Agent
             run.end_epoch(metrics)
     run.finish()
 """
@@ -111,8 +111,12 @@ def restore(ckpt: Mapping | None, stateful: Mapping[str, Any]) -> tuple[int, int
     """Loads the checkpoint's state into ``stateful`` objects and the RNGs; ``(start epoch, frames)``."""
     if ckpt is None:
         return 0, 0
+    state = ckpt["state"]
     for name, obj in stateful.items():
-        obj.load_state_dict(ckpt["state"][name])
+        if name == "agent" and name not in state:
+            # written before DSMOP-Drive became an agent (issue 13): its parts stored flat beside the actor
+            state = {**state, name: {k: v for k, v in state.items() if k not in stateful}}
+        obj.load_state_dict(state[name])
     set_rng_state(ckpt["rng"])
     return ckpt["epoch"] + 1, ckpt["frames"]
 

@@ -22,7 +22,8 @@ from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives.crpo import CRPOUpdater
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
 from dsmop_torchrl.objectives.trpo import NaturalGradientUpdater
-from dsmop_torchrl.train.baselines.common import constraint_step, minibatches, optimizer_step
+from dsmop_torchrl.train.agent import minibatches, optimizer_step, standardize
+from dsmop_torchrl.train.baselines.common import constraint_step
 from dsmop_torchrl.train.metrics import diagnostics_metrics
 
 #: per signal: the GAE keys (reward read under "next"; value written by the critic; advantage and target written by GAE)
@@ -30,13 +31,6 @@ SIGNAL_KEYS = {
     "reward": dict(reward="reward", value="state_value", advantage="advantage", value_target="value_target"),
     "cost": dict(reward="cost", value="cost_value", advantage="cost_advantage", value_target="cost_value_target"),
 }
-
-
-def standardize(x: Tensor) -> Tensor:
-    """Per column over the batch: mean 0, std 1; a constant column becomes 0 (nothing to learn from it)."""
-    flat = x.reshape(-1, x.shape[-1])
-    std = flat.std(0, correction=0)
-    return (x - flat.mean(0)) / torch.where(std > 1e-8, std, torch.ones_like(std))
 
 
 def penalized_advantage(reward_advantage: Tensor, cost_advantage: Tensor, lam: Tensor) -> Tensor:

@@ -21,7 +21,8 @@ from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.modules import ObservationFlatten
 from dsmop_torchrl.objectives.cost_critic import CostQValueLoss
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
-from dsmop_torchrl.train.baselines.common import constraint_step, optimizer_step
+from dsmop_torchrl.train.agent import optimizer_step
+from dsmop_torchrl.train.baselines.common import constraint_step
 
 #: the entries the replay buffer keeps
 BUFFER_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "cost"),

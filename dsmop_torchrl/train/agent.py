@@ -1,0 +1,90 @@
+"""The one protocol every training algorithm follows, and the batch helpers the agents share.
+
+An :class:`Agent` owns everything an algorithm learns besides the actor's weights it updates
+(critics, losses, optimizers, multipliers, the constraint check, a replay buffer) and takes one
+``update(batch)`` per collected batch; a recipe's epoch is then ``collect -> agent.update(batch) ->
+log``, whatever the algorithm (``recipes/merge_dsmop.py``, ``recipes/merge_baselines.py``). The
+agents: :class:`~dsmop_torchrl.train.dsmop.DSMOPAgent` (DSMOP-Drive and its two ablations),
+:class:`~dsmop_torchrl.train.baselines.PPOAgent`, :class:`~dsmop_torchrl.train.baselines.TrustRegionAgent`
+and :class:`~dsmop_torchrl.train.baselines.SACAgent`.
+
+A checkpoint stores ``{"actor": actor.state_dict(), "agent": agent.state_dict()}``: loading both
+into freshly built objects continues a run exactly (``tests/test_recipe.py``, ``tests/test_baselines.py``).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Protocol, runtime_checkable
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """What a recipe needs from an algorithm.
+
+    - ``actor``: the policy the collector runs (a TorchRL ``ProbabilisticActor``); the agent updates
+      its parameters in place, and its weights are checkpointed apart (``actor.pt``).
+    - ``update(batch)``: one learning step on a batch ``[*B, T]`` that the current actor has just
+      collected (time-ordered, with ``"next"`` entries); returns the epoch's metrics as a flat
+      ``{name: float}`` dict (``critic/*``, ``policy/*``, ``constraint/*``, ...).
+    - ``state_dict()`` / ``load_state_dict(state)``: the agent's learned state besides the actor
+      (plain data, ``torch.save``-able); the settings stay the constructor's (the config owns them).
+    """
+
+    actor: torch.nn.Module
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]: ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: Mapping) -> None: ...
+
+
+def standardize(x: Tensor, *, correction: int = 0, eps: float | None = None) -> Tensor:
+    """Per column over the batch ``[*, k]``: mean 0, std 1.
+
+    ``eps=None`` (the baselines): a constant column (std <= 1e-8) becomes 0, nothing to learn from it.
+    ``eps`` given (DSMOP-Drive's ablation w/o DSR-MOPO): divide by ``std + eps``. ``correction``: the
+    std's degrees-of-freedom correction (0: population std, 1: sample std).
+    """
+    flat = x.reshape(-1, x.shape[-1])
+    std = flat.std(0, correction=correction)
+    if eps is not None:
+        return (x - flat.mean(0)) / (std + eps)
+    return (x - flat.mean(0)) / torch.where(std > 1e-8, std, torch.ones_like(std))
+
+
+def shuffled_passes(flat: TensorDictBase, size: int, passes: int, *,
+                    equal: bool = True) -> Iterator[Iterator[TensorDictBase]]:
+    """``passes`` shuffled passes over a flat batch; each pass an iterator of minibatches of at most ``size``.
+
+    ``equal=True``: ``ceil(n / size)`` minibatches of (nearly) equal size, no tiny remainder (a
+    minibatch of 1 has no std to normalise by). ``equal=False``: minibatches of exactly ``size`` and
+    the remainder last (DSMOP-Drive's policy evaluation). One ``torch.randperm(n)`` per pass, drawn
+    when the pass starts.
+    """
+    n = flat.numel()
+    for _ in range(passes):
+        perm = torch.randperm(n)
+        chunks = perm.tensor_split(math.ceil(n / size)) if equal else perm.split(min(size, n))
+        yield (flat[idx] for idx in chunks)
+
+
+def minibatches(flat: TensorDictBase, size: int, epochs: int) -> Iterator[TensorDictBase]:
+    """``epochs`` shuffled passes over a flat batch, chained (:func:`shuffled_passes` with equal sizes)."""
+    for one_pass in shuffled_passes(flat, size, epochs):
+        yield from one_pass
+
+
+def optimizer_step(optimizer: torch.optim.Optimizer, loss: Tensor, params: Sequence[Tensor],
+                   max_grad_norm: float | None) -> None:
+    """zero_grad, backward, clip the gradients' global norm to ``max_grad_norm`` (if given), step."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if max_grad_norm:
+        torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+    optimizer.step()

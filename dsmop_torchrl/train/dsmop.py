@@ -1,0 +1,255 @@
+"""DSMOP-Drive as an agent (:class:`DSMOPAgent`): one ``update(batch)`` per collected batch, the paper's stages.
+
+One update follows Sec. III-A / Fig. 1 of the paper:
+
+* (A) policy evaluation (:meth:`DSMOPAgent.policy_evaluation`): the objective heads' rewards
+  (:class:`HeadRewards`), GAE targets ``R = A + V(s; phi_targ)`` from the lagged target critic, then
+  ``K_v`` shuffled passes of ``L = L_V + lambda_JEPA L_JEPA`` over minibatches (Eq. 1-2, 15-18; one
+  Adam over the shared encoder's deduplicated parameters, the JEPA target encoder's EMA after each
+  minibatch step, the critic's lagged target after each pass);
+* the advantages again with the refined online critic, and the :class:`~dsmop_torchrl.hooks.ConstraintCheck`;
+* (B) one NCR-PG step (Eq. 3-9) if every constraint holds, else (C) a rectification step on the most
+  violated one (Eq. 10) (:meth:`DSMOPAgent.policy_improvement`).
+
+The ablations: ``dsmop_no_jepa`` is the same agent with ``lambda_JEPA = 0`` (the JEPA loss is not
+evaluated); ``dsmop_no_dsrmopo`` gives a :class:`~dsmop_torchrl.objectives.NaturalGradientUpdater`
+instead of the NCR-PG updater, which then ascends the linear scalarization
+``sum_i xi_i A_i - w A_cost`` of the standardized advantages (a plain natural-gradient step, no
+constraint branch). :meth:`DSMOPAgent.from_config` builds any of the three from a recipe config
+(``recipes/config/merge_dsmop.yaml``); the agent itself reads no config.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+from dsmop_torchrl import rewards
+from dsmop_torchrl.hooks import ConstraintCheck
+from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
+from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
+from dsmop_torchrl.train.agent import optimizer_step, shuffled_passes, standardize
+from dsmop_torchrl.train.metrics import diagnostics_metrics, ncrpg_metrics, policy_entropy
+
+ALGOS = ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")
+#: the advantage column the ablation w/o DSR-MOPO writes and its natural-gradient step ascends
+SCALARIZED_ADVANTAGE = "advantage_scalarized"
+#: per-step bounds of the normalized objectives (rewards.normalized_objectives clips to [0, 1])
+NORMALIZED_BOUNDS = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+
+
+class HeadRewards:
+    """What the three objective heads learn (``critic.head_rewards``), written into the batch before GAE.
+
+    ``raw``: the objectives as the env gives them (``("next", "objectives")``, Eq. 11-13), nothing
+    written. ``normalized``: the [0, 1] normalized objectives of the utility at
+    ``("next", "objectives_normalized")``. ``absorbing``: those, plus the value of an absorbing end at
+    terminal steps (``absorbing_terminal_rewards``) at ``("next", "objectives_absorbing")``: a success
+    continues at the best per-step reward (1) to the horizon, a crash or off-road end at the worst (0),
+    so no head prefers a crash to a success, nor dawdling to succeeding (docs/method_map.md, "Episode ends").
+
+    Args:
+        mode: ``"raw"``, ``"normalized"`` or ``"absorbing"``.
+        v_max, flow_scale, w_steer: the utility's normalizations (``reward.*``).
+        horizon: the most decisions an episode can have (``absorbing`` only; :func:`episode_horizon`).
+        gamma: the critic's discount (``absorbing`` only).
+    """
+
+    KEYS = {"raw": "objectives", "normalized": "objectives_normalized", "absorbing": "objectives_absorbing"}
+
+    def __init__(self, mode: str = "raw", *, v_max: float = 30.0, flow_scale: float = 10.0, w_steer: float = 0.5,
+                 horizon: int = 150, gamma: float = 0.99) -> None:
+        if mode not in self.KEYS:
+            raise ValueError(f"head rewards must be one of {list(self.KEYS)}, got {mode!r}")
+        self.mode, self.v_max, self.flow_scale, self.w_steer = mode, v_max, flow_scale, w_steer
+        self.horizon, self.gamma = horizon, gamma
+
+    @property
+    def key(self) -> str:
+        """The key (relative: read under ``"next"``) the value loss reads the objectives from."""
+        return self.KEYS[self.mode]
+
+    def __call__(self, batch: TensorDictBase) -> None:
+        if self.mode == "raw":
+            return
+        raw = batch["next", "objectives"]
+        normalized = torch.stack(rewards.normalized_objectives(
+            raw[..., 0], raw[..., 1], raw[..., 2], self.v_max, self.flow_scale, self.w_steer), -1)
+        if self.mode == "normalized":
+            batch["next", self.key] = normalized
+            return
+        nxt = batch["next"]
+        batch["next", self.key] = absorbing_terminal_rewards(
+            normalized, nxt["terminated"], nxt["is_success"], nxt["step_count"], low=NORMALIZED_BOUNDS[0],
+            high=NORMALIZED_BOUNDS[1], horizon=self.horizon, gamma=self.gamma)
+
+
+def episode_horizon(c: dict) -> int:
+    """The most decisions an episode of the run's env can have: time_limit x policy_frequency."""
+    from dsmop_torchrl.envs import ENV_ID_V1, MergeRampEnv, MergeRampV1Env, env_id_of_config
+
+    cls = MergeRampV1Env if env_id_of_config(c) == ENV_ID_V1 else MergeRampEnv
+    env_config = {**cls.default_config(), **c["env"]["config"]}
+    return max(1, round(env_config["time_limit"] * env_config["policy_frequency"]))
+
+
+class DSMOPAgent:
+    """DSMOP-Drive (and its ablations): policy evaluation with DC-JEPA, the constraint check, DSR-MOPO.
+
+    Args:
+        actor: the ``ProbabilisticActor`` the updater steps (the batch holds its actions and log-probs).
+        value_loss: :class:`~dsmop_torchrl.objectives.MultiHeadValueLoss` over 4 heads (3 objectives,
+            the cost) with its GAE estimator made (``make_value_estimator``); its target parameters are
+            the lagged critic.
+        jepa_loss: :class:`~dsmop_torchrl.objectives.JEPALoss` sharing the value network's encoder;
+            ``jepa_coeff = 0`` leaves it out (the ablation w/o DC-JEPA).
+        updater: :class:`~dsmop_torchrl.objectives.NCRPGUpdater` (DSR-MOPO: NCR-PG or rectification),
+            or :class:`~dsmop_torchrl.objectives.NaturalGradientUpdater` (the ablation w/o DSR-MOPO;
+            its advantage key is set to :data:`SCALARIZED_ADVANTAGE`).
+        check: the :class:`~dsmop_torchrl.hooks.ConstraintCheck` that picks the branch.
+        head_rewards: :class:`HeadRewards` (default ``raw``); the value loss is set to read its key.
+        lr, k_v, minibatch, max_grad_norm: stage A's Adam, passes, minibatch size and gradient clipping.
+        target_keep: the lagged critic's ``phi_targ <- target_keep phi_targ + (1 - target_keep) phi``, per pass.
+        jepa_tau: Eq. 16's EMA of the target encoder, per minibatch step.
+        xi, scalarized_cost_weight: the ablation w/o DSR-MOPO's scalarization ``sum_i xi_i A_i - w A_cost``.
+
+    ``update(batch)`` returns ``critic/*`` (stage A), ``constraint/*`` (the check's report) and
+    ``policy/*`` (the updater's diagnostics; ``policy/entropy``; for DSR-MOPO ``policy/ncr_share`` and
+    ``policy/lambda_<head>``). ``state_dict()`` holds the losses (with their target parameters), the
+    optimizer, the updater and the check; the actor's weights are checkpointed apart.
+
+    Example:
+        >>> from dsmop_torchrl.train.dsmop import DSMOPAgent
+        >>> agent = DSMOPAgent.from_config(config, actor, obs_shape, action_spec)  # doctest: +SKIP
+        >>> metrics = agent.update(batch)  # doctest: +SKIP
+    """
+
+    def __init__(self, actor, value_loss: MultiHeadValueLoss, jepa_loss: JEPALoss,
+                 updater: NCRPGUpdater | NaturalGradientUpdater, check: ConstraintCheck, *,
+                 head_rewards: HeadRewards | None = None, lr: float = 1e-3, k_v: int = 10, minibatch: int = 256,
+                 max_grad_norm: float = 1.0, target_keep: float = 0.8, jepa_tau: float = 0.99,
+                 xi: Sequence[float] = (1.0, 1.0, 1.0), scalarized_cost_weight: float = 1.0) -> None:
+        from torchrl.objectives import SoftUpdate
+
+        if value_loss.num_heads != 4:
+            raise ValueError(f"DSMOPAgent needs 4 value heads (3 objectives, the cost), got {value_loss.num_heads}")
+        self.actor, self.value_loss, self.jepa_loss, self.updater, self.check = actor, value_loss, jepa_loss, updater, check
+        self.head_rewards = HeadRewards() if head_rewards is None else head_rewards
+        if value_loss.tensor_keys.objectives != self.head_rewards.key:
+            value_loss.set_keys(objectives=self.head_rewards.key)
+        self.ncrpg = isinstance(updater, NCRPGUpdater)
+        if not self.ncrpg:
+            updater.set_keys(advantage=SCALARIZED_ADVANTAGE)
+        # the encoder is shared by both losses: one optimizer over the deduplicated parameters (Eq. 18)
+        self.params = list(dict.fromkeys([*value_loss.parameters(), *jepa_loss.parameters()]))
+        self.optimizer = torch.optim.Adam(self.params, lr=lr)
+        self.value_target = SoftUpdate(value_loss, eps=target_keep)
+        self.jepa_target = SoftUpdate(jepa_loss, eps=jepa_tau)
+        self.k_v, self.minibatch, self.max_grad_norm = int(k_v), int(minibatch), max_grad_norm
+        self.xi, self.scalarized_cost_weight = tuple(float(x) for x in xi), float(scalarized_cost_weight)
+
+    @classmethod
+    def from_config(cls, c: Mapping, actor, obs_shape, action_spec, horizon: int | None = None) -> "DSMOPAgent":
+        """The agent of a ``merge_dsmop`` config (``algo``, ``model``, ``critic``, ``jepa``, ``updater``,
+        ``reward``, ``constraint``) around ``actor``; ``horizon`` defaults to :func:`episode_horizon`.
+
+        The networks are built in a fixed order after the actor (value network, action encoder,
+        predictor), so a seed gives the same initial weights as every earlier version of the recipe.
+        """
+        from dsmop_torchrl.modules import ActionEncoder, LatentPredictor, make_value_module
+
+        if c["algo"] not in ALGOS:
+            raise ValueError(f"unknown algo {c['algo']!r}: one of {list(ALGOS)}")
+        m, cr, u, r, k = c["model"], c["critic"], c["updater"], c["reward"], c["constraint"]
+        value_module = make_value_module(tuple(obs_shape), num_heads=4, latent_dim=m["latent_dim"],
+                                         encoder_hidden=tuple(m["critic_hidden"]), head_hidden=tuple(m["head_hidden"]))
+        value_loss = MultiHeadValueLoss(value_module, reward_scale=cr["reward_scale"])
+        heads = HeadRewards(cr["head_rewards"], v_max=r["v_max"], flow_scale=r["flow_scale"], w_steer=r["w_steer"],
+                            horizon=episode_horizon(c) if horizon is None else horizon, gamma=cr["gamma"])
+        value_loss.make_value_estimator(gamma=cr["gamma"], lmbda=cr["lmbda"])
+        jepa_coef = 0.0 if c["algo"] == "dsmop_no_jepa" else c["jepa"]["coef"]
+        jepa_loss = JEPALoss(value_module, ActionEncoder(action_spec.shape[-1], m["action_embed"]),
+                             LatentPredictor(m["latent_dim"], m["action_embed"], hidden=tuple(m["predictor_hidden"])),
+                             jepa_coeff=jepa_coef)
+        common = dict(max_kl=u["max_kl"], cg_iters=u["cg_iters"], cg_damping=u["cg_damping"], fisher=u["fisher"],
+                      line_search_steps=u["line_search_steps"])
+        if c["algo"] == "dsmop_no_dsrmopo":
+            updater = NaturalGradientUpdater(actor, **common)
+        else:
+            updater = NCRPGUpdater(actor, xi=r["xi"], psi1=u["psi1"], psi2=u["psi2"], entropy_coef=u["entropy_coef"],
+                                   **common)
+        check = ConstraintCheck(cost_limits=k["cost_limit"], tolerance=k["tolerance"], window=k["window"], z=k["z"])
+        return cls(actor, value_loss, jepa_loss, updater, check, head_rewards=heads, lr=cr["lr"], k_v=cr["k_v"],
+                   minibatch=cr["minibatch"], max_grad_norm=cr["max_grad_norm"], target_keep=cr["target_keep"],
+                   jepa_tau=c["jepa"]["tau"], xi=r["xi"], scalarized_cost_weight=u["scalarized_cost_weight"])
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """Stages A, then the check and B or C, on a batch ``[*B, T]`` the current actor collected."""
+        metrics = self.policy_evaluation(batch)
+        metrics.update(self.policy_improvement(batch))
+        return metrics
+
+    def policy_evaluation(self, batch: TensorDictBase) -> dict[str, float]:
+        """Stage A: K_v passes of L = L_V + lambda_JEPA L_JEPA over minibatches (Eq. 2, 17, 18)."""
+        value_loss, jepa_loss = self.value_loss, self.jepa_loss
+        self.head_rewards(batch)
+        value_loss.compute_advantage(batch)  # targets R = A + V(s; phi_targ), the lagged critic
+        flat = batch.reshape(-1)
+        use_jepa = float(jepa_loss.jepa_coeff) > 0
+        sums = {"loss_value": 0.0, "loss_jepa": 0.0}
+        steps = 0
+        for one_pass in shuffled_passes(flat, self.minibatch, self.k_v, equal=False):
+            for sub in one_pass:
+                out = value_loss(sub)
+                loss = out["loss_value"]
+                if use_jepa:
+                    out_j = jepa_loss(sub)
+                    loss = loss + out_j["loss_jepa"]
+                    sums["loss_jepa"] += out_j["loss_jepa"].item()
+                optimizer_step(self.optimizer, loss, self.params, self.max_grad_norm)
+                if use_jepa:
+                    self.jepa_target.step()  # Eq. 16
+                sums["loss_value"] += out["loss_value"].item()
+                steps += 1
+            self.value_target.step()  # the lagged target follows the online critic
+        with torch.no_grad():
+            diag = value_loss(flat)
+        out = {f"critic/{k}": v / steps for k, v in sums.items()}
+        out.update({f"critic/{k}": float(v) for k, v in diag.items() if k.startswith("explained_variance")})
+        return out
+
+    def policy_improvement(self, batch: TensorDictBase) -> dict[str, float]:
+        """Advantages from the refined critic, ConstraintCheck, then NCR-PG or rectification (Eq. 3-10).
+
+        Logs ``constraint/*`` (the report), ``policy/*`` (the updater's diagnostics) and, per epoch,
+        ``policy/entropy`` (the policy's mean entropy on the batch, before the step) and for DSR-MOPO
+        ``policy/ncr_share`` and ``policy/lambda_<head>`` (``ncrpg_metrics``).
+        """
+        self.value_loss.compute_advantage(batch, use_target=False)
+        report = self.check(batch)
+        metrics = report.to_dict()
+        if not self.ncrpg:
+            adv = standardize(batch["advantage"], correction=1, eps=1e-8)
+            xi = torch.tensor(self.xi, dtype=adv.dtype)
+            batch[SCALARIZED_ADVANTAGE] = (adv[..., :3] * xi).sum(-1) - self.scalarized_cost_weight * adv[..., 3]
+            metrics["policy/entropy"] = policy_entropy(self.actor, batch)
+            diag = self.updater.update(batch)
+            metrics.update(diagnostics_metrics(diag, "policy/"))
+        else:
+            diag = self.updater.update(batch, rectify=report.most_violated)
+            metrics.update(diagnostics_metrics(diag, "policy/"))  # policy/entropy: the updater's, before the step
+            metrics.update(ncrpg_metrics(diag, self.check.history))
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"value_loss": self.value_loss.state_dict(), "jepa_loss": self.jepa_loss.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "updater": self.updater.state_dict(),
+                "check": self.check.state_dict()}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        self.value_loss.load_state_dict(state["value_loss"])
+        self.jepa_loss.load_state_dict(state["jepa_loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updater.load_state_dict(state["updater"])
+        self.check.load_state_dict(state["check"])
