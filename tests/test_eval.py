@@ -27,6 +27,7 @@ from dsmop_torchrl.eval import (
     write_results,
 )
 from dsmop_torchrl.eval.policies import IDLE, LANE_LEFT, ConstantPolicy, ScriptedMergePolicy, make_linear_actor
+from dsmop_torchrl.eval.tables import TABLE_METRICS
 
 ROOT = Path(__file__).resolve().parents[1]
 EMPTY = {"vehicles_count": 0}
@@ -312,8 +313,10 @@ def test_evaluate_recipe_writes_results(tmp_path, capsys):
     assert data["checkpoint"] == str(path.resolve()) and data["episodes"] == 2
     assert data["seeds"] == {"low": {"first": EVAL_SEED_BASE, "last": EVAL_SEED_BASE + 1}}
     assert data["levels"]["low"]["crash_rate"] == 1.0 and data["env_config"] == {"vehicles_count": 0}
-    md = (run / "results.md").read_text()
-    assert "| idle | 0.00% |" in md
+    md = (run / "results.md").read_text().splitlines()  # Table I: a row per (density, metric)
+    assert md[0] == "| Density | Metric | idle |" and len(md) == 2 + len(TABLE_METRICS)
+    assert md[2].startswith("| Low (") and md[2].endswith(" | Success Rate ↑ | 0.00% |")
+    assert md[5] == "|  | Crash Rate ↓ | 100.00% |"
     # the default --out must not overwrite an existing results.json (a shipped reference/ run)
     with pytest.raises(SystemExit):
         recipe.main([str(run), "--episodes", "2", "--levels", "low", "--workers", "1"])
@@ -328,7 +331,7 @@ def test_evaluate_recipe_writes_results(tmp_path, capsys):
     recipe.main(["--aggregate", str(run / "results.json"), str(run / "results.json"), "--out", str(out)])
     agg = json.loads((out / "results.json").read_text())
     assert agg["n_runs"] == 2 and agg["levels"]["low"]["crash_rate"] == {"mean": 1.0, "std": 0.0, "n": 2}
-    assert "| idle | 0.00 ± 0.00% |" in (out / "results.md").read_text()
+    assert "|  | Crash Rate ↓ | 100.00 ± 0.00% |" in (out / "results.md").read_text()
     with pytest.raises(SystemExit):
         recipe.main([str(tmp_path / "nothing.pt"), "--workers", "1"])
     assert "checkpoint not found" in capsys.readouterr().err

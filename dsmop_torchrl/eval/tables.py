@@ -214,8 +214,9 @@ def _jsonable(obj: Any) -> Any:
 def write_results(results: Mapping[str, Any], out_dir: str | os.PathLike, name: str,
                   checkpoint: str | os.PathLike | None = None, **metadata: Any) -> tuple[Path, Path]:
     """Write ``<out_dir>/results.json`` (``results`` plus ``name``, ``checkpoint`` and ``metadata``,
-    e.g. algo / epoch / frames) and ``<out_dir>/results.md`` (the one-row markdown table).
-    Returns both paths."""
+    e.g. algo / epoch / frames) and ``<out_dir>/results.md`` (the paper's Table I layout,
+    :func:`format_table_i`: a row per density level and metric of :data:`TABLE_METRICS`, one column
+    for ``name``). Returns both paths."""
     _levels_of(results)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -226,7 +227,7 @@ def write_results(results: Mapping[str, Any], out_dir: str | os.PathLike, name: 
     payload.update(results)
     json_path, md_path = out / "results.json", out / "results.md"
     json_path.write_text(json.dumps(_jsonable(payload), indent=2) + "\n")
-    md_path.write_text(format_markdown_table([(str(name), results)]))
+    md_path.write_text(format_table_i([(str(name), results)], metrics=TABLE_METRICS))
     return json_path, md_path
 
 
