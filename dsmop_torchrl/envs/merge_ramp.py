@@ -28,6 +28,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.objects import Obstacle
 
 from dsmop_torchrl import rewards
+from dsmop_torchrl.info import INFO_KEYS  # noqa: F401  (part of this module's interface)
 
 DENSITY_LEVELS: dict[str, tuple[float, float]] = {
     "low": (0.5, 0.7),
@@ -45,25 +46,8 @@ ACCEL_LANE = ("b", "c", 2)
 #: ``end_zone_length`` metres of the acceleration lane before the obstacle.
 ZONES = ("none", "ramp", "accel_lane", "accel_lane_end")
 
-#: The info keys written on every ``step``/``reset``; types are Python float/bool/int.
-INFO_KEYS = (
-    "ego_x",  # longitudinal position x_t at the end of the decision step [m]
-    "ego_x_prev",  # longitudinal position x_{t-1} at its start [m]
-    "ego_vx",  # longitudinal velocity v_x of the ego [m/s]
-    "dt",  # decision interval 1 / policy_frequency [s]
-    "abs_accel",  # mean over simulation frames of |a| / a_max (realized, after clipping) in [0, 1]
-    "abs_steering",  # mean over simulation frames of |delta| / delta_max in [0, 1]
-    "neighbour_vx",  # mean v_x of the neighbours (see neighbour_mean_vx) [m/s]
-    "n_neighbours",  # how many neighbours that mean is over
-    "crashed",  # the ego is crashed
-    "other_crashes",  # how many other vehicles became crashed during this step
-    "in_zone",  # the ego was in a restricted zone when the action was chosen
-    "invalid_action",  # the chosen action is prohibited in that zone
-    "offroad",  # the ego left the road
-    "is_success",  # merged: on a main-road lane past goal_x, not crashed, before the time limit
-    "density",  # the traffic density rho of this episode
-    "speed",  # ego speed [m/s]
-)
+# INFO_KEYS (the info keys of every step, Eq. 11-14 inputs) live in dsmop_torchrl.info, which the
+# transforms import without importing the env (and highway-env).
 
 
 def _check_config(config: dict, env_cls: type | None = None) -> None:

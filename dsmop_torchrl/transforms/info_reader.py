@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.gym_like import BaseInfoDictReader
 
-from dsmop_torchrl.envs.merge_ramp import INFO_KEYS
+from dsmop_torchrl.info import INFO_KEYS
 
 _BOOL_KEYS = ("crashed", "in_zone", "invalid_action", "offroad", "is_success")
 _INT_KEYS = ("other_crashes", "n_neighbours")
