@@ -23,6 +23,7 @@ import dsmop_torchrl  # noqa: F401  (registers the env id)
 from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID
 from dsmop_torchrl.envs import fast_road
 from dsmop_torchrl.envs.fast_road import FastRoad
+from dsmop_torchrl.envs.fast_sim import numerics
 
 ATOL = 1e-9
 
@@ -276,12 +277,13 @@ def test_rowwise_dot_is_np_dot(monkeypatch, dot):
     """The property FastRoad relies on: ``_rowwise_dot`` equals the stock scalar ``np.dot`` bit for bit,
     whichever way numpy rounds it (its detection picks the batched path only where that holds)."""
     monkeypatch.setattr(np, "dot", _DOTS[dot])
-    monkeypatch.setattr(fast_road, "_BATCHED_DOT_OK", fast_road._batched_dot_is_np_dot())
+    # the switch is read where _rowwise_dot lives, so it is patched there
+    monkeypatch.setattr(numerics, "_BATCHED_DOT_OK", numerics._batched_dot_is_np_dot())
     if dot == "one_ulp_off":
-        assert not fast_road._BATCHED_DOT_OK  # the detection sees the disagreement
+        assert not numerics._BATCHED_DOT_OK  # the detection sees the disagreement
     rng = np.random.default_rng(1)
     a, b = rng.normal(scale=20, size=(300, 2)), rng.normal(size=(300, 2))
-    got = fast_road._rowwise_dot(a, b)
+    got = numerics._rowwise_dot(a, b)
     assert got.dtype == np.float64 and got.shape == (300,)
     assert all(got[k] == np.dot(a[k], b[k]) for k in range(300))
 
