@@ -57,6 +57,9 @@ def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
     assert any((out / "csv").rglob("*.csv"))
     results = json.loads((out / "results.json").read_text())
     assert set(results["levels"]) == {"low", "medium", "high"}
+    # the run's own evaluation records what recipes/evaluate.py records
+    assert (results["algo"], results["epoch"], results["frames"], results["seed"]) == ("dsmop", 1, 256, 0)
+    assert results["env_id"] == "dsmop/MergeRamp-v1" and results["episodes"] == 2
     for level in results["levels"].values():
         assert level["n_episodes"] == 2 and 0.0 <= level["success_rate"] <= 1.0
         assert level["avg_cost"] >= 0 and 0.0 <= level["avg_step_reward"] <= 1.0

@@ -230,8 +230,10 @@ def record_video(actor, c: dict, logger: RunLogger, out: Path) -> None:
     logger.log_gif("eval/video", frames, out / "eval_episode.gif")
 
 
-def run_evaluation(c: dict, ckpt_path: Path, out: Path) -> dict:
-    """The Table I protocol on the saved checkpoint (deterministic policy, fixed evaluation seeds)."""
+def run_evaluation(c: dict, ckpt_path: Path, out: Path, epoch: int | None = None, frames: int | None = None) -> dict:
+    """The Table I protocol on the saved checkpoint (deterministic policy, fixed evaluation seeds);
+    results.json carries the same metadata as ``recipes/evaluate.py`` writes (algo, epoch, frames,
+    seed, episodes, seeds, workers), so a run's own evaluation and a later one read alike."""
     from dsmop_torchrl.envs import env_id_of_config
     from dsmop_torchrl.eval import CheckpointPolicy, env_config_from_checkpoint, evaluate, write_results
 
@@ -240,7 +242,10 @@ def run_evaluation(c: dict, ckpt_path: Path, out: Path) -> dict:
     results = evaluate(CheckpointPolicy(str(ckpt_path)), env_config_from_checkpoint(c), levels=tuple(e["levels"]),
                        episodes=e["episodes"], workers=resolve_workers(e["workers"], key="eval.workers"),
                        env_id=env_id)
-    write_results(results, out, name=c["algo"], checkpoint=str(ckpt_path), env_id=env_id)
+    write_results(results, out, name=c["algo"], checkpoint=str(ckpt_path), algo=c["algo"], epoch=epoch, frames=frames,
+                  seed=c["seed"], env_id=env_id, episodes=e["episodes"],
+                  seeds={level: m["seeds"] for level, m in results["levels"].items()},
+                  workers=resolve_workers(e["workers"], key="eval.workers"))
     return results
 
 
@@ -249,7 +254,7 @@ def finish(c: dict, actor, logger: RunLogger, out: Path, ckpt_path: Path, epoch:
     if c["logger"]["video"]:
         record_video(actor, c, logger, out)
     if c["eval"]["run"]:
-        results = run_evaluation(c, ckpt_path, out)
+        results = run_evaluation(c, ckpt_path, out, epoch=epoch, frames=frames)
         summary = {f"eval/{level}/{k}": v for level, r in results["levels"].items() for k, v in r.items()
                    if isinstance(v, (int, float)) and math.isfinite(v)}
         logger.log({"epoch": epoch, "frames": frames, "algo": c["algo"], "seed": c["seed"], **summary}, step=frames)
