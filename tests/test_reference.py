@@ -30,8 +30,28 @@ RUNS = sorted(str(p.parent.relative_to(REFERENCE)) for p in REFERENCE.rglob("act
 NOT_EVALUATED = {"archive/dsmop_limit0.5_stocksim_seed0"}  # run A: stopped at epoch 102, never evaluated
 
 
+def _env_id(run: str) -> str:
+    """reference/v1/...: runs on the calibrated scenario; the others ran on v0."""
+    return "dsmop/MergeRamp-v1" if run.startswith("v1/") else "dsmop/MergeRamp-v0"
+
+
+def _same_record(record: dict, recorded: dict) -> bool:
+    """Discrete outcomes exactly, floats to 1e-9 relative: the property relied on is that the actor
+    acts as recorded, not that another CPU rounds the last bit alike (numpy's dot paths differ)."""
+    if record.keys() != recorded.keys():
+        return False
+    for key, value in record.items():
+        other = recorded[key]
+        if isinstance(value, float) and isinstance(other, float):
+            if value != pytest.approx(other, rel=1e-9, abs=1e-12):
+                return False
+        elif value != other:
+            return False
+    return True
+
+
 def test_every_reference_is_listed():
-    assert len(RUNS) == 12 and set(RUNS) == set(EPISODES)
+    assert len(RUNS) >= 12 and set(RUNS) == set(EPISODES)
     assert not list(REFERENCE.rglob("checkpoint.pt"))  # actors only
     for run in RUNS:
         assert (REFERENCE / run / "metrics.jsonl").is_file(), run
@@ -45,13 +65,13 @@ def test_reference_actor_loads_weights_only_and_matches_its_results(run):
     raw = torch.load(path, weights_only=True)  # plain data: no allow-list, no full unpickle
     assert raw["format"] == ACTOR_FORMAT and raw["sha256"] == payload_sha256(raw)
     ckpt = load_checkpoint(path, trusted=False)
-    assert env_id_from_checkpoint(ckpt) == "dsmop/MergeRamp-v0" == ckpt["config"]["env"]["id"]
+    assert env_id_from_checkpoint(ckpt) == _env_id(run) == ckpt["config"]["env"]["id"]
     rows = [json.loads(line) for line in (REFERENCE / run / "metrics.jsonl").read_text().splitlines()]
     assert rows[0]["epoch"] == 0 and rows[-1]["algo"] == ckpt["algo"]
     if run in NOT_EVALUATED:
         return
     results = json.loads((REFERENCE / run / "results.json").read_text())
-    assert results["algo"] == ckpt["algo"] and results["epoch"] == ckpt["epoch"] == 249
+    assert results["algo"] == ckpt["algo"] and results["epoch"] == ckpt["epoch"] == ckpt["config"]["epochs"] - 1
     assert results["frames"] == ckpt["frames"] and results["seed"] == ckpt["config"]["seed"]
     # evaluated on the env config it was trained with (utility settings of its reward config included)
     assert env_config_from_checkpoint(ckpt) == results["env_config"]
@@ -69,4 +89,4 @@ def test_reference_actor_replays_its_recorded_episodes(run):
             record = run_episode(env, policy, eval_seed(level, 0))
         finally:
             env.close()
-        assert json.loads(json.dumps(record)) == EPISODES[run][level], (run, level)
+        assert _same_record(json.loads(json.dumps(record)), EPISODES[run][level]), (run, level)
