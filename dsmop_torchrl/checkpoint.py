@@ -411,16 +411,20 @@ def env_config_from_checkpoint(ckpt_or_config: Mapping[str, Any]) -> dict:
 
 def env_id_from_checkpoint(ckpt_or_config: Mapping[str, Any]) -> str:
     """The gymnasium id the checkpoint was trained on: an actor export's ``env_id``, else
-    ``config["env"]["id"]``, else :data:`LEGACY_ENV_ID` (checkpoints from before ``env.id``)."""
-    if isinstance(ckpt_or_config.get("env_id"), str):
-        return ckpt_or_config["env_id"]
-    env = _config_of(ckpt_or_config).get("env") or {}
-    env_id = env.get("id") if isinstance(env, Mapping) else None
-    if env_id is None:
-        return LEGACY_ENV_ID
-    if not isinstance(env_id, str):
-        raise ValueError(f"checkpoint 'config.env.id' must be a string, got {env_id!r}")
-    return env_id
+    ``config["env"]["id"]`` (:func:`dsmop_torchrl.envs.env_id_of_config`: none recorded means
+    :data:`LEGACY_ENV_ID`, checkpoints from before ``env.id``); an unknown id is a ValueError."""
+    from dsmop_torchrl.envs import check_env_id, env_id_of_config
+
+    if ckpt_or_config.get("env_id") is not None:
+        env_id = ckpt_or_config["env_id"]
+        if not isinstance(env_id, str):
+            raise ValueError(f"checkpoint 'env_id' must be a string, got {env_id!r}")
+        return check_env_id(env_id)
+    config = _config_of(ckpt_or_config)
+    env = config.get("env") or {}
+    if isinstance(env, Mapping) and env.get("id") is not None and not isinstance(env["id"], str):
+        raise ValueError(f"checkpoint 'config.env.id' must be a string, got {env['id']!r}")
+    return env_id_of_config(config)
 
 
 def checkpoint_is_discrete(ckpt: Mapping[str, Any]) -> bool:

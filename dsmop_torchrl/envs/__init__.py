@@ -25,7 +25,8 @@ def env_id_of_config(config) -> str:
     """The env id of a recipe config (a checkpoint's ``config``): ``config["env"]["id"]``; configs
     written before v1 existed have none and ran on ``dsmop/MergeRamp-v0``."""
     env = (config or {}).get("env") or {}
-    return check_env_id(env.get("id", ENV_ID_V0) if isinstance(env, dict) or hasattr(env, "get") else ENV_ID_V0)
+    env_id = env.get("id") if hasattr(env, "get") else None
+    return check_env_id(ENV_ID_V0 if env_id is None else env_id)
 
 
 def register_envs() -> None:
