@@ -7,15 +7,20 @@ could reach on a scenario; it is not a baseline.
 It drives with the env's own ``DiscreteMetaAction`` (LANE_LEFT / IDLE / FASTER / SLOWER, the MDP
 target speeds of the scenario) and follows a textbook merge:
 
-1. **Speed**: track the desired speed ``v_des`` (below) by one FASTER / SLOWER / IDLE per step,
-   never faster than a leader ahead on the ego's path allows (a time-headway rule), and brake early
-   enough to stop before the dead end of the acceleration lane if it has not merged.
-2. **Gap**: on the acceleration lane, merge (one LANE_LEFT) when the gap in main lane 1 is
-   acceptable: ``front gap >= min_gap + headway * v_ego + closing(v_ego - v_leader)`` and the same
-   for the follower (``headway * v_follower + closing(v_follower - v_ego)``), gaps bumper to bumper.
-3. **Before the gap**: ``v_des`` is the speed of main lane 1 around the ego, so the ego rides
-   alongside traffic and a gap comes by; on the ramp it approaches at that speed.
-4. **After the merge**: keep the lane, follow the leader with the headway rule.
+1. **Speed**: each step, the one of IDLE / FASTER / SLOWER whose resulting MDP target speed is the
+   largest not above the desired speed ``v_des`` (FASTER / SLOWER step from the current *speed*,
+   so each outcome is computed), never below the scenario's ``ramp_min_speed`` before the end zone,
+   never gaining speed inside it, and braking (at ``brake``) to stop ``margin`` m before the dead end
+   if no gap came.
+2. **Target gap**: ``v_des`` brings the ego alongside the centre of the nearest gap of main lane 1
+   long enough for it (``v_gap + gain * (centre - x)``), on the ramp already, bounded by the
+   headway rule behind any leader.
+3. **Merge**: one LANE_LEFT on the acceleration lane when the front and rear gaps (bumper to bumper)
+   exceed ``min_gap + headway * v + closing * max(0, closing speed)`` -- relaxed linearly to half
+   over the last ``urgent_distance`` m -- and no lane-0 vehicle is beside the slot (it could cut
+   into lane 1 at the same moment).
+4. **After the merge**: keep the lane, follow the leader with the headway rule, and do not race past
+   a slower vehicle just ahead in the other lane (it may cut in).
 
 The thresholds are the class's arguments; ``docs/environment.md`` gives the calibration.
 
@@ -63,8 +68,9 @@ class GapAcceptanceExpert:
         cut_in_window: float = 30.0, overtake_margin: float = 5.0,
     ) -> None:
         for name, value in (("headway", headway), ("min_gap", min_gap), ("closing", closing),
-                            ("brake", brake), ("margin", margin), ("gain", gain), ("cut_in", cut_in), ("urgent_distance", urgent_distance),
-                            ("cut_in_window", cut_in_window), ("overtake_margin", overtake_margin)):
+                            ("brake", brake), ("margin", margin), ("gain", gain), ("cut_in", cut_in),
+                            ("urgent_distance", urgent_distance), ("cut_in_window", cut_in_window),
+                            ("overtake_margin", overtake_margin)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"GapAcceptanceExpert: {name} must be a finite number >= 0, got {value!r}")
         if brake == 0:
