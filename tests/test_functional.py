@@ -261,17 +261,23 @@ def test_conjugate_gradient_stops_on_curvature_breakdown():
     assert iterations == 1 and not x.any() and residual == pytest.approx(math.sqrt(3))
 
 
+def _damped_score_fisher(damping: float):
+    """A tiny categorical policy (60 samples), its dense damped score Fisher F and the matching
+    Fisher-vector product."""
+    policy = _TinyPolicy("categorical", num_samples=60)
+    F = policy.score_fisher() + damping * torch.eye(policy.n, dtype=DTYPE)
+    params = policy.params.clone().requires_grad_(True)
+    mvp = make_fisher_vector_product(policy.log_prob(params), params, kind="score", damping=damping)
+    return policy, F, mvp
+
+
 # ---------------------------------------------------------------------------------------------
 # batched conjugate gradient: every row runs the single-vector iteration
 # ---------------------------------------------------------------------------------------------
 def test_batched_cg_equals_sequential_solves_and_dense_solve_of_explicit_fisher():
     """Rows of B against m calls of conjugate_gradient (same products) and torch.linalg.solve of the dense F."""
     torch.manual_seed(2)  # _TinyPolicy samples its actions from the global generator
-    policy = _TinyPolicy("categorical", num_samples=60)
-    damping = 0.05
-    F = policy.score_fisher() + damping * torch.eye(policy.n, dtype=DTYPE)
-    params = policy.params.clone().requires_grad_(True)
-    mvp = make_fisher_vector_product(policy.log_prob(params), params, kind="score", damping=damping)
+    policy, F, mvp = _damped_score_fisher(damping=0.05)
     J = torch.autograd.functional.jacobian(policy.log_prob, policy.params)
     g = torch.Generator().manual_seed(5)
     B = torch.randn(4, J.shape[0], generator=g, dtype=DTYPE) @ J / J.shape[0]  # policy gradients J^T w
@@ -460,11 +466,7 @@ def _eq6_primal(G, F, xi, psi1, psi2, v0, d):
 )
 def test_ncr_direction_equals_dense_solve(psi1, psi2, custom_v0):
     rng = np.random.default_rng(3)
-    policy = _TinyPolicy("categorical", num_samples=60)
-    damping = 0.05
-    F = policy.score_fisher() + damping * torch.eye(policy.n, dtype=DTYPE)
-    params = policy.params.clone().requires_grad_(True)
-    mvp = make_fisher_vector_product(policy.log_prob(params), params, kind="score", damping=damping)
+    policy, F, mvp = _damped_score_fisher(damping=0.05)
     # three surrogate gradients J^T A_i / N from random advantages
     J = torch.autograd.functional.jacobian(policy.log_prob, policy.params)
     G = (torch.tensor(rng.standard_normal((3, J.shape[0]))) @ J) / J.shape[0]

@@ -114,6 +114,16 @@ def _assert_parallel(delta, direction, cos=0.9999):
     assert c > cos, f"applied step not along the reference direction (cosine {c:.6f})"
 
 
+def _dense_ncr_reference(G, F, xi, psi1, psi2):
+    """Eq. 6-9 by dense solves and SLSQP on the simplex: (lambda*, d*) for objective gradients G [m, n]."""
+    XG = xi.double()[:, None] * G
+    M = psi1 * F + psi2 * torch.eye(F.shape[0], dtype=torch.float64)
+    v0 = (xi.double() / xi.sum()) @ G
+    minv = torch.linalg.solve(M, XG.T)
+    lam_ref = _slsqp_simplex((XG @ minv).numpy(), (psi2 * v0 @ minv).numpy())
+    return lam_ref, torch.linalg.solve(M, lam_ref @ XG + psi2 * v0)
+
+
 # ---------------------------------------------------------------------------------------------
 def test_ncr_step_equals_dense_reference_on_linear_softmax_policy():
     actor = _linear_actor()
@@ -125,12 +135,7 @@ def test_ncr_step_equals_dense_reference_on_linear_softmax_policy():
     )
     J, F = _linear_softmax_reference(actor, batch, damping)
     G = (batch["advantage"][:, :3].double().T @ J) / len(J)  # ratio = 1 at the behaviour policy
-    XG = xi.double()[:, None] * G
-    M = psi1 * F + psi2 * torch.eye(F.shape[0], dtype=torch.float64)
-    v0 = (xi.double() / xi.sum()) @ G
-    minv = torch.linalg.solve(M, XG.T)
-    lam_ref = _slsqp_simplex((XG @ minv).numpy(), (psi2 * v0 @ minv).numpy())
-    d_ref = torch.linalg.solve(M, lam_ref @ XG + psi2 * v0)
+    lam_ref, d_ref = _dense_ncr_reference(G, F, xi, psi1, psi2)
     beta_ref = math.sqrt(2 * max_kl / float(d_ref @ F @ d_ref))
 
     before, old = _params(actor), _dist(actor, batch)
@@ -692,12 +697,7 @@ def test_entropy_regularised_ncr_step_equals_dense_reference():
                            normalize_advantage=False, entropy_coef=beta)
     J, F = _linear_softmax_reference(actor, batch, damping)
     G = (batch["advantage"][:, :3].double().T @ J) / len(J) + beta * _softmax_entropy_gradient(actor, batch["observation"])
-    XG = xi.double()[:, None] * G
-    M = psi1 * F + psi2 * torch.eye(F.shape[0], dtype=torch.float64)
-    v0 = (xi.double() / xi.sum()) @ G
-    minv = torch.linalg.solve(M, XG.T)
-    lam_ref = _slsqp_simplex((XG @ minv).numpy(), (psi2 * v0 @ minv).numpy())
-    d_ref = torch.linalg.solve(M, lam_ref @ XG + psi2 * v0)
+    lam_ref, d_ref = _dense_ncr_reference(G, F, xi, psi1, psi2)
     before = _params(actor)
     info = updater(batch)
     assert bool(info["accepted"]) and int(info["branch"]) == 0
