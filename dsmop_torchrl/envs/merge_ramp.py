@@ -321,7 +321,6 @@ class MergeRampEnv(MergeEnv):
         by_behaviour = self.config["prohibited_maneuvers"] == "behaviour"
         if by_behaviour:
             lane_before, lat_before = self.vehicle.lane_index, self._lateral_offset()
-            speed_before = float(self.vehicle.speed)
         else:
             self._invalid = self.is_prohibited(self._zone, action)
         self._vehicles_before = list(self.road.vehicles)
@@ -329,7 +328,7 @@ class MergeRampEnv(MergeEnv):
         self.time += 1 / self.config["policy_frequency"]
         self._simulate(self._locked_lane_change(action) if self.config["lane_change_lock"] else action)
         if by_behaviour:
-            self._invalid = self.prohibited_maneuver(self._zone, lane_before, lat_before, speed_before)
+            self._invalid = self.prohibited_maneuver(self._zone, lane_before, lat_before)
         obs = self.observation_type.observe()
         info = self._info(obs, action)
         reward = self._utility(info["rewards"])
@@ -369,7 +368,7 @@ class MergeRampEnv(MergeEnv):
         lane = self.road.network.get_lane(self.vehicle.lane_index)
         return float(lane.local_coordinates(self.vehicle.position)[1])
 
-    def prohibited_maneuver(self, zone: str, lane_before, lat_before: float, speed_before: float) -> bool:
+    def prohibited_maneuver(self, zone: str, lane_before, lat_before: float) -> bool:
         """Whether the ego performed a prohibited maneuver during the step just simulated (v1).
 
         Judged by behaviour, whatever action label produced it:
@@ -393,17 +392,16 @@ class MergeRampEnv(MergeEnv):
         if zone == "none":
             return False
         ego = self.vehicle
+        mean_accel = float(np.mean(self._frame_accel)) if self._frame_accel else 0.0
         if zone == "accel_lane_end":
             if ego.lane_index != ACCEL_LANE or getattr(ego, "target_lane_index", ACCEL_LANE) != ACCEL_LANE:
                 return False  # merging away
-            mean_accel = float(np.mean(self._frame_accel)) if self._frame_accel else 0.0
             lane = self.road.network.get_lane(ACCEL_LANE)
             s_ego, _ = lane.local_coordinates(ego.position)
             room = max(0.0, lane.length - s_ego - 0.5 * ego.LENGTH)
             v = float(ego.speed)
             too_fast = v >= self.config["stopped_speed"] and v * v > 2.0 * self.config["end_zone_brake"] * room
             return bool(mean_accel > END_ZONE_ACCEL_TOL or too_fast)
-        mean_accel = float(np.mean(self._frame_accel)) if self._frame_accel else 0.0
         if float(ego.speed) < self.config["ramp_min_speed"] - SPEED_TOL and mean_accel <= END_ZONE_ACCEL_TOL:
             return True
         if ego.lane_index != lane_before:
