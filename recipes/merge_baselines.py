@@ -28,12 +28,16 @@ from dsmop_torchrl.objectives.crpo import CRPOUpdater
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
 from dsmop_torchrl.train import ConfigError
 from dsmop_torchrl.train.baselines import PPOAgent, SACAgent, TrustRegionAgent, ValueCritics, make_qvalue_module
-from dsmop_torchrl.train.config import check_run_config
+from dsmop_torchrl.train.config import check_run_config, recipe_reference
 from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
 
 ALGOS = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")
 UNCONSTRAINED = ("ppo", "sac", "npg")  # crash_penalty=auto -> 1.0 for these, 0.0 for the others
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
+#: the sections build() reads for each algorithm, beyond the shared ones (run, env, reward, collector,
+#: model, constraint, logger, eval)
+SECTIONS = {"ppo": ("critic", "ppo"), "ppo_lag": ("critic", "ppo", "lagrangian"), "sac": ("sac",),
+            "sac_lag": ("sac", "lagrangian"), "npg": ("critic", "trpo"), "crpo": ("critic", "trpo")}
 #: (section, keys that must be > 0)
 POSITIVE = {
     "critic": ("lr", "gamma", "lmbda", "epochs", "minibatch"),
@@ -44,32 +48,46 @@ POSITIVE = {
 
 
 def validate(cfg: DictConfig) -> dict:
-    """The resolved config as a dict; raises ConfigError naming the key before anything runs."""
+    """The resolved config as a dict; raises ConfigError naming the key before anything runs.
+
+    Each algorithm has only its own sections (recipes/config/algo/<algo>.yaml): a rule applies to the
+    sections the config has."""
     c = OmegaConf.to_container(cfg, resolve=True)
     c.pop("hydra", None)
+    if c.get("algo") in ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo"):
+        raise ConfigError(f"algo={c['algo']} is DSMOP-Drive: run it with recipes/merge_dsmop.py")
     if c.get("reward", {}).get("crash_penalty") == "auto":
         c["reward"]["crash_penalty"] = 1.0 if c.get("algo") in UNCONSTRAINED else 0.0
-    check_run_config(c, OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "merge_baselines.yaml")), ALGOS)
+    check_run_config(c, recipe_reference(CONFIG_DIR, "merge_baselines", c.get("algo")) if c.get("algo") in ALGOS
+                     else {}, ALGOS)
+    missing = [s for s in SECTIONS[c["algo"]] if s not in c]
+    if missing:
+        raise ConfigError(f"algo={c['algo']} needs the config section(s) {missing} (recipes/config/algo/{c['algo']}.yaml)")
     for section, keys in POSITIVE.items():
-        for key in keys:
+        for key in keys if section in c else ():
             value = c[section][key]
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ConfigError(f"{section}.{key} must be positive, got {value!r}")
-    for key in ("gamma", "lmbda"):
-        if c["critic"][key] > 1:
-            raise ConfigError(f"critic.{key} must lie in (0, 1], got {c['critic'][key]!r}")
-    if c["sac"]["gamma"] >= 1 or c["sac"]["tau"] > 1:
-        raise ConfigError("sac.gamma must lie in (0, 1) and sac.tau in (0, 1]")
-    if c["sac"]["buffer_size"] < c["sac"]["batch_size"]:
-        raise ConfigError("sac.buffer_size must be >= sac.batch_size")
-    if c["ppo"]["entropy_coeff"] < 0 or c["sac"]["target_entropy_weight"] < 0:
-        raise ConfigError("ppo.entropy_coeff and sac.target_entropy_weight must be >= 0")
-    if c["trpo"]["fisher"] not in ("score", "kl"):
+    if "critic" in c:
+        for key in ("gamma", "lmbda"):
+            if c["critic"][key] > 1:
+                raise ConfigError(f"critic.{key} must lie in (0, 1], got {c['critic'][key]!r}")
+    if "sac" in c:
+        if c["sac"]["gamma"] >= 1 or c["sac"]["tau"] > 1:
+            raise ConfigError("sac.gamma must lie in (0, 1) and sac.tau in (0, 1]")
+        if c["sac"]["buffer_size"] < c["sac"]["batch_size"]:
+            raise ConfigError("sac.buffer_size must be >= sac.batch_size")
+        if c["sac"]["target_entropy_weight"] < 0:
+            raise ConfigError("sac.target_entropy_weight must be >= 0")
+    if "ppo" in c and c["ppo"]["entropy_coeff"] < 0:
+        raise ConfigError("ppo.entropy_coeff must be >= 0")
+    if "trpo" in c and c["trpo"]["fisher"] not in ("score", "kl"):
         raise ConfigError(f"trpo.fisher must be 'score' or 'kl', got {c['trpo']['fisher']!r}")
-    try:
-        LagrangeMultiplier(c["constraint"]["cost_limit"], **c["lagrangian"])
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"lagrangian: {err}") from None
+    if "lagrangian" in c:
+        try:
+            LagrangeMultiplier(c["constraint"]["cost_limit"], **c["lagrangian"])
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"lagrangian: {err}") from None
     return c
 
 

@@ -23,18 +23,27 @@ from omegaconf import DictConfig, OmegaConf
 
 from dsmop_torchrl.modules import make_actor
 from dsmop_torchrl.train import ConfigError
-from dsmop_torchrl.train.config import check_run_config
+from dsmop_torchrl.train.config import check_run_config, recipe_reference
 from dsmop_torchrl.train.dsmop import ALGOS, DSMOPAgent
 from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
+BASELINES = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")  # recipes/merge_baselines.py's
 
 
 def validate(cfg: DictConfig) -> dict:
     """The resolved config as a dict; raises ConfigError naming the key before anything runs."""
     c = OmegaConf.to_container(cfg, resolve=True)
     c.pop("hydra", None)
-    check_run_config(c, OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "merge_dsmop.yaml")), ALGOS)
+    if c.get("algo") in BASELINES:
+        raise ConfigError(f"algo={c['algo']} is a baseline: run it with recipes/merge_baselines.py")
+    if c.get("reward", {}).get("crash_penalty") == "auto":  # DSMOP-Drive sees crashes through the cost only
+        c["reward"]["crash_penalty"] = 0.0
+    check_run_config(c, recipe_reference(CONFIG_DIR, "merge_dsmop", c.get("algo")) if c.get("algo") in ALGOS else {},
+                     ALGOS)
+    if c["algo"] == "dsmop_no_jepa" and c["jepa"]["coef"] != 0:
+        raise ConfigError(f"jepa.coef must be 0 for algo=dsmop_no_jepa (w/o DC-JEPA is lambda_JEPA = 0), "
+                          f"got {c['jepa']['coef']!r}")
     for key in ("lr", "k_v", "minibatch", "gamma"):
         if not c["critic"][key] > 0:
             raise ConfigError(f"critic.{key} must be positive, got {c['critic'][key]!r}")

@@ -6,7 +6,6 @@ import math
 
 import pytest
 import torch
-from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.data import OneHot
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -14,7 +13,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from dsmop_torchrl.modules import make_actor
 from dsmop_torchrl.train.agent import Agent, minibatches, shuffled_passes, standardize
 from dsmop_torchrl.train.dsmop import ALGOS, DSMOPAgent
-from recipe_helpers import ROOT, metrics, run_recipe
+from recipe_helpers import ROOT, metrics, recipe_config, run_recipe
 
 OBS, ACTIONS = (5, 5), OneHot(5)
 #: DSMOPAgent.update on fixed_batch(), two epochs per case, as recipes/merge_dsmop.py's policy_evaluation +
@@ -30,14 +29,9 @@ CASES = {
 }
 
 
-def recipe_config(name: str) -> dict:
-    cfg = OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "config" / f"{name}.yaml"), resolve=True)
-    return {k: v for k, v in cfg.items() if k not in ("defaults", "hydra")}
-
-
 def small_config(algo: str, **overrides) -> dict:
-    c = recipe_config("merge_dsmop")
-    c["algo"] = algo
+    c = recipe_config("merge_dsmop", algo)
+    c["reward"]["crash_penalty"] = 0.0
     c["model"].update(critic_hidden=[32], latent_dim=16, head_hidden=[16], predictor_hidden=[32], action_embed=8,
                       actor_hidden=[16])
     c["critic"].update(k_v=2, minibatch=48)
@@ -129,6 +123,7 @@ def test_agent_in_a_custom_loop_matches_the_recipe_epoch(tmp_path):
     (logged,) = metrics(out)
 
     c = recipe_config("merge_dsmop")
+    c["reward"]["crash_penalty"] = 0.0
     c["collector"].update(frames_per_epoch=128, workers=1)
     c["model"].update(critic_hidden=[64], latent_dim=32)
     c["critic"]["k_v"] = 2
@@ -161,8 +156,7 @@ def baseline_agents() -> dict:
     spec.loader.exec_module(recipe)
     agents = {}
     for algo in recipe.ALGOS:
-        c = recipe_config("merge_baselines")
-        c["algo"] = algo
+        c = recipe_config("merge_baselines", algo)
         c["reward"]["crash_penalty"] = 0.0
         agents[algo] = recipe.build(c, OBS, ACTIONS)["agent"]
     return agents

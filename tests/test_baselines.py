@@ -249,7 +249,16 @@ def test_crpo_ascends_the_reward_when_feasible_and_descends_the_cost_when_violat
 # ---------------------------------------------------------------------------------- the recipe
 TINY = ["epochs=2", "collector.frames_per_epoch=128", "collector.workers=1", "logger.backend=none",
         "logger.video=false", "progress=false", "model.critic_hidden=[32]", "model.latent_dim=16",
-        "model.head_hidden=[]", "critic.epochs=2", "ppo.epochs=2", "sac.batch_size=32", "eval.run=false"]
+        "model.head_hidden=[]", "eval.run=false"]
+#: the small settings of each algorithm's own sections (a run's config has only its algorithm's)
+TINY_SECTIONS = {"critic": "critic.epochs=2", "ppo": "ppo.epochs=2", "sac": "sac.batch_size=32"}
+
+
+def tiny(algo: str = "ppo") -> list[str]:
+    from recipe_helpers import recipe_config
+
+    c = recipe_config("merge_baselines", algo) if not algo.startswith("dsmop") else {}
+    return [*TINY, f"algo={algo}", *(arg for section, arg in TINY_SECTIONS.items() if section in c)]
 SHARED_METRICS = ("train/success_rate", "train/crash_ratio", "train/episode_cost", "train/avg_step_reward",
                   "train/step_reward", "train/episode_length", "constraint/j_cost_0", "time/frames_per_s",
                   "time/collect_s", "time/update_s")
@@ -277,7 +286,7 @@ def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path
 
     out = tmp_path / algo
     evaluate = algo == "ppo_lag"  # the final evaluation once
-    run([*TINY, f"algo={algo}", f"output_dir={out}", *([CONTINUOUS] if continuous else []),
+    run([*tiny(algo), f"output_dir={out}", *([CONTINUOUS] if continuous else []),
          *(["eval.run=true", "eval.episodes=1", "eval.workers=1", "eval.levels=[high]"] if evaluate else [])])
     rows = metrics(out)
     assert [r["epoch"] for r in rows] == ([0, 1, 1] if evaluate else [0, 1]) and rows[1]["frames"] == 256
@@ -305,22 +314,23 @@ def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path
 @pytest.mark.parametrize("algo", ["ppo_lag", "sac_lag"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, algo):
     full, split = tmp_path / "full", tmp_path / "split"
-    run([*TINY, f"algo={algo}", "epochs=3", f"output_dir={full}"])
-    run([*TINY, f"algo={algo}", "epochs=1", f"output_dir={split}"])
-    run([*TINY, f"algo={algo}", "epochs=3", f"output_dir={split}", f"resume={split}"])
+    run([*tiny(algo), "epochs=3", f"output_dir={full}"])
+    run([*tiny(algo), "epochs=1", f"output_dir={split}"])
+    run([*tiny(algo), "epochs=3", f"output_dir={split}", f"resume={split}"])
     assert [r["epoch"] for r in metrics(split)] == [0, 1, 2]
     assert_same_metrics(metrics(full), metrics(split))
 
 
-@pytest.mark.parametrize("args, message", [
-    (["algo=ppo2"], "unknown algo 'ppo2'; valid: ppo, sac, ppo_lag, sac_lag, crpo, npg"),
-    (["+sac.bogus=1"], "unknown config key 'sac.bogus'"),
-    (["sac.tau=0"], "sac.tau"),
-    (["lagrangian.method=newton"], "lagrangian: method"),
-    (["reward.crash_penalty=-1"], "crash_penalty"),
+@pytest.mark.parametrize("algo, args, message", [
+    ("dsmop", [], "algo=dsmop is DSMOP-Drive: run it with recipes/merge_dsmop.py"),
+    ("sac", ["+sac.bogus=1"], "unknown config key 'sac.bogus'"),
+    ("ppo", ["+sac.lr=0.1"], "unknown config key 'sac'"),  # PPO's config has no sac section
+    ("sac", ["sac.tau=0"], "sac.tau"),
+    ("ppo_lag", ["lagrangian.method=newton"], "lagrangian: method"),
+    ("ppo", ["reward.crash_penalty=-1"], "crash_penalty"),
 ])
-def test_invalid_config_fails_before_training(tmp_path, args, message):
-    proc = run([*TINY, f"output_dir={tmp_path / 'run'}", *args], timeout=120, check=False)
+def test_invalid_config_fails_before_training(tmp_path, algo, args, message):
+    proc = run([*tiny(algo), f"output_dir={tmp_path / 'run'}", *args], timeout=120, check=False)
     assert proc.returncode == 2
     assert message in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "run" / "metrics.jsonl").exists()

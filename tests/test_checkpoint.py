@@ -268,3 +268,19 @@ def test_resume_of_a_checkpoint_from_before_a_key_existed():
     assert resume_config_diff(old, CONFIG) == {"env.id": ("dsmop/MergeRamp-v0", "dsmop/MergeRamp-v1")}
     changed = {**now_v0, "constraint": {**now_v0["constraint"], "window": 5}}
     assert resume_config_diff(old, changed) == {"constraint.window": (1, 5)}
+
+
+def test_resume_of_a_checkpoint_from_before_the_per_algorithm_configs():
+    """Before the config groups every baseline config carried every algorithm's sections and
+    env.config {fast_simulation: true}: a PPO checkpoint of that time resumes under algo/ppo.yaml's
+    config (no sac / trpo / lagrangian section, env.config {}), and a real difference is still named."""
+    now = {**CONFIG, "algo": "ppo", "env": {**CONFIG["env"], "config": {}}, "ppo": {"lr": 3e-4}}
+    old = {**now, "env": {**now["env"], "config": {"fast_simulation": True}}, "sac": {"lr": 1e-3},
+           "trpo": {"max_kl": 0.01}, "lagrangian": {"lr": 0.035}}
+    check_resume_compatible(old, now)
+    assert resume_config_diff(old, {**now, "ppo": {"lr": 1e-3}}) == {"ppo.lr": (3e-4, 1e-3)}
+    # an env.config entry differs only where it is not the env's default
+    assert resume_config_diff(old, {**now, "env": {**now["env"], "config": {"fast_simulation": False}}}) == {
+        "env.config.fast_simulation": ("<absent>", False)}
+    # a section the current config has is compared in full: a key only the checkpoint has counts
+    assert resume_config_diff({**old, "ppo": {"lr": 3e-4, "epochs": 10}}, now) == {"ppo.epochs": (10, "<absent>")}

@@ -49,13 +49,54 @@ def is_numeric_or_bool(value):
     return isinstance(value, list) and bool(value) and all(isinstance(v, (int, float)) for v in value)
 
 
-@pytest.mark.parametrize("name", sorted(RECIPES))
-def test_every_numeric_setting_has_a_range(name):
-    cfg = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / f"{name}.yaml"))
-    missing = [path for path, value in leaves({k: v for k, v in cfg.items() if k not in ("defaults", "hydra")})
-               if is_numeric_or_bool(value) and path not in RANGES
-               and not any(path == p or (p.endswith(".") and path.startswith(p)) for p in CHECKED_ELSEWHERE)]
+ALGOS = {"merge_dsmop": ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo"),
+         "merge_baselines": ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")}
+RUNS = [(name, algo) for name, algos in ALGOS.items() for algo in algos]
+
+
+def group_file_settings(path):
+    """The settings of one config file, as the dotted paths they get in the composed config."""
+    node = OmegaConf.to_container(OmegaConf.load(path))
+    node = {k: v for k, v in node.items() if k not in ("defaults", "hydra")}
+    relative = path.relative_to(CONFIG_DIR)
+    is_global = path.read_text().startswith("# @package _global_") or len(relative.parts) == 1
+    return dict(leaves(node, "" if is_global else f"{relative.parts[0]}."))
+
+
+def test_every_numeric_setting_has_a_range():
+    files = sorted(CONFIG_DIR.rglob("*.yaml"))
+    assert len(files) >= 15, files  # the groups: run, env, reward, ..., one file per algorithm
+    missing = [(str(path.relative_to(CONFIG_DIR)), setting) for path in files
+               for setting, value in group_file_settings(path).items()
+               if is_numeric_or_bool(value) and setting not in RANGES
+               and not any(setting == p or (p.endswith(".") and setting.startswith(p)) for p in CHECKED_ELSEWHERE)]
     assert not missing, f"add these settings to dsmop_torchrl.train.config.RANGES: {missing}"
+
+
+@pytest.mark.parametrize("name, algo", RUNS)
+def test_every_algorithm_config_passes(name, algo):
+    c = validate(name, [f"algo={algo}"])
+    assert c["algo"] == algo and c["reward"]["crash_penalty"] in (0.0, 1.0)
+
+
+@pytest.mark.parametrize("name, override, message", [
+    ("merge_dsmop", "algo=sac", "algo=sac is a baseline: run it with recipes/merge_baselines.py"),
+    ("merge_baselines", "algo=dsmop", "algo=dsmop is DSMOP-Drive: run it with recipes/merge_dsmop.py"),
+    ("merge_baselines", "+sac.lr=0.1", "unknown config key 'sac'"),  # algo=ppo has no sac section
+    ("merge_dsmop", "+constraint.windw=5", "unknown config key 'constraint.windw'"),
+    ("merge_dsmop", "+env.config.time_limt=5", "unknown config key 'env.config.time_limt'"),
+    ("merge_dsmop", "algo=dsmop_no_jepa jepa.coef=0.5", "jepa.coef must be 0 for algo=dsmop_no_jepa"),
+])
+def test_wrong_algorithm_or_key_is_refused(name, override, message):
+    with pytest.raises(ConfigError, match=message):
+        validate(name, override.split())
+
+
+def test_an_unknown_algorithm_names_the_files_there_are():
+    from hydra.errors import MissingConfigException
+
+    with pytest.raises(MissingConfigException, match=r"Could not find 'algo/sacc'[\s\S]*sac_lag"):
+        composed("merge_baselines", ["algo=sacc"])
 
 
 @pytest.mark.parametrize("name", sorted(RECIPES))
@@ -70,19 +111,19 @@ def test_the_shipped_configs_pass(name):
     ("merge_dsmop", "critic.lmbda=2", r"critic.lmbda must be a finite number in \[0, 1\], got 2"),
     ("merge_dsmop", "critic.max_grad_norm=-1", r"critic.max_grad_norm must be a finite number > 0, got -1"),
     ("merge_baselines", "ppo.max_grad_norm=-1", "ppo.max_grad_norm must be a finite number > 0"),
-    ("merge_baselines", "sac.max_grad_norm=0", "sac.max_grad_norm must be a finite number > 0"),
+    ("merge_baselines", "algo=sac sac.max_grad_norm=0", "sac.max_grad_norm must be a finite number > 0"),
     ("merge_dsmop", "updater.cg_damping=nan", r"updater.cg_damping must be a finite number >= 0, got nan"),
-    ("merge_baselines", "trpo.cg_damping=nan", "trpo.cg_damping must be a finite number >= 0"),
+    ("merge_baselines", "algo=npg trpo.cg_damping=nan", "trpo.cg_damping must be a finite number >= 0"),
     ("merge_dsmop", "model.actor_hidden=[0]", r"model.actor_hidden must be a list of values, each an integer >= 1"),
     ("merge_baselines", "model.critic_hidden=[64,-1]", "model.critic_hidden must be a list of values"),
     ("merge_dsmop", "model.latent_dim=0", "model.latent_dim must be an integer >= 1"),
     ("merge_dsmop", "jepa.tau=1.0", r"jepa.tau must be a finite number in \[0, 1\)"),
     ("merge_dsmop", "critic.reward_scale=[1,1,1]", "critic.reward_scale must be a list of 4 values"),
     ("merge_dsmop", "updater.psi1=inf", "updater.psi1 must be a finite number >= 0"),
-    ("merge_baselines", "sac.gamma=1.0", r"sac.gamma must be a finite number in \(0, 1\)"),
-    ("merge_baselines", "sac.warmup_frames=-5", "sac.warmup_frames must be an integer >= 0"),
-    ("merge_baselines", "lagrangian.betas=[0.9,1.0]", "lagrangian.betas must be a list of 2 values"),
-    ("merge_baselines", "lagrangian.upper_bound=0", r"lagrangian.upper_bound must be a finite number > 0 \(or null\)"),
+    ("merge_baselines", "algo=sac sac.gamma=1.0", r"sac.gamma must be a finite number in \(0, 1\)"),
+    ("merge_baselines", "algo=sac sac.warmup_frames=-5", "sac.warmup_frames must be an integer >= 0"),
+    ("merge_baselines", "algo=ppo_lag lagrangian.betas=[0.9,1.0]", "lagrangian.betas must be a list of 2 values"),
+    ("merge_baselines", "algo=ppo_lag lagrangian.upper_bound=0", r"lagrangian.upper_bound must be a finite number > 0 \(or null\)"),
     ("merge_dsmop", "reward.xi=[1,nan,1]", "reward.xi must be a list of 3 values"),
     ("merge_dsmop", "reward.lambda_c=inf", "reward.lambda_c must be a finite number >= 0"),
     ("merge_dsmop", "seed=1.5", r"seed must be an integer in \[0, 1000\)"),
@@ -115,17 +156,19 @@ def test_the_shipped_configs_pass(name):
 ])
 def test_bad_setting_is_a_config_error_naming_it(name, override, message):
     with pytest.raises(ConfigError, match=message) as info:
-        validate(name, [override])
+        validate(name, override.split())
     assert isinstance(info.value, ValueError)
     if override.startswith("eval.workers"):
         assert "collector.workers" not in str(info.value)
 
 
-@pytest.mark.parametrize("name", sorted(RECIPES))
-def test_no_type_error_escapes_for_any_ranged_setting(name):
+@pytest.mark.parametrize("name, algo", RUNS)
+def test_no_type_error_escapes_for_any_ranged_setting(name, algo):
     """Every setting of the table, given a string (or a number where a string is due), is a ConfigError."""
-    ref = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / f"{name}.yaml"))
-    base = {k: v for k, v in ref.items() if k not in ("defaults", "hydra")}
+    from recipe_helpers import recipe_config
+
+    ref = recipe_config(name, algo)
+    base = recipe_config(name, algo)
     if base["reward"]["crash_penalty"] == "auto":
         base["reward"]["crash_penalty"] = 1.0
     checked = 0
@@ -146,7 +189,7 @@ def test_no_type_error_escapes_for_any_ranged_setting(name):
             if RANGES[path].accepts(bad):
                 continue
             with pytest.raises(ConfigError, match=path.replace(".", r"\.")):
-                check_run_config(c, ref, (RECIPES[name],))
+                check_run_config(c, ref, (algo,))
         checked += 1
     assert checked >= 20
 

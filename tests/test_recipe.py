@@ -118,7 +118,7 @@ def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["+bogus=1"], "unknown config key 'bogus'"),
     (["+critic.bogus=1"], "unknown config key 'critic.bogus'"),
-    (["algo=ppo2"], "unknown algo 'ppo2'"),
+    (["algo=ppo2"], "Could not find 'algo/ppo2'"),  # Hydra lists the algo files there are
     (["critic.head_rewards=scaled"], "critic.head_rewards"),
     (["+env.config.lanes=3"], "env.config.lanes"),
     (["env.density=extreme"], "density level"),
@@ -144,25 +144,31 @@ def test_incompatible_checkpoint_is_refused(tmp_path):
     assert [r["epoch"] for r in metrics(out)] == [0]
 
 
-def test_baseline_config_shares_the_dsmop_setting():
-    """Table I compares methods on one problem: same budget, env, utility, constraint and actor."""
-    from omegaconf import OmegaConf
+SHARED_SECTIONS = ("env", "reward", "collector", "constraint", "logger", "eval", "checkpoint")
 
-    dsmop = OmegaConf.load(os.path.join(ROOT, "recipes", "config", "merge_dsmop.yaml"))
-    base = OmegaConf.load(os.path.join(ROOT, "recipes", "config", "merge_baselines.yaml"))
-    assert base.epochs == dsmop.epochs
-    assert base.collector.frames_per_epoch == dsmop.collector.frames_per_epoch
-    assert base.env.density == dsmop.env.density
-    for key in ("cost_limit", "tolerance"):
-        assert base.constraint[key] == dsmop.constraint[key], f"constraint.{key}"
-    # the baselines' check has no window: DSMOP-Drive's default must be the same single-batch check
-    extra = set(dsmop.constraint) - set(base.constraint)
-    assert extra <= {"window", "z"}, extra
-    if extra:
-        assert dsmop.constraint.window == 1 and dsmop.constraint.z == 0.0
-    for key in ("w_steer", "lambda_c", "xi", "v_max", "flow_scale"):
-        assert base.reward[key] == dsmop.reward[key], f"reward.{key}"
-    assert list(base.model.actor_hidden) == list(dsmop.model.actor_hidden)
+
+def test_every_algorithm_shares_the_setting():
+    """Table I compares methods on one problem: every algorithm of both recipes composes the same
+    shared groups (run, env, reward, collector, model, constraint, logger, eval), and its own file
+    (recipes/config/algo/) adds settings without changing a shared one (DSMOP-Drive's constraint
+    window and z, which the baselines' check does not have, stay at the single-batch check)."""
+    from recipe_helpers import recipe_config
+
+    reference = recipe_config("merge_baselines", "ppo")
+    algos = [("merge_dsmop", a) for a in ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")]
+    algos += [("merge_baselines", a) for a in ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")]
+    for name, algo in algos:
+        c = recipe_config(name, algo)
+        assert c["algo"] == algo and c["output_dir"] == f"outputs/{algo}/seed0"
+        for key in ("seed", "epochs", "device", "resume", "overwrite", "progress"):
+            assert c[key] == reference[key], (algo, key)
+        for section in SHARED_SECTIONS:
+            extra = set(c[section]) - set(reference[section])
+            assert {k: c[section][k] for k in reference[section]} == reference[section], (algo, section)
+            assert extra <= ({"window", "z"} if section == "constraint" else set()), (algo, section, extra)
+        if "window" in c["constraint"]:
+            assert c["constraint"]["window"] == 1 and c["constraint"]["z"] == 0.0
+        assert {k: c["model"][k] for k in reference["model"]} == reference["model"], algo
 
 
 def load_recipe(name="merge_dsmop"):
@@ -175,10 +181,9 @@ def load_recipe(name="merge_dsmop"):
 
 
 def default_config():
-    from omegaconf import OmegaConf
+    from recipe_helpers import recipe_config
 
-    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "merge_dsmop.yaml")
-    return {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in ("defaults", "hydra")}
+    return recipe_config("merge_dsmop")
 
 
 def test_absorbing_head_rewards_in_the_recipe(tmp_path):

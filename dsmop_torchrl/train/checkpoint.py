@@ -7,6 +7,11 @@ RNGs) from the checkpoint, so a setting that shaped the checkpoint's training (t
 networks, the env, the reward, the constraint, learning rates, ...) must be the same as the
 checkpoint's.  :func:`check_resume_compatible` refuses any difference outside
 :data:`RESUME_FREE_KEYS`, naming every key that differs.
+
+Two differences are no difference: an ``env.config`` entry that equals the env's own default
+(``{}`` and ``{fast_simulation: true}`` build the same env), and a section the current config does
+not have at all (since the per-algorithm config files, a PPO run's config has no ``sac`` section;
+checkpoints written before carry every algorithm's sections, which their run never read either).
 """
 from __future__ import annotations
 
@@ -44,11 +49,26 @@ KEYS_ADDED_LATER: dict[str, Any] = {
 def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
     out = {}
     for k, v in d.items():
-        if isinstance(v, Mapping) and v:
+        if isinstance(v, Mapping):  # an empty mapping has no settings: {} and an absent section agree
             out.update(_flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def _without_env_defaults(config: Mapping) -> dict:
+    """``config`` with the ``env.config`` entries that equal its env's default config removed."""
+    env = config.get("env")
+    if not isinstance(env, Mapping) or not isinstance(env.get("config"), Mapping):
+        return dict(config)
+    import importlib
+
+    from dsmop_torchrl.envs import ENV_IDS, env_id_of_config
+
+    module, _, cls = ENV_IDS[env_id_of_config(config)].partition(":")
+    defaults = getattr(importlib.import_module(module), cls).default_config()
+    env_config = {k: v for k, v in env["config"].items() if k not in defaults or defaults[k] != v}
+    return {**config, "env": {**env, "config": env_config}}
 
 
 def _free(key: str) -> bool:
@@ -58,11 +78,13 @@ def _free(key: str) -> bool:
 def resume_config_diff(saved_config: Mapping, config: Mapping) -> dict[str, tuple[Any, Any]]:
     """``{dotted key: (checkpoint value, config value)}`` for every key outside
     :data:`RESUME_FREE_KEYS` whose value differs (a key absent on one side counts, except a key of
-    :data:`KEYS_ADDED_LATER` absent from the checkpoint, which takes the value its absence means)."""
-    saved, current = _flatten(saved_config), _flatten(config)
+    :data:`KEYS_ADDED_LATER` absent from the checkpoint, which takes the value its absence means, and
+    the two no-differences of the module docstring)."""
+    saved, current = _flatten(_without_env_defaults(saved_config)), _flatten(_without_env_defaults(config))
     for key, absent_means in KEYS_ADDED_LATER.items():
         if key in current:
             saved.setdefault(key, absent_means)
+    saved = {k: v for k, v in saved.items() if k.split(".")[0] in config}  # sections this run does not have
     a = {k: v for k, v in saved.items() if not _free(k)}
     b = {k: v for k, v in current.items() if not _free(k)}
     return {k: (a.get(k, _MISSING), b.get(k, _MISSING)) for k in sorted(set(a) | set(b))

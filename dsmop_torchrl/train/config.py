@@ -3,7 +3,7 @@
 Every numeric (and boolean) setting of the recipes' YAMLs has its range in one table, :data:`RANGES`
 (dotted path -> :class:`Range`); :func:`check_ranges` applies it to a run config, naming the key,
 the allowed range and the value given. A path of the table that a config lacks is skipped (each
-recipe has its own sections); a numeric YAML setting missing from the table fails
+algorithm has its own sections, recipes/config/algo/); a numeric YAML setting missing from the table fails
 ``tests/test_config.py``.
 """
 from __future__ import annotations
@@ -112,8 +112,8 @@ _DISCOUNT = _float(0, 1, open_low=True)  # (0, 1]
 #: training seeds stay below this: epoch seeds are seed * 1e6 + epoch * 100 < 1e9 (the evaluation seeds' base)
 MAX_TRAIN_SEED = 1000
 
-#: dotted path -> range of every numeric and boolean setting of recipes/config/merge_dsmop.yaml and
-#: merge_baselines.yaml (a section a recipe lacks is skipped). Cross-setting rules (frames per worker,
+#: dotted path -> range of every numeric and boolean setting of the recipes' config groups
+#: (recipes/config/**.yaml; a section a run's algorithm lacks is skipped). Cross-setting rules (frames per worker,
 #: buffer >= batch, xi's positive sum, the Lagrangian's own checks) live in the functions below.
 RANGES: dict[str, Range] = {
     "seed": _int(0, MAX_TRAIN_SEED, open_high=True),
@@ -314,18 +314,50 @@ def check_eval_config(e: Mapping) -> None:
         resolve_workers(e["workers"], key="eval.workers")
 
 
+def compose_config(config_dir: str | os.PathLike, config_name: str, overrides: Sequence[str] = ()) -> dict:
+    """The recipe config ``config_name`` as Hydra composes it from the groups in ``config_dir`` (the
+    command line's ``overrides`` applied), resolved, as a plain dict without Hydra's own node.
+
+    Inside a running ``@hydra.main`` app (or a caller's ``initialize_config_dir`` block) Hydra is
+    already initialized on the recipes' config folder, and a nested initialization is refused: the
+    running one composes. Raises ``ConfigError`` for an override Hydra cannot apply.
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+
+    try:
+        if GlobalHydra.instance().is_initialized():
+            cfg = compose(config_name=config_name, overrides=list(overrides))
+        else:
+            with initialize_config_dir(config_dir=str(Path(config_dir).resolve()), version_base=None):
+                cfg = compose(config_name=config_name, overrides=list(overrides))
+    except HydraException as err:
+        raise ConfigError(str(err).split("\n")[0]) from None
+    c = OmegaConf.to_container(cfg, resolve=True)
+    c.pop("hydra", None)
+    return c
+
+
+def recipe_reference(config_dir: str | os.PathLike, config_name: str, algo: str) -> dict:
+    """The keys a run of ``algo`` may have: the recipe's composed config for ``algo=<algo>``,
+    the reference of :func:`check_run_config`'s unknown-key check."""
+    return compose_config(config_dir, config_name, [f"algo={algo}"])
+
+
 def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> None:
-    """The checks every training recipe shares, all before any work: unknown keys (against the
-    recipe's own YAML ``reference``), ``algo``, the ranges of :data:`RANGES`, ``device``, the env
+    """The checks every training recipe shares, all before any work: ``algo``, unknown keys
+    (against ``reference``, the recipe's composed config for that algo: :func:`recipe_reference`), the ranges of :data:`RANGES`, ``device``, the env
     and reward settings, the collector, the logger backend and ``eval.*``. Raises ``ConfigError``
     naming the key."""
     from dsmop_torchrl.envs.factory import resolve_density
     from dsmop_torchrl.transforms import MultiObjectiveReward
 
+    if c.get("algo") not in algos:
+        raise ConfigError(f"unknown algo {c.get('algo')!r}; valid: {', '.join(algos)}")
     reference = {k: v for k, v in reference.items() if k != "defaults"}
     check_unknown_keys(c, reference, open_keys=("env.config",))
-    if c["algo"] not in algos:
-        raise ConfigError(f"unknown algo {c['algo']!r}; valid: {', '.join(algos)}")
     check_ranges(c)
     if "device" in c:
         check_device(c["device"])

@@ -16,7 +16,7 @@ evaluated); ``dsmop_no_dsrmopo`` gives a :class:`~dsmop_torchrl.objectives.Natur
 instead of the NCR-PG updater, which then ascends the linear scalarization
 ``sum_i xi_i A_i - w A_cost`` of the standardized advantages (a plain natural-gradient step, no
 constraint branch). :meth:`DSMOPAgent.from_config` builds any of the three from a recipe config
-(``recipes/config/merge_dsmop.yaml``); the agent itself reads no config.
+(``recipes/config/algo/dsmop.yaml`` and the shared groups); the agent itself reads no config.
 """
 from __future__ import annotations
 

@@ -1,0 +1,52 @@
+# @package _global_
+# DSMOP-Drive (recipes/merge_dsmop.py): its sections beside the shared ones.  Values the paper gives
+# are marked [paper]; the others are this project's choices, with the reason beside them.
+algo: dsmop
+
+model:
+  action_embed: 32           # DC-JEPA's action encoder
+  predictor_hidden: [256]    # DC-JEPA's latent predictor
+
+critic:                      # policy evaluation (Eq. 1-2) + DC-JEPA (Eq. 15-18)
+  lr: 1.0e-3                 # [paper]
+  k_v: 10                    # K_v passes over the batch per epoch
+  minibatch: 256
+  gamma: 0.99
+  lmbda: 0.95
+  target_keep: 0.8           # lagged target: phi_targ <- 0.8 phi_targ + 0.2 phi after each pass
+  reward_scale: [0.0333, 0.1, 1.0, 1.0]   # eff / 30 m/s, flow / 10 m/s: heads on comparable scales
+  # raw: the heads learn Eq. 11-13 as they are.  normalized: they learn the [0, 1] normalized
+  # objectives of the utility instead (docs/environment.md); r_flow and r_comf are <= 0 per step,
+  # so raw heads value an early end of the episode (a crash) -- see docs/results.md, run C -- and
+  # normalized ones (>= 0) value dawdling.  absorbing: normalized, and a terminal step continues to
+  # the horizon at the best per-step reward (1) after a success, the worst (0) after a crash or
+  # off-road end: no head prefers a crash to a success (docs/method_map.md, "Episode ends").
+  # normalized and absorbing want reward_scale [1, 1, 1, 1].  raw stays the default until the study.
+  head_rewards: raw
+  max_grad_norm: 1.0
+jepa:
+  coef: 1.0                  # lambda_JEPA of Eq. 18
+  tau: 0.99                  # Eq. 16 EMA of the target encoder, per minibatch step
+
+updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq. 10)
+  max_kl: 0.01               # eps0 of Eq. 3 (TRPO's usual bound)
+  psi1: 1.0
+  psi2: 0.1                  # pull towards the consensus gradient v0
+  cg_iters: 10
+  cg_damping: 0.1
+  fisher: score              # Eq. 5
+  line_search_steps: 10
+  # beta: + beta * grad H (mean policy entropy on the batch) in every objective of both branches,
+  # NCR-PG (Eq. 6-9) and rectification (Eq. 10).  0: the paper, no entropy term (a deviation when
+  # > 0, docs/method_map.md); the shipped run ended at 0.17-0.30 nats of max 1.61.  NCR-PG only:
+  # dsmop_no_dsrmopo's plain natural-gradient step has no entropy term and refuses > 0.
+  entropy_coef: 0.0
+  scalarized_cost_weight: 1.0  # only for dsmop_no_dsrmopo: A = sum xi_i A_i - w A_cost
+
+constraint:
+  # J over the episodes of the last `window` epochs, with its standard error SE; violated iff
+  # J - z * SE > cost_limit + tolerance (docs/environment.md, "The constraint check").  1 and 0: the
+  # single-batch point estimate of the shipped runs and of the baselines (whose check has no window);
+  # one batch's SE is ~0.18, the size of the limit.  The values for the main run: issue 11's study.
+  window: 1
+  z: 0.0

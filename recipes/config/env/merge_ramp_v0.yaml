@@ -1,0 +1,5 @@
+# The first scenario, dsmop/MergeRamp-v0 (docs/environment.md, "v0 -> v1"), for the v0 rows of docs/results.md.
+defaults:
+  - merge_ramp
+  - _self_
+id: dsmop/MergeRamp-v0
