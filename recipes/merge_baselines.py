@@ -15,6 +15,8 @@ multiplier's update, before the policy update) -> the policy and critic updates.
 """
 from __future__ import annotations
 
+import json
+from collections.abc import Mapping
 from pathlib import Path
 
 import hydra
@@ -127,8 +129,13 @@ def stateful(parts: dict) -> dict:
     return {k: parts[k] for k in ("actor", "agent")}
 
 
-@hydra.main(config_path="config", config_name="merge_baselines", version_base=None)
-def main(cfg: DictConfig) -> None:
+def train(cfg: DictConfig | Mapping) -> dict:
+    """One training run, config in, results out: ``cfg`` is the composed recipe config (Hydra's, or
+    a dict such as ``dsmop_torchrl.train.config.compose_config`` returns). Returns ``output_dir``,
+    the last ``epoch`` and ``frames``, and the final evaluation's ``results`` (``None`` with
+    ``eval.run=false``). A config error exits with status 2 before any work, a SIGINT/SIGTERM
+    with 128 + signal after checkpointing (the recipe's command-line behaviour)."""
+    cfg = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(dict(cfg))
     c, out, ckpt = prepare(cfg, validate)
     torch.manual_seed(c["seed"])
     make_env, obs_shape, action_spec = env_factory(c)
@@ -140,6 +147,14 @@ def main(cfg: DictConfig) -> None:
             metrics.update(parts["agent"].update(batch))
             run.end_epoch(metrics)  # weights to the workers, time/*, log, periodic checkpoint
     run.finish()  # exit 128 + signal after a signal; else the video and the final evaluation
+    results = out / "results.json"
+    return {"output_dir": str(out), "epoch": run.epoch, "frames": run.frames,
+            "results": json.loads(results.read_text()) if c["eval"]["run"] and results.is_file() else None}
+
+
+@hydra.main(config_path="config", config_name="merge_baselines", version_base=None)
+def main(cfg: DictConfig) -> None:
+    train(cfg)
 
 
 if __name__ == "__main__":

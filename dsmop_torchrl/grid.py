@@ -1,0 +1,416 @@
+"""The experiment grid: recipe runs (methods x seeds x overrides) as Ray tasks, then one summary.
+
+A grid spec (a YAML file, e.g. ``recipes/grids/table1.yaml``) names its methods, each a recipe and
+the Hydra overrides that make it (``recipes/merge_baselines.py`` with ``algo=sac_lag``), the
+training seeds and the overrides every trial shares. Each trial is a normal recipe run, called as
+a function (``recipes/<recipe>.py::train``, config in, results out) in a Ray task: its own output
+directory ``<out>/<method>/seed<seed>/`` with the recipe's checkpoint, actor export, metrics.jsonl,
+results.json and logs, plus ``trial.json`` once it finished. The scheduling is Ray's: each task
+asks for ``trial.num_cpus`` CPUs, so a 2-core machine runs two 1-CPU trials at a time, a cluster
+as many as it has CPUs for. Nothing here is a process pool of its own.
+
+Running the same grid again skips finished trials (``trial.json``), resumes interrupted ones from
+their checkpoint (``resume=`` of the recipe) and starts the others; a trial killed with its worker
+(a node lost, ``ray.cancel``, the grid interrupted) is retried by Ray, and the retry resumes the
+same way. Every trial's config is composed and validated before any trial starts.
+
+Without an address the grid starts a local Ray instance on this machine, its node address on the
+loopback interface; with one (``auto``, ``ray://host:10001``, ``host:6379``) it joins that cluster
+(docs/distributed.md). Ray is imported only when a trial has to run (``pip install dsmop-torchrl[ray]``).
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dsmop_torchrl.train.config import ConfigError, compose_config
+
+RECIPES = ("merge_dsmop", "merge_baselines")
+TRIAL_FILE = "trial.json"
+GRID_FILE = "grid.json"
+#: the keys of a grid spec, with their defaults (None: required)
+SPEC_DEFAULTS: dict[str, Any] = {
+    "name": None,
+    "table": None,  # 1 or 2: which of the paper's tables to print beside the summary (null: none)
+    "methods": None,  # name -> {recipe, overrides}
+    "seeds": [0, 1, 2],
+    "overrides": [],  # Hydra overrides of every trial
+    "trial": {"num_cpus": 1, "collector_workers": 1, "max_retries": 2},
+}
+#: settings a trial's overrides may not set: the grid owns them (each trial's own directory and seed)
+GRID_OWNED = ("seed", "output_dir", "resume", "overwrite")
+
+
+class GridError(ConfigError):
+    """An invalid grid spec or trial config; the message names the key or the trial."""
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One recipe run of the grid."""
+
+    method: str
+    recipe: str
+    seed: int
+    overrides: tuple[str, ...]
+    output_dir: str
+    collector_workers: int = 1
+
+    @property
+    def name(self) -> str:
+        return f"{self.method}/seed{self.seed}"
+
+    def recipe_overrides(self, state: str) -> list[str]:
+        """The Hydra overrides of this trial's run: the grid's worker counts first (a method's
+        overrides may change them), then the method's and the grid's, then the grid's own keys and,
+        for an interrupted trial, ``resume=`` (a new trial overwrites what a run killed before its
+        first checkpoint left)."""
+        workers = self.collector_workers
+        own = [f"seed={self.seed}", f"output_dir={self.output_dir}", "progress=false"]
+        if state == "interrupted":
+            own.append(f"resume={self.output_dir}")
+        elif state == "started":
+            own.append("overwrite=true")
+        return [f"collector.workers={workers}", f"eval.workers={workers}", *self.overrides, *own]
+
+
+def method_dir(method: str) -> str:
+    """A directory name for a method name: ``w/o DC-JEPA`` -> ``w-o_DC-JEPA``."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", method.replace("/", "-")).strip("_") or "method"
+
+
+def _check_overrides(where: str, overrides: Any) -> list[str]:
+    if isinstance(overrides, str) or not isinstance(overrides, Sequence):
+        raise GridError(f"{where} must be a list of Hydra overrides (key=value), got {overrides!r}")
+    for o in overrides:
+        if not isinstance(o, str) or "=" not in o:
+            raise GridError(f"{where}: {o!r} is not a Hydra override (key=value)")
+        key = o.split("=", 1)[0].lstrip("+~")
+        if key in GRID_OWNED:
+            raise GridError(f"{where}: {key}= is set by the grid for each trial (seeds: the spec's seeds; "
+                            "output: --out); remove {o!r}")
+    return list(overrides)
+
+
+def check_spec(spec: Mapping[str, Any]) -> dict:
+    """The spec with its defaults filled in; ``GridError`` naming the key for anything invalid."""
+    if not isinstance(spec, Mapping):
+        raise GridError(f"a grid spec must be a mapping, got {type(spec).__name__}")
+    unknown = [k for k in spec if k not in SPEC_DEFAULTS]
+    if unknown:
+        raise GridError(f"unknown grid key(s) {unknown}; valid: {list(SPEC_DEFAULTS)}")
+    s = {k: spec.get(k, v) for k, v in SPEC_DEFAULTS.items()}
+    s["trial"] = {**SPEC_DEFAULTS["trial"], **(spec.get("trial") or {})}
+    for k, v in SPEC_DEFAULTS.items():
+        if v is None and s[k] is None and k != "table":
+            raise GridError(f"grid key {k!r} is required")
+    if not isinstance(s["name"], str) or not s["name"]:
+        raise GridError(f"name must be a non-empty string, got {s['name']!r}")
+    if s["table"] not in (None, 1, 2):
+        raise GridError(f"table must be 1, 2 or null, got {s['table']!r}")
+    if not isinstance(s["methods"], Mapping) or not s["methods"]:
+        raise GridError("methods must be a non-empty mapping: name -> {recipe, overrides}")
+    methods = {}
+    for name, m in s["methods"].items():
+        if not isinstance(m, Mapping) or set(m) - {"recipe", "overrides"} or "recipe" not in m:
+            raise GridError(f"methods.{name} must be {{recipe: {'|'.join(RECIPES)}, overrides: [...]}}, got {m!r}")
+        if m["recipe"] not in RECIPES:
+            raise GridError(f"methods.{name}.recipe must be one of {list(RECIPES)}, got {m['recipe']!r}")
+        methods[str(name)] = {"recipe": m["recipe"], "overrides": _check_overrides(f"methods.{name}.overrides",
+                                                                                 m.get("overrides", []))}
+    dirs = [method_dir(n) for n in methods]
+    if len(set(dirs)) != len(dirs):
+        raise GridError(f"methods {list(methods)} map to the same directory name: rename one")
+    s["methods"] = methods
+    seeds = s["seeds"]
+    if (isinstance(seeds, (str, bytes)) or not isinstance(seeds, Sequence) or not seeds
+            or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)
+            or len(set(seeds)) != len(seeds)):
+        raise GridError(f"seeds must be a non-empty list of distinct integers >= 0, got {seeds!r}")
+    s["seeds"] = list(seeds)
+    s["overrides"] = _check_overrides("overrides", s["overrides"])
+    t = s["trial"]
+    unknown = [k for k in t if k not in SPEC_DEFAULTS["trial"]]
+    if unknown:
+        raise GridError(f"unknown trial key(s) {unknown}; valid: {list(SPEC_DEFAULTS['trial'])}")
+    for key, low in (("num_cpus", 1), ("collector_workers", 1), ("max_retries", 0)):
+        v = t[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise GridError(f"trial.{key} must be an integer >= {low}, got {v!r}")
+    return s
+
+
+def load_spec(path: str | os.PathLike) -> dict:
+    """A grid spec file (YAML), checked (:func:`check_spec`)."""
+    from omegaconf import OmegaConf
+
+    path = Path(path)
+    if not path.is_file():
+        raise GridError(f"grid spec not found: {path}")
+    try:
+        spec = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except Exception as err:  # a YAML syntax error
+        raise GridError(f"{path}: {err}") from None
+    return check_spec(spec)
+
+
+def plan(spec: Mapping[str, Any], out: str | os.PathLike) -> list[Trial]:
+    """The trials of a checked spec: methods x seeds, in that order, under ``out``."""
+    out = Path(out)
+    trials = []
+    for method, m in spec["methods"].items():
+        for seed in spec["seeds"]:
+            trials.append(Trial(method, m["recipe"], seed, tuple(m["overrides"]) + tuple(spec["overrides"]),
+                                str(out / method_dir(method) / f"seed{seed}"), spec["trial"]["collector_workers"]))
+    return trials
+
+
+def trial_state(trial: Trial) -> str:
+    """``finished`` (its trial.json), ``interrupted`` (a checkpoint to resume), ``started`` (files of
+    a run killed before its first checkpoint: started over) or ``new``."""
+    from dsmop_torchrl.train.outputs import existing_run
+
+    out = Path(trial.output_dir)
+    marker = out / TRIAL_FILE
+    if marker.is_file():
+        try:
+            if json.loads(marker.read_text()).get("status") == "finished":
+                return "finished"
+        except (OSError, ValueError):
+            pass
+    if (out / "checkpoint.pt").is_file():
+        return "interrupted"
+    return "started" if out.is_dir() and existing_run(out) else "new"
+
+
+def load_recipe(recipes_dir: str | os.PathLike, recipe: str):
+    """``recipes/<recipe>.py`` as a module (its ``validate``, ``train``)."""
+    if recipe not in RECIPES:
+        raise GridError(f"unknown recipe {recipe!r}; valid: {list(RECIPES)}")
+    path = Path(recipes_dir) / f"{recipe}.py"
+    name = f"dsmop_recipe_{recipe}"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def trial_config(trial: Trial, recipes_dir: str | os.PathLike, state: str | None = None) -> dict:
+    """The composed recipe config of a trial (``GridError`` naming the trial if Hydra refuses it)."""
+    try:
+        return compose_config(Path(recipes_dir) / "config", trial.recipe,
+                              trial.recipe_overrides(trial_state(trial) if state is None else state))
+    except ConfigError as err:
+        raise GridError(f"trial {trial.name}: {err}") from None
+
+
+def check_trials(trials: Sequence[Trial], recipes_dir: str | os.PathLike) -> None:
+    """Every trial's config composed and validated by its recipe, before any trial runs."""
+    from omegaconf import OmegaConf
+
+    for trial in trials:
+        recipe = load_recipe(recipes_dir, trial.recipe)
+        try:
+            recipe.validate(OmegaConf.create(trial_config(trial, recipes_dir, state="new")))
+        except ConfigError as err:
+            raise GridError(f"trial {trial.name}: {err}") from None
+
+
+def run_trial(trial: Mapping[str, Any], recipes_dir: str, num_threads: int = 1) -> dict:
+    """One trial, in this process (a Ray task calls this): skip it if finished, else run the recipe's
+    ``train`` on the trial's config (resuming from its checkpoint when there is one) and write
+    ``trial.json``. Returns the trial's record."""
+    import torch
+
+    from dsmop_torchrl.checkpoint import load_checkpoint
+
+    os.environ["OMP_NUM_THREADS"] = str(num_threads)
+    torch.set_num_threads(num_threads)
+    t = Trial(**{**trial, "overrides": tuple(trial["overrides"])})
+    out = Path(t.output_dir)
+    state = trial_state(t)
+    record: dict[str, Any] = {"method": t.method, "recipe": t.recipe, "seed": t.seed, "overrides": list(t.overrides),
+                              "output_dir": t.output_dir}
+    if state == "finished":
+        return {**json.loads((out / TRIAL_FILE).read_text()), "status": "skipped"}
+    resumed_from = load_checkpoint(out / "checkpoint.pt")["epoch"] if state == "interrupted" else None
+    cfg = trial_config(t, recipes_dir, state)
+    recipe = load_recipe(recipes_dir, t.recipe)
+    t0 = time.perf_counter()
+    try:
+        result = recipe.train(cfg)
+    except SystemExit as exc:  # the recipe's exits (a config error, a signal) must not end a Ray worker
+        raise RuntimeError(f"trial {t.name}: the recipe exited with status {exc.code}") from None
+    record.update(status="finished", resumed_from_epoch=resumed_from, epoch=result["epoch"], frames=result["frames"],
+                  wall_s=round(time.perf_counter() - t0, 2), host=os.uname().nodename,
+                  results="results.json" if result["results"] is not None else None)
+    tmp = out / (TRIAL_FILE + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    tmp.replace(out / TRIAL_FILE)
+    return record
+
+
+def _init_ray(address: str | None, num_cpus: int | None):
+    """``(ray, started)``: join ``address``, or start a local instance (loopback node address)."""
+    if address is None:
+        # before ray is imported: its node address is then 127.0.0.1, not the first network interface
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError:
+        raise GridError("the grid runs on Ray: pip install 'dsmop-torchrl[ray]'") from None
+    if ray.is_initialized():
+        return ray, False
+    kwargs = dict(include_dashboard=False, log_to_driver=False)
+    if address is None:
+        ray.init(num_cpus=num_cpus, **kwargs)
+    else:
+        ray.init(address=address, **kwargs)
+    return ray, True
+
+
+@dataclass
+class GridRun:
+    """What :func:`run_grid` did: each trial's record, in plan order."""
+
+    out: Path
+    records: dict[str, dict] = field(default_factory=dict)
+
+    @property
+    def failed(self) -> list[str]:
+        return [name for name, r in self.records.items() if r.get("status") == "failed"]
+
+
+def write_grid_file(out: Path, spec: Mapping[str, Any], trials: Sequence[Trial], records: Mapping[str, dict]) -> None:
+    data = {"spec": dict(spec), "trials": [{**asdict(t), "name": t.name, **records.get(t.name, {})} for t in trials]}
+    tmp = out / (GRID_FILE + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    tmp.replace(out / GRID_FILE)
+
+
+def run_grid(spec: Mapping[str, Any], out: str | os.PathLike, recipes_dir: str | os.PathLike,
+             address: str | None = None, num_cpus: int | None = None,
+             log: Callable[[str], None] = lambda s: print(s, file=sys.stderr, flush=True)) -> GridRun:
+    """Run every unfinished trial of ``spec`` on Ray (see the module docstring); write
+    ``<out>/grid.json``. ``num_cpus``: the CPUs of a local Ray instance (default: all cores)."""
+    spec = check_spec(spec)
+    out, recipes_dir = Path(out), Path(recipes_dir).resolve()
+    trials = plan(spec, out)
+    check_trials(trials, recipes_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    states = {t.name: trial_state(t) for t in trials}
+    run = GridRun(out)
+    for t in trials:
+        if states[t.name] == "finished":
+            run.records[t.name] = {**json.loads((Path(t.output_dir) / TRIAL_FILE).read_text()), "status": "skipped"}
+        else:
+            run.records[t.name] = {"status": "pending", "state": states[t.name]}
+    write_grid_file(out, spec, trials, run.records)
+    pending = [t for t in trials if states[t.name] != "finished"]
+    log(f"grid {spec['name']}: {len(trials)} trials, {len(trials) - len(pending)} finished before, "
+        f"{sum(states[t.name] == 'interrupted' for t in pending)} to resume, "
+        f"{sum(states[t.name] in ('new', 'started') for t in pending)} to start")
+    if not pending:
+        return run
+    ray, started = _init_ray(address, num_cpus)
+    try:
+        cpus = spec["trial"]["num_cpus"]
+        task = ray.remote(run_trial).options(num_cpus=cpus, max_retries=spec["trial"]["max_retries"],
+                                             retry_exceptions=False)
+        refs = {task.remote(asdict(t), str(recipes_dir), cpus): t for t in pending}
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            t = refs.pop(ready[0])
+            try:
+                record = ray.get(ready[0])
+            except Exception as err:  # the trial's own error (or its worker lost beyond max_retries)
+                record = {"status": "failed", "error": str(err)[-3000:]}
+            run.records[t.name] = record
+            write_grid_file(out, spec, trials, run.records)
+            extra = f" (resumed from epoch {record['resumed_from_epoch']})" if record.get("resumed_from_epoch") is not None else ""
+            log(f"trial {t.name}: {record['status']}{extra}" + (f": {record.get('error', '')[:500]}"
+                                                               if record["status"] == "failed" else ""))
+    finally:
+        if started:
+            ray.shutdown()
+    return run
+
+
+def summarize(spec: Mapping[str, Any], out: str | os.PathLike, reps: int = 10_000) -> dict:
+    """Per method over its finished seeds: mean ± sample std (``aggregate_runs``) and rliable's 95%
+    stratified-bootstrap CIs of the mean and the IQM (``seed_intervals``) of each Table I metric;
+    writes ``<out>/summary.json`` and ``<out>/table.md`` (the paper's Table I / II layout, the
+    paper's value in brackets where ``table`` names it). Trials not finished, or finished without
+    an evaluation, are listed (``unfinished``, ``not_evaluated``) and left out of the statistics."""
+    from dsmop_torchrl.eval.paper import PAPER_TABLE_I, PAPER_TABLE_II, paper_results
+    from dsmop_torchrl.eval.seeds import TABLE_I_METRICS, seed_intervals
+    from dsmop_torchrl.eval.tables import TABLE_METRICS, aggregate_runs, format_table_i
+
+    spec = check_spec(spec)
+    out = Path(out)
+    summary: dict[str, Any] = {"name": spec["name"], "methods": {}, "unfinished": {}, "not_evaluated": {}}
+    for method in spec["methods"]:
+        runs, seeds = [], []
+        for t in (t for t in plan(spec, out) if t.method == method):
+            path = Path(t.output_dir) / "results.json"
+            if trial_state(t) != "finished":
+                summary["unfinished"].setdefault(method, []).append(t.seed)
+            elif not path.is_file():  # trained with eval.run=false: evaluate it with recipes/evaluate.py
+                summary["not_evaluated"].setdefault(method, []).append(t.seed)
+            else:
+                runs.append(json.loads(path.read_text()))
+                seeds.append(t.seed)
+        if runs:
+            summary["methods"][method] = {"seeds": seeds, "aggregate": aggregate_runs(runs),
+                                          "intervals": seed_intervals(runs, TABLE_I_METRICS, reps=reps)}
+    lines = [f"# Grid {spec['name']}: {len(summary['methods'])} methods, seeds {spec['seeds']}", ""]
+    if summary["methods"]:
+        paper = {1: PAPER_TABLE_I, 2: PAPER_TABLE_II}.get(spec["table"], {})
+        refs = {m: paper_results(paper[m]) for m in summary["methods"] if m in paper}
+        agg = [(m, s["aggregate"]) for m, s in summary["methods"].items()]
+        lines += ["Mean ± std over seeds" + (" (the paper's value in brackets)" if refs else "") + ":", "",
+                  format_table_i(agg, metrics=TABLE_METRICS[:3], references=refs), "",
+                  "95% stratified bootstrap CIs over seeds (rliable): mean [CI] / IQM [CI]:", "",
+                  _format_intervals(summary["methods"]), ""]
+        lines += ["Seeds per method: " + ", ".join(f"{m} {s['seeds']}" for m, s in summary["methods"].items()), ""]
+    for key, text in (("unfinished", "Not finished"), ("not_evaluated", "Finished without an evaluation (eval.run=false)")):
+        if summary[key]:
+            lines += [f"{text}: " + ", ".join(f"{m} seeds {s}" for m, s in summary[key].items()), ""]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "table.md").write_text("\n".join(lines))
+    return summary
+
+
+def _format_intervals(methods: Mapping[str, Mapping[str, Any]]) -> str:
+    from dsmop_torchrl.eval.tables import DENSITY_LEVELS, TABLE_METRICS, _level_title, format_value
+
+    titles = {k: t for k, t, _ in TABLE_METRICS}
+    names = list(methods)
+    rows = ["| Density | Metric | " + " | ".join(names) + " |", "|---|---|" + "|".join(["---:"] * len(names)) + "|"]
+    first = methods[names[0]]["intervals"]
+    for level in (lv for lv in DENSITY_LEVELS if lv in first):
+        for i, metric in enumerate(first[level]):
+            cells = []
+            for name in names:
+                e = methods[name]["intervals"].get(level, {}).get(metric)
+                if e is None:
+                    cells.append("–")
+                    continue
+                f = lambda v: format_value(metric, v)  # noqa: E731
+                cells.append(f"{f(e['mean'])} [{f(e['mean_ci'][0])}, {f(e['mean_ci'][1])}] / "
+                             f"{f(e['iqm'])} [{f(e['iqm_ci'][0])}, {f(e['iqm_ci'][1])}]")
+            rows.append(f"| {_level_title(level) if i == 0 else ''} | {titles.get(metric, metric)} | "
+                        + " | ".join(cells) + " |")
+    return "\n".join(rows)
