@@ -127,6 +127,7 @@ RANGES: dict[str, Range] = {
     "reward.flow_scale": _POSITIVE,
     "reward.crash_penalty": _NON_NEGATIVE,
     "collector.frames_per_epoch": _int(2),
+    "collector.backend": Range("choice", choices=("local", "ray")),  # ray: TorchRL's RayCollector (loop.py)
     # model
     "model.actor_hidden": _HIDDEN,
     "model.critic_hidden": _HIDDEN,
@@ -284,6 +285,22 @@ def resolve_workers(value, key: str = "collector.workers") -> int:
     return value
 
 
+def check_ray_collector(collector: Mapping, workers: int) -> None:
+    """``collector.backend=ray``: Ray installed, ``collector.ray_address`` null or an address, and
+    ``frames_per_epoch`` a multiple of the workers (the RayCollector splits a batch evenly)."""
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise ConfigError("collector.backend=ray needs Ray, which is not installed: pip install dsmop-torchrl[ray]")
+    address = collector.get("ray_address")
+    if address is not None and (not isinstance(address, str) or not address.strip()):
+        raise ConfigError(f"collector.ray_address must be null (a local Ray instance) or a Ray cluster address "
+                          f"such as auto or host:port, got {address!r}")
+    if collector["frames_per_epoch"] % workers:
+        raise ConfigError(f"collector.frames_per_epoch must be a multiple of collector.workers ({workers}) with "
+                          f"collector.backend=ray, got {collector['frames_per_epoch']}")
+
+
 def check_device(device) -> None:
     """Only :data:`SUPPORTED_DEVICES`: the recipes build every network and env on the CPU and never
     read another device, so ``device=cuda`` would silently train on the CPU."""
@@ -373,6 +390,8 @@ def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> 
     workers = resolve_workers(c["collector"]["workers"])
     if c["collector"]["frames_per_epoch"] < 2 * workers:
         raise ConfigError(f"collector.frames_per_epoch must be >= 2 per worker ({workers} workers)")
+    if c["collector"].get("backend", "local") == "ray":
+        check_ray_collector(c["collector"], workers)
     if "logger" in c:
         from dsmop_torchrl.train.run_logger import BACKENDS
 

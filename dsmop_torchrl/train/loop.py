@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -81,7 +83,10 @@ def env_factory(c: dict):
 
 
 def make_collector(c: dict, make_env, actor):
-    """``Collector`` for one worker, ``MultiSyncCollector`` with an atomic weight sync for more."""
+    """The collector ``collector.backend`` names. ``local``: a ``Collector`` for one worker, a
+    ``MultiSyncCollector`` with an atomic weight sync for more. ``ray``: :func:`make_ray_collector`."""
+    if c["collector"].get("backend", "local") == "ray":
+        return make_ray_collector(c, make_env, actor)
     from torchrl.collectors import Collector, MultiSyncCollector
 
     workers = resolve_workers(c["collector"]["workers"])
@@ -94,6 +99,77 @@ def make_collector(c: dict, make_env, actor):
     # atomic: workers act with a private copy refreshed by update_policy_weights_() only
     return MultiSyncCollector([make_env] * workers, **common,
                               weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+
+
+#: RayCollector counts its frames up to ``total_frames`` and does not read -1 as endless
+RAY_ENDLESS = 2**62
+
+
+def ray_init_config(c: dict) -> dict:
+    """``ray.init`` kwargs of ``collector.ray_address``: null, a private local instance bound to this
+    machine (no dashboard, one CPU per remote collector at least); else the address as given
+    (``auto``: ``RAY_ADDRESS`` or the cluster ``ray start`` started here; ``host:port``: docs/distributed.md)."""
+    address = c["collector"].get("ray_address")
+    if address is None:
+        workers = resolve_workers(c["collector"]["workers"])
+        return {"address": "local", "num_cpus": max(workers, os.cpu_count() or 1), "include_dashboard": False,
+                "_node_ip_address": "127.0.0.1"}
+    return {"address": address}
+
+
+@functools.cache
+def _seeded_collector_class(reset_on_seed: bool):
+    """The remote collectors' ``Collector``: its ``set_seed`` seeds the env and, as a
+    ``MultiSyncCollector`` worker does, the torch and numpy RNGs of its process (the actions' sampling);
+    ``reset_on_seed``, then resets the env, as ``MultiSyncCollector.set_seed`` does. So a seed gives a
+    remote collector what it gives the local worker of the same index: ``backend=ray`` collects the
+    data of ``backend=local`` with as many workers (one worker: a local ``Collector``, no reset)."""
+    import numpy as np
+    from torchrl.collectors import Collector
+
+    class SeededCollector(Collector):
+        def set_seed(self, seed: int, static_seed: bool = False) -> int:
+            out = super().set_seed(seed, static_seed=static_seed)
+            torch.manual_seed(seed)
+            np.random.seed(seed)
+            if reset_on_seed:
+                self.reset()
+            return out
+
+        def __repr__(self) -> str:  # Ray prefixes the actor's log lines with it: one short line
+            return f"SeededCollector(worker={getattr(self, 'worker_idx', None)})"
+
+    return SeededCollector
+
+
+def _unstack_single(batch):
+    """One remote collector's ``[1, T]`` batch as the ``[T]`` batch a local ``Collector`` gives."""
+    return batch[0]
+
+
+def make_ray_collector(c: dict, make_env, actor):
+    """TorchRL's ``RayCollector``: ``collector.workers`` remote collectors (Ray actors, one env and one
+    CPU each), each collecting ``frames_per_epoch / workers`` frames per batch; a batch is all of
+    theirs (``sync=True``, stacked as ``MultiSyncCollector`` stacks), collected with the weights of the
+    last ``update_policy_weights_()``. Seeded as the local workers are (:func:`_seeded_collector_class`).
+    A Ray instance the collector starts (:func:`ray_init_config`) is shut down with it
+    (:func:`shutdown`); one already initialized in this process is used and left running."""
+    from torchrl.collectors.distributed import RayCollector
+
+    workers = resolve_workers(c["collector"]["workers"])
+    sigterm = signal.getsignal(signal.SIGTERM)
+    try:
+        collector = RayCollector(
+            [make_env] * workers, policy=actor, frames_per_batch=c["collector"]["frames_per_epoch"],
+            total_frames=RAY_ENDLESS, reset_at_each_iter=True, sync=True,
+            collector_class=_seeded_collector_class(workers > 1), ray_init_config=ray_init_config(c),
+            remote_configs={"num_cpus": 1}, postproc=_unstack_single if workers == 1 else None)
+    finally:  # ray.init installs a SIGTERM handler that exits at once: StopSignal's (finish the epoch) again
+        if threading.current_thread() is threading.main_thread() and sigterm is not None:
+            signal.signal(signal.SIGTERM, sigterm)
+    # the remote copies hold the actor's (restored) weights already; this connects the weight sync now
+    collector.update_policy_weights_()
+    return collector
 
 
 def epoch_seed(c: dict, epoch: int) -> int:
@@ -181,7 +257,11 @@ def next_batch(iterator, stop: StopSignal):
 
 
 def shutdown(collector) -> None:
-    if hasattr(collector, "shutdown"):
+    """Stops the workers; a ``RayCollector`` also releases its Ray instance (shut down if it started it)."""
+    ray_collectors = sys.modules.get("torchrl.collectors.distributed.ray")
+    if ray_collectors is not None and isinstance(collector, ray_collectors.RayCollector):
+        collector.shutdown()  # no raise_on_error argument there
+    elif hasattr(collector, "shutdown"):
         collector.shutdown(raise_on_error=False)
 
 
