@@ -1,0 +1,12 @@
+# Issue 11's lever study over 3 seeds: DSMOP-Drive as configured vs with absorbing head rewards
+# (critic.head_rewards=absorbing, the single lever that helped most on seed 0), 100 epochs each,
+# evaluated 400 x 3. docs/results.md, "DSMOP-Drive on v1", has the table this grid wrote.
+name: issue11_e100
+table: null
+methods:
+  DSMOP-Drive (heads raw): {recipe: merge_dsmop, overrides: [algo=dsmop]}
+  DSMOP-Drive (heads absorbing): {recipe: merge_dsmop, overrides: [algo=dsmop, critic.head_rewards=absorbing,
+                                                                   "critic.reward_scale=[1.0,1.0,1.0,1.0]"]}
+seeds: [0, 1, 2]
+overrides: [epochs=100, logger.backend=none, logger.video=false]
+trial: {num_cpus: 1, collector_workers: 1}
