@@ -15,7 +15,6 @@ multiplier's update, before the policy update) -> the policy and critic updates.
 """
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -130,11 +129,8 @@ def stateful(parts: dict) -> dict:
 
 
 def train(cfg: DictConfig | Mapping) -> dict:
-    """One training run, config in, results out: ``cfg`` is the composed recipe config (Hydra's, or
-    a dict such as ``dsmop_torchrl.train.config.compose_config`` returns). Returns ``output_dir``,
-    the last ``epoch`` and ``frames``, and the final evaluation's ``results`` (``None`` with
-    ``eval.run=false``). A config error exits with status 2 before any work, a SIGINT/SIGTERM
-    with 128 + signal after checkpointing (the recipe's command-line behaviour)."""
+    """One run, config in, results out (``TrainingRun.finish``): ``cfg`` is the composed config
+    (Hydra's, or a dict of ``dsmop_torchrl.train.config.compose_config``)."""
     cfg = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(dict(cfg))
     c, out, ckpt = prepare(cfg, validate)
     torch.manual_seed(c["seed"])
@@ -146,10 +142,7 @@ def train(cfg: DictConfig | Mapping) -> dict:
             metrics = run.epoch_metrics(batch, crash_penalty=c["reward"]["crash_penalty"])  # epoch, frames, train/*
             metrics.update(parts["agent"].update(batch))
             run.end_epoch(metrics)  # weights to the workers, time/*, log, periodic checkpoint
-    run.finish()  # exit 128 + signal after a signal; else the video and the final evaluation
-    results = out / "results.json"
-    return {"output_dir": str(out), "epoch": run.epoch, "frames": run.frames,
-            "results": json.loads(results.read_text()) if c["eval"]["run"] and results.is_file() else None}
+    return run.finish()  # exit 128 + signal after a signal; else the video, the final evaluation, the result
 
 
 @hydra.main(config_path="config", config_name="merge_baselines", version_base=None)

@@ -1,6 +1,6 @@
 """Everything around a recipe's epoch loop, shared by the recipes: setup (config errors -> exit 2
 before anything runs), the collector, per-epoch seeding, SIGINT/SIGTERM, checkpoints and resume, the
-progress bar, logging, and the end of the run (video, final evaluation). A recipe's ``main`` reads::
+progress bar, logging, and the end of the run (video, final evaluation). A recipe's ``train`` reads::
 
     c, out, ckpt = prepare(cfg, validate)
     torch.manual_seed(c["seed"])
@@ -12,11 +12,12 @@ progress bar, logging, and the end of the run (video, final evaluation). A recip
             metrics = run.epoch_metrics(batch)
             metrics.update(parts["agent"].update(batch))  # any dsmop_torchrl.train.agent.Agent
             run.end_epoch(metrics)
-    run.finish()
+    return run.finish()  # {output_dir, epoch, frames, results}
 """
 from __future__ import annotations
 
 import functools
+import json
 import math
 import os
 import signal
@@ -417,6 +418,12 @@ class TrainingRun:
     def save(self) -> None:
         save_run(self.out, self.c, self.epoch, self.frames, self.actor, self.actor_kwargs, self.logger, self.stateful)
 
-    def finish(self) -> None:
+    def finish(self) -> dict[str, Any]:
+        """Exit with 128 + signal after a signal; else the video and the final evaluation. Returns
+        the run's result: ``output_dir``, the last ``epoch`` and ``frames``, and the evaluation's
+        ``results`` (the results.json written; ``None`` with ``eval.run=false``)."""
         self.stop.exit_if_interrupted(self.epoch, self.ckpt_path, self.out, self.logger)
         finish(self.c, self.actor, self.logger, self.out, self.ckpt_path, self.epoch, self.frames)
+        path = self.out / "results.json"
+        results = json.loads(path.read_text()) if self.c["eval"]["run"] and path.is_file() else None
+        return {"output_dir": str(self.out), "epoch": self.epoch, "frames": self.frames, "results": results}
