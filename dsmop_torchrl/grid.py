@@ -262,11 +262,11 @@ def run_trial(trial: Mapping[str, Any], recipes_dir: str, num_threads: int = 1) 
 
 
 def _init_ray(address: str | None, num_cpus: int | None):
-    """``(ray, started)``: join ``address``, or start a local instance (loopback node address)."""
+    """``(ray, started)``: join ``address``, or start a local instance whose node address is the
+    loopback interface (Ray otherwise advertises the first network interface's address)."""
     if address is None:
-        # before ray is imported: its node address is then 127.0.0.1, not the first network interface
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # read when ray is imported
     try:
         import ray
     except ImportError:
@@ -275,6 +275,11 @@ def _init_ray(address: str | None, num_cpus: int | None):
         return ray, False
     kwargs = dict(include_dashboard=False, log_to_driver=False)
     if address is None:
+        # torchrl may have imported ray before the variable above was set: Ray's node address
+        # lookup reads this flag at call time (single-node mode: 127.0.0.1)
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = False
         ray.init(num_cpus=num_cpus, **kwargs)
     else:
         ray.init(address=address, **kwargs)
@@ -287,14 +292,17 @@ class GridRun:
 
     out: Path
     records: dict[str, dict] = field(default_factory=dict)
+    ray: dict[str, Any] = field(default_factory=dict)  # the instance the trials ran on
 
     @property
     def failed(self) -> list[str]:
         return [name for name, r in self.records.items() if r.get("status") == "failed"]
 
 
-def write_grid_file(out: Path, spec: Mapping[str, Any], trials: Sequence[Trial], records: Mapping[str, dict]) -> None:
-    data = {"spec": dict(spec), "trials": [{**asdict(t), "name": t.name, **records.get(t.name, {})} for t in trials]}
+def write_grid_file(out: Path, spec: Mapping[str, Any], trials: Sequence[Trial], records: Mapping[str, dict],
+                    ray_info: Mapping[str, Any] | None = None) -> None:
+    data = {"spec": dict(spec), "ray": dict(ray_info or {}),
+            "trials": [{**asdict(t), "name": t.name, **records.get(t.name, {})} for t in trials]}
     tmp = out / (GRID_FILE + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
     tmp.replace(out / GRID_FILE)
@@ -325,6 +333,9 @@ def run_grid(spec: Mapping[str, Any], out: str | os.PathLike, recipes_dir: str |
     if not pending:
         return run
     ray, started = _init_ray(address, num_cpus)
+    run.ray = {"started_here": started, "gcs_address": ray.get_runtime_context().gcs_address,
+               "nodes": sorted({n["NodeManagerAddress"] for n in ray.nodes() if n.get("Alive")})}
+    log(f"Ray: {'a local instance' if started else 'joined'} at {run.ray['gcs_address']}, nodes {run.ray['nodes']}")
     try:
         cpus = spec["trial"]["num_cpus"]
         task = ray.remote(run_trial).options(num_cpus=cpus, max_retries=spec["trial"]["max_retries"],
@@ -338,7 +349,7 @@ def run_grid(spec: Mapping[str, Any], out: str | os.PathLike, recipes_dir: str |
             except Exception as err:  # the trial's own error (or its worker lost beyond max_retries)
                 record = {"status": "failed", "error": str(err)[-3000:]}
             run.records[t.name] = record
-            write_grid_file(out, spec, trials, run.records)
+            write_grid_file(out, spec, trials, run.records, run.ray)
             extra = f" (resumed from epoch {record['resumed_from_epoch']})" if record.get("resumed_from_epoch") is not None else ""
             log(f"trial {t.name}: {record['status']}{extra}" + (f": {record.get('error', '')[:500]}"
                                                                if record["status"] == "failed" else ""))

@@ -102,8 +102,12 @@ def test_tiny_grid_on_local_ray_then_rerun_skips(tmp_path):
     table = (out / "table.md").read_text()
     assert "| DSMOP-Drive | PPO-Lag |" in table and "(96.25%)" in table  # the paper's value in brackets
     assert "DSMOP-Drive [0, 1], PPO-Lag [0, 1]" in table and (out / "fig2.png").stat().st_size > 0
-    trials = json.loads((out / "grid.json").read_text())["trials"]
+    grid_file = json.loads((out / "grid.json").read_text())
+    trials = grid_file["trials"]
     assert [t["status"] for t in trials] == ["finished"] * 4
+    # the local instance this grid started lives on the loopback interface only
+    assert grid_file["ray"]["started_here"] and grid_file["ray"]["nodes"] == ["127.0.0.1"]
+    assert grid_file["ray"]["gcs_address"].startswith("127.0.0.1:")
     for t in trials:
         d = out / method_dir(t["method"]) / f"seed{t['seed']}"
         assert (d / "results.json").is_file() and (d / "actor.pt").is_file()
