@@ -19,11 +19,13 @@ OBS, ACTIONS = (5, 5), OneHot(5)
 #: DSMOPAgent.update on fixed_batch(), two epochs per case, as recipes/merge_dsmop.py's policy_evaluation +
 #: policy_improvement computed them at commit 0a57fc9 (before the agent existed); see fixed_batch_run
 REFERENCE = ROOT / "tests" / "data" / "dsmop_fixed_batch.json"
+#: the head settings of the config these references were computed with (the default until issue 11's study)
+RAW_HEADS = {"critic.head_rewards": "raw", "critic.reward_scale": [0.0333, 0.1, 1.0, 1.0]}
 CASES = {
-    "dsmop": ("dsmop", {"constraint.cost_limit": 10.0}),  # NCR-PG (no violation)
-    "dsmop_rectify": ("dsmop", {}),  # the default limit is violated: rectification
-    "dsmop_no_jepa": ("dsmop_no_jepa", {}),
-    "dsmop_no_dsrmopo": ("dsmop_no_dsrmopo", {}),
+    "dsmop": ("dsmop", {**RAW_HEADS, "constraint.cost_limit": 10.0}),  # NCR-PG (no violation)
+    "dsmop_rectify": ("dsmop", RAW_HEADS),  # the default limit is violated: rectification
+    "dsmop_no_jepa": ("dsmop_no_jepa", RAW_HEADS),
+    "dsmop_no_dsrmopo": ("dsmop_no_dsrmopo", RAW_HEADS),
     "dsmop_limit0_absorbing": ("dsmop", {"constraint.cost_limit": 0.0, "critic.head_rewards": "absorbing",
                                          "critic.reward_scale": [1, 1, 1, 1], "updater.entropy_coef": 0.01}),
 }

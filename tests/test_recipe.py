@@ -196,9 +196,8 @@ def test_absorbing_head_rewards_in_the_recipe(tmp_path):
     from dsmop_torchrl.train.dsmop import HeadRewards, episode_horizon
 
     c = default_config()
-    assert c["critic"]["head_rewards"] == "raw"  # the default is unchanged (the study chooses)
+    assert c["critic"]["head_rewards"] == "absorbing" and c["critic"]["reward_scale"] == [1.0] * 4  # issue 11's default
     assert episode_horizon(c) == 150  # 30 s at 5 decisions per second
-    c["critic"]["head_rewards"] = "absorbing"
     objectives = torch.tensor([[[20.0, -2.0, -0.1], [25.0, -1.0, 0.0], [10.0, -8.0, -1.0]]])
     flags = {"terminated": [[[False], [True], [True]]], "is_success": [[[False], [True], [False]]]}
     batch = TensorDict({"next": {"objectives": objectives, "step_count": torch.tensor([[[1], [2], [3]]]),

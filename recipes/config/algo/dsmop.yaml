@@ -14,15 +14,16 @@ critic:                      # policy evaluation (Eq. 1-2) + DC-JEPA (Eq. 15-18)
   gamma: 0.99
   lmbda: 0.95
   target_keep: 0.8           # lagged target: phi_targ <- 0.8 phi_targ + 0.2 phi after each pass
-  reward_scale: [0.0333, 0.1, 1.0, 1.0]   # eff / 30 m/s, flow / 10 m/s: heads on comparable scales
-  # raw: the heads learn Eq. 11-13 as they are.  normalized: they learn the [0, 1] normalized
-  # objectives of the utility instead (docs/environment.md); r_flow and r_comf are <= 0 per step,
-  # so raw heads value an early end of the episode (a crash) -- see docs/results.md, run C -- and
-  # normalized ones (>= 0) value dawdling.  absorbing: normalized, and a terminal step continues to
-  # the horizon at the best per-step reward (1) after a success, the worst (0) after a crash or
-  # off-road end: no head prefers a crash to a success (docs/method_map.md, "Episode ends").
-  # normalized and absorbing want reward_scale [1, 1, 1, 1].  raw stays the default until the study.
-  head_rewards: raw
+  # what the objective heads learn.  absorbing (the default since issue 11's 3-seed study,
+  # docs/results.md: +9 / +12 / +6 points of success at lower cost than raw, at every density): the
+  # [0, 1] normalized objectives of the utility (docs/environment.md), and a terminal step continues
+  # to the horizon at the best per-step reward (1) after a success, the worst (0) after a crash or
+  # off-road end, so no head prefers a crash to a success (docs/method_map.md, "Episode ends"; a
+  # deviation from the paper).  raw: Eq. 11-13 as they are (the paper; r_flow, r_comf <= 0 per step,
+  # so those heads value any early end, a crash included; use reward_scale [0.0333, 0.1, 1, 1]).
+  # normalized: the [0, 1] objectives without the absorbing end (every head values dawdling).
+  reward_scale: [1.0, 1.0, 1.0, 1.0]   # per head (eff, flow, comf, cost); raw heads: [0.0333, 0.1, 1.0, 1.0]
+  head_rewards: absorbing
   max_grad_norm: 1.0
 jepa:
   coef: 1.0                  # lambda_JEPA of Eq. 18
