@@ -96,7 +96,7 @@ def _check_overrides(where: str, overrides: Any) -> list[str]:
         key = o.split("=", 1)[0].lstrip("+~")
         if key in GRID_OWNED:
             raise GridError(f"{where}: {key}= is set by the grid for each trial (seeds: the spec's seeds; "
-                            "output: --out); remove {o!r}")
+                            f"output: --out); remove {o!r}")
     return list(overrides)
 
 
