@@ -264,9 +264,6 @@ def run_trial(trial: Mapping[str, Any], recipes_dir: str, num_threads: int = 1) 
 def _init_ray(address: str | None, num_cpus: int | None):
     """``(ray, started)``: join ``address``, or start a local instance whose node address is the
     loopback interface (Ray otherwise advertises the first network interface's address)."""
-    if address is None:
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # read when ray is imported
     try:
         import ray
     except ImportError:
@@ -275,11 +272,9 @@ def _init_ray(address: str | None, num_cpus: int | None):
         return ray, False
     kwargs = dict(include_dashboard=False, log_to_driver=False)
     if address is None:
-        # torchrl may have imported ray before the variable above was set: Ray's node address
-        # lookup reads this flag at call time (single-node mode: 127.0.0.1)
-        from ray._private import ray_constants
+        from dsmop_torchrl.local_ray import loopback_only
 
-        ray_constants.ENABLE_RAY_CLUSTER = False
+        loopback_only()
         ray.init(num_cpus=num_cpus, **kwargs)
     else:
         ray.init(address=address, **kwargs)
@@ -371,10 +366,11 @@ def summarize(spec: Mapping[str, Any], out: str | os.PathLike, reps: int = 10_00
 
     spec = check_spec(spec)
     out = Path(out)
+    trials = plan(spec, out)
     summary: dict[str, Any] = {"name": spec["name"], "methods": {}, "unfinished": {}, "not_evaluated": {}}
     for method in spec["methods"]:
         runs, seeds = [], []
-        for t in (t for t in plan(spec, out) if t.method == method):
+        for t in (t for t in trials if t.method == method):
             path = Path(t.output_dir) / "results.json"
             if trial_state(t) != "finished":
                 summary["unfinished"].setdefault(method, []).append(t.seed)

@@ -112,9 +112,11 @@ def ray_init_config(c: dict) -> dict:
     (``auto``: ``RAY_ADDRESS`` or the cluster ``ray start`` started here; ``host:port``: docs/distributed.md)."""
     address = c["collector"].get("ray_address")
     if address is None:
+        from dsmop_torchrl.local_ray import loopback_only
+
+        loopback_only()  # ray.init's _node_ip_address="127.0.0.1" is turned back into the network address
         workers = resolve_workers(c["collector"]["workers"])
-        return {"address": "local", "num_cpus": max(workers, os.cpu_count() or 1), "include_dashboard": False,
-                "_node_ip_address": "127.0.0.1"}
+        return {"address": "local", "num_cpus": max(workers, os.cpu_count() or 1), "include_dashboard": False}
     return {"address": address}
 
 
