@@ -30,9 +30,14 @@ def make_merge_env(
     device: str = "cpu",
     render_mode: str | None = None,
     env_id: str | None = None,
+    num_envs: int | None = None,
 ):
     """The merge-ramp scenario as a TorchRL env: GymEnv + ScalarInfoReader + MultiObjectiveReward +
     StepCounter + RewardSum over reward, objectives and cost (``episode_*`` keys).
+
+    With ``num_envs`` it is instead the native :class:`~dsmop_torchrl.envs.batched.MergeRampBatchEnv`
+    (``num_envs`` episodes stepped together, batch ``[num_envs]``, no info reader or reward transform)
+    under the same ``StepCounter`` + ``RewardSum``: the same keys and values with a leading batch dim.
 
     Args:
         density: a ``DENSITY_LEVELS`` name or a ``(lo, hi)`` pair (``config["density_range"]`` wins).
@@ -42,6 +47,8 @@ def make_merge_env(
         render_mode: ``"rgb_array"`` to render frames offscreen.
         env_id: ``"dsmop/MergeRamp-v0"`` (the default, unchanged since the first results) or
             ``"dsmop/MergeRamp-v1"`` (the calibrated scenario the recipes train on).
+        num_envs: None for the ``GymEnv`` path (batch ``[]``, rendering supported); a positive int
+            for the native batched env (``render_mode`` must then be None).
 
     Picklable through ``functools.partial(make_merge_env, ...)``, so it works as a
     ``ParallelEnv``/collector ``create_env_fn`` under spawn.
@@ -59,19 +66,23 @@ def make_merge_env(
     from dsmop_torchrl.transforms import MultiObjectiveReward, ScalarInfoReader
 
     env_id = check_env_id(ENV_ID if env_id is None else env_id)
+    episode_sums = [StepCounter(), RewardSum(in_keys=list(EPISODE_KEYS), out_keys=list(EPISODE_KEYS.values()))]
+    if num_envs is not None:
+        from dsmop_torchrl.envs.batched import MergeRampBatchEnv
+
+        if render_mode is not None:
+            raise ValueError("render_mode needs the GymEnv path (num_envs=None); the batched env does not render")
+        env = TransformedEnv(MergeRampBatchEnv(num_envs, density, config=config, reward=reward, env_id=env_id,
+                                               device=device), Compose(*episode_sums))
+        if seed is not None:
+            env.set_seed(seed)
+        return env
 
     env_config = {"density_range": resolve_density(density)}
     env_config.update(dict(config or {}))
     base = GymEnv(env_id, config=env_config, device=device, render_mode=render_mode)
     base.set_info_dict_reader(ScalarInfoReader())
-    env = TransformedEnv(
-        base,
-        Compose(
-            MultiObjectiveReward(**dict(reward or {})),
-            StepCounter(),
-            RewardSum(in_keys=list(EPISODE_KEYS), out_keys=list(EPISODE_KEYS.values())),
-        ),
-    )
+    env = TransformedEnv(base, Compose(MultiObjectiveReward(**dict(reward or {})), *episode_sums))
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -60,27 +60,37 @@ class MultiObjectiveReward(Transform):
         self.w_steer, self.lambda_c, self.xi = float(w_steer), float(lambda_c), tuple(map(float, xi))
         self.v_max, self.flow_scale, self.crash_penalty = float(v_max), float(flow_scale), float(crash_penalty)
 
+    def step_rewards(self, get) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(objectives [*, 3], cost [*, 1], reward [*, 1])`` from ``get(info key) -> tensor [*]``:
+        the one computation of this transform, shared with the native ``MergeRampBatchEnv``."""
+
+        def read(key):
+            return get(key).to(torch.float32)
+
+        eff, flow, comf = rewards.objectives(
+            read("ego_x"), read("ego_x_prev"), read("dt"), read("ego_vx"), read("neighbour_vx"),
+            read("abs_accel"), read("abs_steering"), self.w_steer,
+        )
+        objectives = torch.stack([eff, flow, comf], -1)
+        crashed = read("crashed")
+        cost = rewards.safety_cost(
+            crashed, read("other_crashes"), read("in_zone") * read("invalid_action"), self.lambda_c
+        )
+        reward = rewards.utility(objectives, self.xi, self.v_max, self.flow_scale, self.w_steer)
+        reward = reward - self.crash_penalty * crashed
+        return objectives, cost.unsqueeze(-1), reward.unsqueeze(-1)
+
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         def get(key):
             value = next_tensordict.get(key, None)
             if value is None:
                 raise KeyError(f"MultiObjectiveReward needs the info entry {key!r}; read it with ScalarInfoReader")
-            return value.to(torch.float32)
+            return value
 
-        eff, flow, comf = rewards.objectives(
-            get("ego_x"), get("ego_x_prev"), get("dt"), get("ego_vx"), get("neighbour_vx"),
-            get("abs_accel"), get("abs_steering"), self.w_steer,
-        )
-        objectives = torch.stack([eff, flow, comf], -1)
-        crashed = get("crashed")
-        cost = rewards.safety_cost(
-            crashed, get("other_crashes"), get("in_zone") * get("invalid_action"), self.lambda_c
-        )
-        reward = rewards.utility(objectives, self.xi, self.v_max, self.flow_scale, self.w_steer)
-        reward = reward - self.crash_penalty * crashed
+        objectives, cost, reward = self.step_rewards(get)
         next_tensordict.set("objectives", objectives)
-        next_tensordict.set("cost", cost.unsqueeze(-1))
-        next_tensordict.set("reward", reward.unsqueeze(-1))
+        next_tensordict.set("cost", cost)
+        next_tensordict.set("reward", reward)
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

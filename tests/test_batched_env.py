@@ -1,0 +1,161 @@
+"""The native batched env (``MergeRampBatchEnv``, ``make_merge_env(num_envs=N)``) against the GymEnv
+path: the same episodes bit for bit, partial resets, the training loop's data, and its bad inputs."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from torchrl._utils import seed_generator
+
+import dsmop_torchrl.envs as envs
+from dsmop_torchrl.envs import make_merge_env
+from dsmop_torchrl.envs.batched import MergeRampBatchEnv
+from dsmop_torchrl.train.config import ConfigError
+from recipe_helpers import assert_same_metrics, metrics, recipe_config
+
+ROOT = Path(__file__).resolve().parents[1]
+V1 = "dsmop/MergeRamp-v1"
+_W = torch.randn(45, 5, generator=torch.Generator().manual_seed(0))
+
+
+def deterministic_policy(td):
+    """A fixed function of each episode's own observation, so that an episode's actions do not
+    depend on the other episodes of the batch (a sampling policy's would, through the shared RNG)."""
+    scores = td["observation"].flatten(-2) @ _W
+    td["action"] = torch.nn.functional.one_hot(scores.argmax(-1), 5)
+    return td
+
+
+def continuous_policy(td):
+    o = td["observation"]
+    td["action"] = torch.stack([torch.tanh(3 * o[..., 0, 3]), torch.tanh(o[..., 1, 2])], -1)
+    return td
+
+
+def assert_same_rollout(a, b):
+    """``a`` (one GymEnv episode stream, batch [T]) equals ``b`` (one row of the batched env): the
+    same keys, dtypes and values."""
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert a[key].dtype == b[key].dtype, key
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_one_episode_slot_is_the_gym_path():
+    old = make_merge_env("high", env_id=V1, seed=3)
+    new = make_merge_env("high", env_id=V1, seed=3, num_envs=1)
+    assert new.batch_size == torch.Size([1])
+    for spec in ("observation_spec", "reward_spec", "done_spec", "action_spec"):
+        assert getattr(old, spec) == getattr(new, f"{spec}_unbatched"), spec
+    a = old.rollout(250, deterministic_policy, break_when_any_done=False)
+    b = new.rollout(250, deterministic_policy, break_when_any_done=False)
+    assert int(a["next", "done"].sum()) >= 1  # the episodes ended and were reset inside the rollout
+    assert_same_rollout(a, b[0])
+
+
+def test_each_episode_slot_is_the_gym_env_of_its_seed():
+    """Slot i is seeded with the i-th seed of the chain (SerialEnv's rule) and then runs alone."""
+    n = 3
+    b = make_merge_env("medium", env_id=V1, seed=11, num_envs=n).rollout(160, deterministic_policy,
+                                                                           break_when_any_done=False)
+    seed = 11
+    for i in range(n):
+        a = make_merge_env("medium", env_id=V1, seed=seed).rollout(160, deterministic_policy,
+                                                                  break_when_any_done=False)
+        seed = seed_generator(seed)
+        assert_same_rollout(a, b[i])
+    assert not torch.equal(b[0]["observation"], b[1]["observation"])  # different seeds, different traffic
+
+
+def test_continuous_actions_are_the_gym_path():
+    config = {"action": {"type": "ContinuousAction"}}
+    a = make_merge_env("medium", config=config, env_id=V1, seed=5).rollout(80, continuous_policy,
+                                                                           break_when_any_done=False)
+    b = make_merge_env("medium", config=config, env_id=V1, seed=5, num_envs=1).rollout(
+        80, continuous_policy, break_when_any_done=False)
+    assert_same_rollout(a, b[0])
+
+
+def test_partial_reset_resets_only_the_marked_episodes():
+    env = make_merge_env("medium", env_id=V1, seed=0, num_envs=3)
+    td = env.reset()
+    for _ in range(5):
+        td = env.step(deterministic_policy(td))
+        td = td["next"].exclude("reward", "objectives", "cost")
+    before = td.clone()
+    td.set("_reset", torch.tensor([[True], [False], [True]]))
+    out = env.reset(td)
+    assert out["step_count"].reshape(-1).tolist() == [0, 5, 0]
+    assert torch.equal(out["observation"][1], before["observation"][1])
+    assert torch.equal(out["episode_reward"][1], before["episode_reward"][1])
+    assert float(out["episode_reward"][0].abs().sum()) == 0.0
+    # a reset slot starts the next episode of its own stream (its seeded RNG), not a copy of another
+    assert not torch.equal(out["observation"][0], before["observation"][0])
+
+
+def _load_recipe(name):
+    spec = importlib.util.spec_from_file_location(f"batched_env_{name}", ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("recipe,algo", [("merge_dsmop", "dsmop"), ("merge_baselines", "sac_lag")])
+def test_training_on_one_slot_is_training_on_the_gym_path(recipe, algo, tmp_path, monkeypatch):
+    """``collector.envs_per_worker=1`` (the default) trains on the same data as the GymEnv path:
+    every logged metric of 2 epochs is equal (the SAC case covers the replay buffer's flattening)."""
+    module = _load_recipe(recipe)
+    runs = []
+    for path in ("native", "gym"):
+        if path == "gym":
+            gym_path = envs.make_merge_env
+            monkeypatch.setattr(envs, "make_merge_env", lambda *a, num_envs=None, **k: gym_path(*a, **k))
+        cfg = recipe_config(recipe, algo, ["epochs=2", "collector.frames_per_epoch=256", "collector.workers=1",
+                                           "eval.run=false", "logger.backend=none", "logger.video=false",
+                                           "progress=false", f"output_dir={tmp_path / path}"])
+        module.train(OmegaConf.create(cfg))
+        runs.append(metrics(tmp_path / path))
+    assert_same_metrics(runs[0], runs[1])
+    assert_same_metrics(runs[1], runs[0])
+
+
+def test_a_collector_steps_several_episodes_per_worker():
+    from torchrl.collectors import Collector
+
+    collector = Collector(lambda: make_merge_env("high", env_id=V1, num_envs=4), policy=deterministic_policy,
+                          frames_per_batch=64, total_frames=-1, reset_at_each_iter=True)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.batch_size == torch.Size([4, 16])
+    assert torch.equal(batch["next", "step_count"][:, :, 0], torch.arange(1, 17).expand(4, 16))  # no episode ended
+    assert batch["next", "objectives"].shape == (4, 16, 3)
+
+
+@pytest.mark.parametrize("bad", [0, -2, "2", 1.5, True])
+def test_bad_num_envs(bad):
+    with pytest.raises(ValueError, match="num_envs must be a positive integer"):
+        MergeRampBatchEnv(bad)
+
+
+def test_render_mode_needs_the_gym_path():
+    with pytest.raises(ValueError, match="render_mode"):
+        make_merge_env(num_envs=2, render_mode="rgb_array")
+
+
+def test_bad_reward_settings_are_refused_by_the_batched_env():
+    with pytest.raises(ValueError, match="w_steer"):
+        MergeRampBatchEnv(2, reward={"w_steer": float("nan")})
+
+
+def test_envs_per_worker_config_checks():
+    validate = _load_recipe("merge_dsmop").validate
+
+    def check(overrides):
+        validate(OmegaConf.create(recipe_config("merge_dsmop", "dsmop", overrides)))
+
+    with pytest.raises(ConfigError, match="collector.envs_per_worker"):
+        check(["collector.envs_per_worker=0"])
+    with pytest.raises(ConfigError, match=r"collector.frames_per_epoch must be a multiple of .* \(12"):
+        check(["collector.envs_per_worker=3", "collector.workers=2", "collector.frames_per_epoch=2048"])
+    check(["collector.envs_per_worker=8", "collector.workers=2"])
