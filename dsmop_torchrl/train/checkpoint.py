@@ -43,6 +43,7 @@ KEYS_ADDED_LATER: dict[str, Any] = {
     "constraint.z": 0.0,
     "updater.entropy_coef": 0.0,  # issue 11: no entropy term
     "overwrite": False,
+    "collector.envs_per_worker": 1,  # issue 12: one episode per worker (a batched env of one is the same data)
 }
 
 

@@ -127,6 +127,7 @@ RANGES: dict[str, Range] = {
     "reward.flow_scale": _POSITIVE,
     "reward.crash_penalty": _NON_NEGATIVE,
     "collector.frames_per_epoch": _int(2),
+    "collector.envs_per_worker": _COUNT,
     "collector.backend": Range("choice", choices=("local", "ray")),  # ray: TorchRL's RayCollector (loop.py)
     # model
     "model.actor_hidden": _HIDDEN,
@@ -390,6 +391,11 @@ def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> 
     workers = resolve_workers(c["collector"]["workers"])
     if c["collector"]["frames_per_epoch"] < 2 * workers:
         raise ConfigError(f"collector.frames_per_epoch must be >= 2 per worker ({workers} workers)")
+    envs = c["collector"].get("envs_per_worker", 1)
+    if envs > 1 and c["collector"]["frames_per_epoch"] % (2 * workers * envs):
+        raise ConfigError(f"collector.frames_per_epoch must be a multiple of 2 x collector.workers x "
+                          f"collector.envs_per_worker ({2 * workers * envs}: at least 2 steps of every episode slot), "
+                          f"got {c['collector']['frames_per_epoch']}")
     if c["collector"].get("backend", "local") == "ray":
         check_ray_collector(c["collector"], workers)
     if "logger" in c:

@@ -72,13 +72,15 @@ def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tu
 
 
 def env_factory(c: dict):
-    """``(make_env, observation shape, action spec)``: a picklable env constructor and the specs it gives."""
+    """``(make_env, observation shape, action spec)``: a picklable env constructor and the specs of
+    one episode. The env is the native ``MergeRampBatchEnv`` with ``collector.envs_per_worker``
+    episodes (batch ``[envs_per_worker]``; one gives the data of ``make_merge_env``'s GymEnv path)."""
     from dsmop_torchrl.envs import env_id_of_config, make_merge_env
 
     make_env = functools.partial(make_merge_env, c["env"]["density"], config=c["env"]["config"], reward=c["reward"],
-                                 env_id=env_id_of_config(c))
+                                 env_id=env_id_of_config(c), num_envs=c["collector"].get("envs_per_worker", 1))
     proto = make_env()
-    obs_shape, action_spec = proto.observation_spec["observation"].shape, proto.action_spec
+    obs_shape, action_spec = proto.observation_spec_unbatched["observation"].shape, proto.action_spec_unbatched
     proto.close()
     return make_env, obs_shape, action_spec
 
