@@ -337,7 +337,10 @@ def run_grid(spec: Mapping[str, Any], out: str | os.PathLike, recipes_dir: str |
                                              retry_exceptions=False)
         refs = {task.remote(asdict(t), str(recipes_dir), cpus): t for t in pending}
         while refs:
-            ready, _ = ray.wait(list(refs), num_returns=1)
+            # a bounded wait, so that Ctrl-C reaches this loop within a second
+            ready, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
+            if not ready:
+                continue
             t = refs.pop(ready[0])
             try:
                 record = ray.get(ready[0])

@@ -125,7 +125,8 @@ def test_killed_trial_is_resumed_not_restarted(tmp_path):
     epoch logged once, and trial.json records the epoch it resumed from."""
     spec = yaml.safe_load(SMOKE.read_text())
     spec.update(name="kill", seeds=[0], methods={"PPO-Lag": spec["methods"]["PPO-Lag"]}, table=None)
-    spec["overrides"] = [o for o in spec["overrides"] if not o.startswith("epochs=")] + ["epochs=16", "eval.run=false"]
+    # long enough that the grid is interrupted mid-trial on a fast or a loaded machine
+    spec["overrides"] = [o for o in spec["overrides"] if not o.startswith("epochs=")] + ["epochs=40", "eval.run=false"]
     path = tmp_path / "kill.yaml"
     path.write_text(yaml.safe_dump(spec))
     out, run_dir = tmp_path / "kill", tmp_path / "kill" / "PPO-Lag" / "seed0"
@@ -141,11 +142,11 @@ def test_killed_trial_is_resumed_not_restarted(tmp_path):
     import torch
 
     killed_at = torch.load(run_dir / "checkpoint.pt", weights_only=True)["epoch"]
-    assert 1 <= killed_at < 15
+    assert 1 <= killed_at < 39
     code, _, err = run_grid_command([path, "--out", out, "--num-cpus", 1, "--reps", 200])
     assert code == 0 and "1 to resume, 0 to start" in err, err[-3000:]
     record = json.loads((run_dir / "trial.json").read_text())
-    assert record["status"] == "finished" and record["resumed_from_epoch"] == killed_at and record["epoch"] == 15
+    assert record["status"] == "finished" and record["resumed_from_epoch"] == killed_at and record["epoch"] == 39
     epochs = [r["epoch"] for r in metrics(run_dir) if "train/success_rate" in r]
-    assert epochs == list(range(16))  # nothing repeated, nothing lost
+    assert epochs == list(range(40))  # nothing repeated, nothing lost
     assert json.loads((out / "summary.json").read_text())["not_evaluated"] == {"PPO-Lag": [0]}
