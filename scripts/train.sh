@@ -3,5 +3,5 @@
 # Extra arguments are Hydra overrides for recipes/merge_dsmop.py.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+DSMOP_EXTRAS= bash scripts/setup.sh
 exec .venv/bin/python recipes/merge_dsmop.py "$@"
