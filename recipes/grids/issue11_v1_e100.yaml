@@ -1,0 +1,14 @@
+# Issue 11's comparison on dsmop/MergeRamp-v1 at the study budget: DSMOP-Drive (today's defaults:
+# absorbing heads, d = 0.2), SAC-Lag and the two ablations, 3 seeds, 100 epochs x 2048 frames each,
+# evaluated 400 x 3. The DSMOP-Drive trials are those of recipes/grids/issue11_e100.yaml's absorbing
+# row (the same composed config; trial.json says imported_from). docs/results.md has the table.
+name: issue11_v1_e100
+table: null
+methods:
+  DSMOP-Drive: {recipe: merge_dsmop, overrides: [algo=dsmop]}
+  SAC-Lag: {recipe: merge_baselines, overrides: [algo=sac_lag]}
+  w/o DC-JEPA: {recipe: merge_dsmop, overrides: [algo=dsmop_no_jepa]}
+  w/o DSR-MOPO: {recipe: merge_dsmop, overrides: [algo=dsmop_no_dsrmopo]}
+seeds: [0, 1, 2]
+overrides: [epochs=100, logger.backend=none, logger.video=false]
+trial: {num_cpus: 1, collector_workers: 1}
