@@ -3,7 +3,7 @@
 # evaluated 400 x 3. The DSMOP-Drive trials are those of recipes/grids/issue11_e100.yaml's absorbing
 # row (the same composed config; trial.json says imported_from). docs/results.md has the table.
 name: issue11_v1_e100
-table: null
+table: 1                     # Table I layout: the paper's value in brackets for DSMOP-Drive and SAC-Lag
 methods:
   DSMOP-Drive: {recipe: merge_dsmop, overrides: [algo=dsmop]}
   SAC-Lag: {recipe: merge_baselines, overrides: [algo=sac_lag]}
