@@ -45,6 +45,7 @@ import importlib.util
 import json
 import os
 import platform
+import re
 import statistics
 import subprocess
 import sys
@@ -307,7 +308,7 @@ def _finish(proc: subprocess.Popen, spec: dict, tmp: Path, tag: str, timeout: fl
 
 
 def run_method(method: str, cores: int, repeat: int, args, env_spec: dict, tmp: Path) -> dict:
-    tag = f"r{repeat}-c{cores}-{method.replace(' ', '_')}"
+    tag = f"r{repeat}-c{cores}-{re.sub(r'[^A-Za-z0-9]+', '_', method)}"  # a path and a Hydra value
     base = {**env_spec, "frames": args.frames, "cores": cores, "seed": 0}
     start = time.perf_counter()
     if method == SIM:  # one process per core, stepping together after their set-up
