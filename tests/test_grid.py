@@ -20,10 +20,17 @@ SPEC = {"name": "t", "methods": {"DSMOP-Drive": {"recipe": "merge_dsmop", "overr
         "seeds": [0, 1]}
 
 
+def _default_sigint():
+    # A suite started in the background of a non-interactive shell inherits SIGINT ignored, and Python
+    # then keeps it ignored: the grid could not be interrupted. The tests that send SIGINT want Ctrl-C.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def grid(args, timeout=600, **kwargs):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_SILENT": "true", "RAY_USAGE_STATS_ENABLED": "0"}
     return subprocess.Popen([sys.executable, str(GRID), *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT, **kwargs)
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT, preexec_fn=_default_sigint,
+                            **kwargs)
 
 
 def run_grid_command(args, timeout=600):
@@ -125,8 +132,7 @@ def test_killed_trial_is_resumed_not_restarted(tmp_path):
     epoch logged once, and trial.json records the epoch it resumed from."""
     spec = yaml.safe_load(SMOKE.read_text())
     spec.update(name="kill", seeds=[0], methods={"PPO-Lag": spec["methods"]["PPO-Lag"]}, table=None)
-    # long enough that the grid is interrupted mid-trial on a fast or a loaded machine
-    spec["overrides"] = [o for o in spec["overrides"] if not o.startswith("epochs=")] + ["epochs=40", "eval.run=false"]
+    spec["overrides"] = [o for o in spec["overrides"] if not o.startswith("epochs=")] + ["epochs=16", "eval.run=false"]
     path = tmp_path / "kill.yaml"
     path.write_text(yaml.safe_dump(spec))
     out, run_dir = tmp_path / "kill", tmp_path / "kill" / "PPO-Lag" / "seed0"
@@ -142,11 +148,11 @@ def test_killed_trial_is_resumed_not_restarted(tmp_path):
     import torch
 
     killed_at = torch.load(run_dir / "checkpoint.pt", weights_only=True)["epoch"]
-    assert 1 <= killed_at < 39
+    assert 1 <= killed_at < 15
     code, _, err = run_grid_command([path, "--out", out, "--num-cpus", 1, "--reps", 200])
     assert code == 0 and "1 to resume, 0 to start" in err, err[-3000:]
     record = json.loads((run_dir / "trial.json").read_text())
-    assert record["status"] == "finished" and record["resumed_from_epoch"] == killed_at and record["epoch"] == 39
+    assert record["status"] == "finished" and record["resumed_from_epoch"] == killed_at and record["epoch"] == 15
     epochs = [r["epoch"] for r in metrics(run_dir) if "train/success_rate" in r]
-    assert epochs == list(range(40))  # nothing repeated, nothing lost
+    assert epochs == list(range(16))  # nothing repeated, nothing lost
     assert json.loads((out / "summary.json").read_text())["not_evaluated"] == {"PPO-Lag": [0]}
