@@ -97,7 +97,6 @@ class MergeRampBatchEnv(EnvBase):
         n = self.batch_size[0]
         obs_space, action_space = env.observation_space, env.action_space
         self._obs_shape = tuple(obs_space.shape)
-        self._obs_dtype = np.dtype(obs_space.dtype)
         info = {key: Unbounded(shape=(n,), dtype=dtype, device=self.device)
                 for key, dtype in self._info_dtypes.items()}
         self.observation_spec = Composite(
@@ -127,11 +126,6 @@ class MergeRampBatchEnv(EnvBase):
     @property
     def num_envs(self) -> int:
         return self.batch_size[0]
-
-    @property
-    def envs(self) -> list:
-        """The gymnasium envs, one per episode slot (read-only use: stepping them breaks the batch)."""
-        return list(self._envs)
 
     # ------------------------------------------------------------------------------------- seeding
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
@@ -192,20 +186,20 @@ class MergeRampBatchEnv(EnvBase):
         action = tensordict.get("action")
         # GymEnv's read_action: the one-hot's argmax (numpy int64), or the box action as numpy
         actions = action.argmax(-1).cpu().numpy() if self._discrete else action.detach().cpu().numpy()
-        observations, rows, ends = [], [], []
+        observations, rows, terminated, truncated = [], [], [], []
         for i, env in enumerate(self._envs):
-            obs, _, terminated, truncated, info = env.step(actions[i])
+            obs, _, term, trunc, info = env.step(actions[i])
             observations.append(obs)
             rows.append(self._info_row(info))
-            ends.append((bool(terminated), bool(truncated)))
+            terminated.append([bool(term)])
+            truncated.append([bool(trunc)])
         out = self._info_tensors(rows)
         out["observation"] = self._observations(observations)
         objectives, cost, reward = self._rewards.step_rewards(out.__getitem__)
         out.update(objectives=objectives, cost=cost, reward=reward)
-        ends = torch.tensor(ends, dtype=torch.bool, device=self.device)
-        terminated, truncated = ends[:, :1], ends[:, 1:]
-        out.update(done=terminated | truncated, terminated=terminated.contiguous(),
-                   truncated=truncated.contiguous())
+        terminated = torch.tensor(terminated, dtype=torch.bool, device=self.device)
+        truncated = torch.tensor(truncated, dtype=torch.bool, device=self.device)
+        out.update(done=terminated | truncated, terminated=terminated, truncated=truncated)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
     def close(self, *, raise_if_closed: bool = True) -> None:

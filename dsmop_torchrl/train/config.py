@@ -391,7 +391,7 @@ def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> 
     workers = resolve_workers(c["collector"]["workers"])
     if c["collector"]["frames_per_epoch"] < 2 * workers:
         raise ConfigError(f"collector.frames_per_epoch must be >= 2 per worker ({workers} workers)")
-    envs = c["collector"].get("envs_per_worker", 1)
+    envs = c["collector"]["envs_per_worker"]
     if envs > 1 and c["collector"]["frames_per_epoch"] % (2 * workers * envs):
         raise ConfigError(f"collector.frames_per_epoch must be a multiple of 2 x collector.workers x "
                           f"collector.envs_per_worker ({2 * workers * envs}: at least 2 steps of every episode slot), "

@@ -78,7 +78,7 @@ def env_factory(c: dict):
     from dsmop_torchrl.envs import env_id_of_config, make_merge_env
 
     make_env = functools.partial(make_merge_env, c["env"]["density"], config=c["env"]["config"], reward=c["reward"],
-                                 env_id=env_id_of_config(c), num_envs=c["collector"].get("envs_per_worker", 1))
+                                 env_id=env_id_of_config(c), num_envs=c["collector"]["envs_per_worker"])
     proto = make_env()
     obs_shape, action_spec = proto.observation_spec_unbatched["observation"].shape, proto.action_spec_unbatched
     proto.close()
