@@ -150,7 +150,7 @@ def test_agent_in_a_custom_loop_matches_the_recipe_epoch(tmp_path):
         assert torch.equal(ckpt["state"]["agent"]["value_loss"][name], tensor), name
 
 
-def baseline_agents() -> dict:
+def baseline_agents(**constraint) -> dict:
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("recipe_merge_baselines", ROOT / "recipes" / "merge_baselines.py")
@@ -160,8 +160,26 @@ def baseline_agents() -> dict:
     for algo in recipe.ALGOS:
         c = recipe_config("merge_baselines", algo)
         c["reward"]["crash_penalty"] = 0.0
+        c["constraint"].update(constraint)
         agents[algo] = recipe.build(c, OBS, ACTIONS)["agent"]
     return agents
+
+
+def test_every_method_reads_the_shared_constraint_window_and_margin():
+    """constraint.window and constraint.z (recipes/config/constraint/default.yaml) are one setting
+    for every method: each agent's check pools the episodes of its last `window` batches, and a
+    margin z * SE large enough clears the violation a point estimate would report."""
+    batches = [fixed_batch(make_actor(OBS, action_spec=ACTIONS, hidden=(16,))) for _ in range(3)]
+    per_batch = int(batches[0]["next", "done"].sum())
+    checks = {algo: agent.check for algo, agent in baseline_agents(window=2, z=0.0).items()}
+    checks["dsmop"] = build_agent(small_config("dsmop", **{"constraint.window": 2}))[1].check
+    for algo, check in checks.items():
+        reports = [check(b) for b in batches]
+        assert [r.n_episodes for r in reports] == [per_batch, 2 * per_batch, 2 * per_batch], algo
+    # cost limit 0: the point estimate (z = 0) is violated; a huge margin is not
+    loose = baseline_agents(cost_limit=0.0, tolerance=0.0, z=0.0)["crpo"].check(batches[0])
+    strict = baseline_agents(cost_limit=0.0, tolerance=0.0, z=1e6)["crpo"].check(batches[0])
+    assert loose.any_violated and not strict.any_violated
 
 
 def test_every_agent_satisfies_the_protocol():

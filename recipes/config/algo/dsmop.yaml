@@ -44,10 +44,3 @@ updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq
   entropy_coef: 0.0
   scalarized_cost_weight: 1.0  # only for dsmop_no_dsrmopo: A = sum xi_i A_i - w A_cost
 
-constraint:
-  # J over the episodes of the last `window` epochs, with its standard error SE; violated iff
-  # J - z * SE > cost_limit + tolerance (docs/environment.md, "The constraint check").  1 and 0: the
-  # single-batch point estimate of the shipped runs and of the baselines (whose check has no window);
-  # one batch's SE is ~0.18, the size of the limit.  The values for the main run: issue 11's study.
-  window: 1
-  z: 0.0

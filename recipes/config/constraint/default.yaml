@@ -4,3 +4,10 @@
 # (docs/results.md).
 cost_limit: 0.2
 tolerance: 0.05              # a constraint counts as violated beyond d + tolerance
+# J over the episodes of the last `window` epochs, with its standard error SE; violated iff
+# J - z * SE > cost_limit + tolerance (docs/environment.md, "The constraint check").  Every
+# constrained method reads it (DSMOP-Drive's branch, CRPO's rectification, the Lagrangians' J; logged
+# for all).  1 and 0: the single-batch point estimate of every shipped run; one batch's SE is ~0.18,
+# the size of the limit.  window=5 z=1 was issue 11's candidate for DSMOP-Drive (docs/results.md).
+window: 1
+z: 0.0
