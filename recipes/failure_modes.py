@@ -17,7 +17,7 @@ from collections import Counter
 from pathlib import Path
 
 import dsmop_torchrl  # noqa: F401  (registers the env id)
-from dsmop_torchrl.checkpoint import env_id_from_checkpoint
+from dsmop_torchrl.checkpoint import checkpoint_path, env_id_from_checkpoint
 from dsmop_torchrl.envs.merge_ramp import MAIN_ROAD_EDGES, ACCEL_LANE
 from dsmop_torchrl.eval.protocol import (
     CheckpointPolicy, env_config_from_checkpoint, eval_seeds, load_checkpoint, make_eval_env, run_episode,
@@ -71,7 +71,7 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
 
 def main(argv: list[str] | None = None) -> list[tuple[str, dict]]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", help="run directories (with checkpoint.pt) or checkpoint files")
+    parser.add_argument("runs", nargs="+", help="run directories (checkpoint.pt, else actor.pt) or checkpoint files")
     parser.add_argument("--level", default="medium", choices=("low", "medium", "high"))
     parser.add_argument("--episodes", type=int, default=100)
     args = parser.parse_args(argv)
@@ -79,10 +79,10 @@ def main(argv: list[str] | None = None) -> list[tuple[str, dict]]:
         parser.error("--episodes must be >= 1")
     rows = []
     for run in args.runs:
-        path = Path(run)
-        ckpt = path / "checkpoint.pt" if path.is_dir() else path
-        if not ckpt.is_file():
-            parser.error(f"checkpoint not found: {ckpt}")
+        try:  # a run directory's checkpoint.pt, else its actor.pt (reference/ ships actor exports only)
+            ckpt = checkpoint_path(run)
+        except FileNotFoundError as err:
+            parser.error(str(err))
         rows.append((str(run), failure_modes(ckpt, args.level, args.episodes)))
     print(f"{args.level} density, the first {args.episodes} evaluation seeds, deterministic policy:\n")
     print(format_table(rows))

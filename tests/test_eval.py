@@ -372,6 +372,13 @@ def test_failure_modes_recipe_tells_the_dead_end_from_a_merge(tmp_path, capsys):
         modes.main([str(tmp_path / "nothing")])
 
 
+def test_failure_modes_reads_a_reference_directory_of_an_actor_export():
+    """reference/ ships actor.pt only: the README's failure_modes command must run on it."""
+    modes = _load_recipe("failure_modes")
+    (name, row), = modes.main([str(ROOT / "reference" / "v1" / "dsmop" / "seed0"), "--episodes", "1", "--level", "low"])
+    assert row["episodes"] == 1 and sum(row["rates"].values()) == pytest.approx(1.0)
+
+
 def _write_run(directory, algo, seed, rewards, crashes=None, extra_lines=()):
     directory.mkdir(parents=True)
     with (directory / "metrics.jsonl").open("w") as f:
