@@ -53,6 +53,9 @@ def validate(cfg: DictConfig) -> dict:
     if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["entropy_coef"]:
         raise ConfigError("updater.entropy_coef applies to NCR-PG only: algo=dsmop_no_dsrmopo takes a plain "
                           "natural-gradient step (NaturalGradientUpdater) without an entropy term; set it to 0")
+    if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["rectify_max_kl"] is not None:
+        raise ConfigError("updater.rectify_max_kl applies to the rectification step (Eq. 10), which "
+                          "algo=dsmop_no_dsrmopo does not take; set it to null")
     return c
 
 

@@ -132,6 +132,7 @@ def test_the_shipped_configs_pass(name):
     ("merge_dsmop", "logger.backend=mlflow", "logger.backend must be one of"),
     ("merge_dsmop", "updater.fisher=exact", r"updater.fisher must be one of \['score', 'kl'\]"),
     ("merge_dsmop", "updater.entropy_coef=-0.1", "updater.entropy_coef must be a finite number >= 0"),
+    ("merge_dsmop", "updater.rectify_max_kl=0", "updater.rectify_max_kl must be a finite number > 0"),
     ("merge_dsmop", "constraint.window=0", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.window=2.5", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.z=-1", "constraint.z must be a finite number >= 0"),
@@ -200,3 +201,10 @@ def test_entropy_coef_is_refused_where_no_updater_reads_it():
         validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.entropy_coef=0.01"])
     validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.entropy_coef=0"])
     validate("merge_dsmop", ["updater.entropy_coef=0.01"])
+
+
+def test_rectify_max_kl_is_refused_where_nothing_rectifies():
+    with pytest.raises(ConfigError, match="updater.rectify_max_kl applies to the rectification step"):
+        validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.rectify_max_kl=0.03"])
+    validate("merge_dsmop", ["algo=dsmop_no_dsrmopo"])
+    validate("merge_dsmop", ["updater.rectify_max_kl=0.03"])

@@ -184,6 +184,39 @@ def test_rectification_step_is_natural_cost_descent_and_lowers_cost_surrogate():
     assert updater.state_dict()["num_rectified"] == 1
 
 
+def test_rectify_max_kl_bounds_only_the_rectification_step():
+    """Eq. 10's own step size: the rectification is the same natural cost descent, scaled so the
+    quadratic KL model equals rectify_max_kl (so sqrt(4) = 2x the max_kl step when both are
+    accepted in full), with the measured KL under that bound; the NCR-PG step is untouched."""
+    damping = 0.01
+    batch = _batch(_linear_actor(seed=2), seed=3)
+    steps, infos = {}, {}
+    for name, bound in (("same", None), ("wide", 0.02)):
+        actor = _linear_actor(seed=2)
+        before = _params(actor)
+        old = _dist(actor, batch)
+        updater = NCRPGUpdater(actor, max_kl=0.005, rectify_max_kl=bound, cg_damping=damping, cg_iters=60,
+                               normalize_advantage=False)
+        infos[name] = updater(batch.clone(), rectify=0)
+        steps[name] = _params(actor) - before
+        assert bool(infos[name]["accepted"]) and int(infos[name]["branch"]) == 1
+        assert 0 < _mean_kl(old, actor, batch) <= (0.005 if bound is None else bound)
+    J, F = _linear_softmax_reference(_linear_actor(seed=2), batch, damping)
+    _assert_parallel(steps["wide"], -torch.linalg.solve(F, (batch["advantage"][:, 3].double() @ J) / len(J)))
+    full = [float(infos[n]["step_size"]) for n in ("same", "wide")]
+    assert full[1] == pytest.approx(2 * full[0], rel=1e-6)
+    assert float(infos["wide"]["cost_improvement"][0]) < float(infos["same"]["cost_improvement"][0]) < 0
+    # NCR-PG: bit for bit the step without the argument
+    a, b = _linear_actor(seed=6), _linear_actor(seed=6)
+    ncr = _batch(a, seed=7)
+    info_a = NCRPGUpdater(a, max_kl=0.005)(ncr.clone())
+    info_b = NCRPGUpdater(b, max_kl=0.005, rectify_max_kl=0.05)(ncr.clone())
+    assert torch.equal(_params(a), _params(b)) and float(info_a["kl"]) == float(info_b["kl"]) <= 0.005
+    for bad in (0, -0.1, float("inf"), True, "0.1"):
+        with pytest.raises(ValueError, match="rectify_max_kl must be None or a finite number > 0"):
+            NCRPGUpdater(_linear_actor(), rectify_max_kl=bad)
+
+
 @pytest.mark.parametrize("fisher", ["score", "kl"])
 @pytest.mark.parametrize("actor_kind", ["categorical", "gaussian"])
 @pytest.mark.parametrize("rectify", [None, 0])

@@ -27,8 +27,10 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
       backtracking line search accepting only a measured mean ``KL(pi_old || pi_new) <= max_kl`` with
       a larger ``sum_i lambda*_i xi_i f_i``.
     - ``rectify=j`` (constraint ``cost_heads[j]`` is the most violated one) -> Eq. 10:
-      natural-gradient step ``-beta F^+ grad E[ratio * A_cost_j]`` under the same KL bound and line
-      search (accepted only if that cost surrogate decreases).
+      natural-gradient step ``-beta F^+ grad E[ratio * A_cost_j]`` with ``beta`` making the quadratic
+      KL model equal ``rectify_max_kl`` (Eq. 10's step size eta, which the paper gives no value;
+      default ``max_kl``, the same bound as NCR-PG) and the line search under that bound (accepted
+      only if that cost surrogate decreases).
 
     Entropy regularisation (``entropy_coef = beta > 0``; a deviation from the paper, whose default
     ``0`` is Eq. 6-10 as written): every objective of a branch is replaced by itself plus ``beta H``,
@@ -54,6 +56,7 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
             Fisher spectrum (the preconditioner) and ``psi2`` against the gradients (the pull to
             ``v0``, the xi-weighted mean objective gradient). The paper gives no values.
         max_kl: ``eps0`` of Eq. 3.
+        rectify_max_kl: the KL bound of the rectification step (Eq. 10); ``None`` (default): ``max_kl``.
         cg_iters, cg_tol, cg_damping: CG per solve on ``M``; ``F`` is damped, ``F + cg_damping I``
             (needed when ``psi2 = 0``).
         fisher: ``"score"`` (Eq. 5 on the batch's actions) or ``"kl"`` (Hessian of the KL, i.e. the
@@ -123,6 +126,7 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         objective_heads: Sequence[int] = (0, 1, 2),
         cost_heads: Sequence[int] = (3,),
         entropy_coef: float = 0.0,
+        rectify_max_kl: float | None = None,
         **trust_region,
     ):
         # max_kl, cg_*, fisher, line_search_*, accept_ratio, normalize_advantage: TrustRegionUpdaterBase
@@ -149,6 +153,11 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
                 or not math.isfinite(entropy_coef) or entropy_coef < 0:
             raise ValueError(f"entropy_coef must be a finite number >= 0, got {entropy_coef!r}")
         self.entropy_coef = float(entropy_coef)
+        if rectify_max_kl is not None and (isinstance(rectify_max_kl, bool)
+                                           or not isinstance(rectify_max_kl, (int, float))
+                                           or not 0 < rectify_max_kl < math.inf):
+            raise ValueError(f"rectify_max_kl must be None or a finite number > 0, got {rectify_max_kl!r}")
+        self.rectify_max_kl = self.max_kl if rectify_max_kl is None else float(rectify_max_kl)
         self.num_rectified = 0
 
     def state_dict(self) -> dict:
@@ -196,7 +205,7 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
                 if self.entropy_coef:
                     head_weights[m + k] = self.entropy_coef
                     grad = grad + self.entropy_coef * entropy_grad
-                self._natural_gradient_ascent(ctx, grad, head_weights, out)
+                self._natural_gradient_ascent(ctx, grad, head_weights, out, self.rectify_max_kl)
                 self.num_rectified += 1
         except _Skip as caught:
             skip = caught

@@ -501,9 +501,11 @@ class TrustRegionUpdaterBase:
             return (ratio * ctx.advantage).mean(0), (ratio * ctx.raw_advantage).mean(0), self._mean_kl(ctx, dist)
 
     def _search_and_apply(
-        self, ctx: _BatchContext, full_step: Tensor, head_weights: Tensor, expected: float, out: dict
+        self, ctx: _BatchContext, full_step: Tensor, head_weights: Tensor, expected: float, out: dict,
+        max_kl: float | None = None,
     ) -> None:
-        """Line search on ``head_weights . (f(w + s) - f(w))`` under ``KL <= eps0``; writes ``w + s`` if accepted."""
+        """Line search on ``head_weights . (f(w + s) - f(w))`` under ``KL <= max_kl`` (default
+        ``eps0``); writes ``w + s`` if accepted."""
 
         def evaluate(step: Tensor) -> tuple[Tensor, Tensor]:
             surrogate, raw, kl = self._evaluate(ctx, step)
@@ -513,7 +515,7 @@ class TrustRegionUpdaterBase:
         result = backtracking_line_search(
             evaluate,
             full_step,
-            self.max_kl,
+            self.max_kl if max_kl is None else max_kl,
             expected_improvement=expected,
             accept_ratio=self.accept_ratio,
             decay=self.line_search_decay,
@@ -530,15 +532,18 @@ class TrustRegionUpdaterBase:
         out["target_improvement"] = result.improvement
         out["head_improvement"] = ctx.last_surrogate[1] - ctx.raw_surrogate0
 
-    def _natural_gradient_ascent(self, ctx: _BatchContext, grad: Tensor, head_weights: Tensor, out: dict) -> None:
-        """Eq. 10 / NPG: step ``beta F^+ grad`` scaled to ``eps0`` (ascends ``grad``), then the line search."""
+    def _natural_gradient_ascent(self, ctx: _BatchContext, grad: Tensor, head_weights: Tensor, out: dict,
+                                 max_kl: float | None = None) -> None:
+        """Eq. 10 / NPG: step ``beta F^+ grad`` scaled to ``max_kl`` (default ``eps0``; ascends
+        ``grad``), then the line search under the same bound."""
         if not bool(grad.abs().max() > 0):
             raise _Skip(SkipReason.ZERO_GRADIENT)
-        step = natural_gradient_step(grad, ctx.mvp, self.max_kl, self.cg_iters, self.cg_tol)
+        max_kl = self.max_kl if max_kl is None else max_kl
+        step = natural_gradient_step(grad, ctx.mvp, max_kl, self.cg_iters, self.cg_tol)
         out["cg_residual"] = step.cg_residual
         out["cg_iterations"] = step.cg_iterations
         self._check_step(step, out)
-        self._search_and_apply(ctx, step.step, head_weights, float(grad @ step.step), out)
+        self._search_and_apply(ctx, step.step, head_weights, float(grad @ step.step), out, max_kl)
 
     def _scaled_step(self, ctx: _BatchContext, direction: Tensor, out: dict):
         """Scales a precomputed direction to ``eps0`` (Eq. 3); one Fisher product."""

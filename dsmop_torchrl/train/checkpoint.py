@@ -42,6 +42,7 @@ KEYS_ADDED_LATER: dict[str, Any] = {
     "constraint.window": 1,  # issue 11: the single-batch check
     "constraint.z": 0.0,
     "updater.entropy_coef": 0.0,  # issue 11: no entropy term
+    "updater.rectify_max_kl": None,  # issue 11: rectification under max_kl
     "overwrite": False,
     "collector.envs_per_worker": 1,  # issue 12: one episode per worker (a batched env of one is the same data)
 }

@@ -160,6 +160,7 @@ RANGES: dict[str, Range] = {
     "updater.line_search_steps": _COUNT,
     "updater.scalarized_cost_weight": _NON_NEGATIVE,
     "updater.entropy_coef": _NON_NEGATIVE,
+    "updater.rectify_max_kl": _float(0, open_low=True, none_ok=True),
     "trpo.max_kl": _POSITIVE,
     "trpo.cg_iters": _COUNT,
     "trpo.cg_damping": _NON_NEGATIVE,

@@ -31,6 +31,9 @@ jepa:
 
 updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq. 10)
   max_kl: 0.01               # eps0 of Eq. 3 (TRPO's usual bound)
+  # the KL bound of the rectification step (Eq. 10's eta; the paper gives no value).  null: max_kl.
+  # dsmop_no_dsrmopo has no rectification and refuses a value.
+  rectify_max_kl: null
   psi1: 1.0
   psi2: 0.1                  # pull towards the consensus gradient v0
   cg_iters: 10
