@@ -1,11 +1,12 @@
 # Issue 11 at the default budget: DSMOP-Drive with today's defaults (250 epochs x 2048 frames, the
-# paper's budget), seeds 0, 1, 2, evaluated 400 x 3.  Seed 0 is the single run of the same config,
-# outputs/v1/dsmop_e250/seed0, imported (trial.json `imported_from`).  Compare with the 100-epoch
-# study, recipes/grids/issue11_v1_e100.yaml (docs/results.md).
+# paper's budget), seeds 0, 1, 2, evaluated 400 x 3, collected with 8 episodes per worker (issue 12's
+# batched env; outputs/v1/dsmop_e250/seed0 is the same seed with the default 1, the learning check).
+# Seed 0 is the single run of the same config, outputs/v1/dsmop_e250_envs8/seed0, imported
+# (trial.json `imported_from`).  docs/results.md has the table.
 name: issue11_v1_e250
 table: 1
 methods:
-  DSMOP-Drive: {recipe: merge_dsmop, overrides: [algo=dsmop]}
+  DSMOP-Drive: {recipe: merge_dsmop, overrides: [algo=dsmop, collector.envs_per_worker=8]}
 seeds: [0, 1, 2]
 overrides: [epochs=250, logger.backend=none, logger.video=false]
 trial: {num_cpus: 1, collector_workers: 1}
