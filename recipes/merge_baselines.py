@@ -98,8 +98,7 @@ def build(c: dict, obs_shape, action_spec) -> dict:
     obs_shape = tuple(obs_shape)
     actor_kwargs = dict(obs_shape=obs_shape, action_spec=action_spec, hidden=tuple(m["actor_hidden"]))
     actor = make_actor(**actor_kwargs)
-    con = c["constraint"]
-    check = ConstraintCheck(cost_limits=con["cost_limit"], tolerance=con["tolerance"], window=con["window"], z=con["z"])
+    check = ConstraintCheck.from_config(c["constraint"])
     k = check.num_constraints
     lagrange = LagrangeMultiplier(c["constraint"]["cost_limit"], **c["lagrangian"]) if algo.endswith("_lag") else None
     if algo in ("sac", "sac_lag"):

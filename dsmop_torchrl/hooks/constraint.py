@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -170,6 +170,13 @@ class ConstraintCheck(TrainerHookBase):
         self.history: deque[ConstraintReport] = deque(maxlen=history)
         self._finished_steps = 0.0  # sum of finished episode lengths, for the fallback horizon
         self._finished_count = 0
+
+    @classmethod
+    def from_config(cls, constraint: Mapping[str, Any]) -> "ConstraintCheck":
+        """The check of a recipe config's ``constraint`` section (``cost_limit``, ``tolerance``,
+        ``window``, ``z``): the one place every method's check is built from."""
+        return cls(cost_limits=constraint["cost_limit"], tolerance=constraint["tolerance"],
+                   window=constraint["window"], z=constraint["z"])
 
     @property
     def num_constraints(self) -> int:

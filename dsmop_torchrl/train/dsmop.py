@@ -179,7 +179,7 @@ class DSMOPAgent:
         else:
             updater = NCRPGUpdater(actor, xi=r["xi"], psi1=u["psi1"], psi2=u["psi2"], entropy_coef=u["entropy_coef"],
                                    rectify_max_kl=u["rectify_max_kl"], **common)
-        check = ConstraintCheck(cost_limits=k["cost_limit"], tolerance=k["tolerance"], window=k["window"], z=k["z"])
+        check = ConstraintCheck.from_config(k)
         return cls(actor, value_loss, jepa_loss, updater, check, head_rewards=heads, lr=cr["lr"], k_v=cr["k_v"],
                    minibatch=cr["minibatch"], max_grad_norm=cr["max_grad_norm"], target_keep=cr["target_keep"],
                    jepa_tau=c["jepa"]["tau"], xi=r["xi"], scalarized_cost_weight=u["scalarized_cost_weight"])
