@@ -20,9 +20,12 @@ medium, ``env.config`` as the recipes compose them), the same frames and the sam
   ``MultiSyncCollector`` with two worker processes), no evaluation, no logger backend, no video, no
   progress bar. Timed: the sum of the epochs' ``time/collect_s + time/update_s`` in the run's
   ``metrics.jsonl`` (the epoch loop: collection, update, weight sync; not the checkpoint or the log).
-- **our PPO / DSMOP-Drive, batched env**: the same runs with ``collector.envs_per_worker=
-  --envs-per-worker`` (default 8): each worker steps that many episodes of the native
-  ``MergeRampBatchEnv`` together, one policy call per step (``--envs-per-worker 0`` skips these rows).
+  The recipes' default ``collector.envs_per_worker=auto`` steps 256-step episode slots of the
+  native ``MergeRampBatchEnv`` together in each worker, one policy call per step (2048 frames: 8
+  episodes on 1 worker, 4 on 2).
+- **our PPO / DSMOP-Drive, --envs-per-worker**: the same runs with ``collector.envs_per_worker=
+  --envs-per-worker`` (default 1: one episode per worker, the GymEnv path's data and the default
+  until 2026-12-17; ``--envs-per-worker 0`` skips these rows).
 
 Every measured run is a fresh subprocess of this script (no warm caches or threads shared between
 methods; a crash costs one row, not the benchmark) with ``OMP_NUM_THREADS=1`` and
@@ -56,8 +59,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES_PER_EPOCH = 2048  # our recipes' collector.frames_per_epoch, SB3's rollout (n_steps * envs)
 SIM, SB3, OURS_PPO, OURS_DSMOP = "raw simulator", "SB3 PPO", "our PPO", "our DSMOP-Drive"
-#: our recipes with ``collector.envs_per_worker=--envs-per-worker`` (the batched native env)
-OURS_PPO_VEC, OURS_DSMOP_VEC = "our PPO, batched env", "our DSMOP-Drive, batched env"
+#: our recipes with ``collector.envs_per_worker=--envs-per-worker`` (the other rows: the default, auto)
+OURS_PPO_VEC, OURS_DSMOP_VEC = "our PPO, --envs-per-worker", "our DSMOP-Drive, --envs-per-worker"
 METHODS = (SIM, SB3, OURS_PPO, OURS_DSMOP, OURS_PPO_VEC, OURS_DSMOP_VEC)
 RECIPES = {OURS_PPO: ("merge_baselines", ["algo=ppo"]), OURS_DSMOP: ("merge_dsmop", []),
            OURS_PPO_VEC: ("merge_baselines", ["algo=ppo"]), OURS_DSMOP_VEC: ("merge_dsmop", [])}
@@ -98,7 +101,7 @@ def summarize(runs: list[dict], cores: list[int]) -> dict:
             values = [v for v in values if v is not None]
             fps[m][n] = statistics.median(values) if values else None
     pairs = [(OURS_PPO, SB3), (OURS_DSMOP, SB3), (OURS_DSMOP, OURS_PPO), (OURS_PPO_VEC, SB3), (OURS_DSMOP_VEC, SB3),
-             (OURS_PPO_VEC, OURS_PPO), (OURS_DSMOP_VEC, OURS_DSMOP)]
+             (OURS_PPO, OURS_PPO_VEC), (OURS_DSMOP, OURS_DSMOP_VEC)]  # the default against --envs-per-worker
     pairs += [(m, SIM) for m in (SB3, OURS_PPO, OURS_DSMOP, OURS_PPO_VEC, OURS_DSMOP_VEC)]
     ratios = {}
     for a, b in pairs:
@@ -242,9 +245,9 @@ def worker_sb3(spec: dict) -> dict:
             "net_arch": str(model.policy.net_arch)}
 
 
-def recipe_overrides(method: str, frames: int, cores: int, output_dir: str, envs_per_worker: int = 8) -> list[str]:
+def recipe_overrides(method: str, frames: int, cores: int, output_dir: str, envs_per_worker: int = 1) -> list[str]:
     """The Hydra overrides of a measured run of one of our recipes (``envs_per_worker`` for the
-    batched-env rows; the others run the recipes' default)."""
+    ``--envs-per-worker`` rows; the others run the recipes' default, ``auto``)."""
     batched = [f"collector.envs_per_worker={envs_per_worker}"] if method in BATCHED else []
     return [*RECIPES[method][1], f"epochs={frames // FRAMES_PER_EPOCH}",
             f"collector.frames_per_epoch={FRAMES_PER_EPOCH}", f"collector.workers={cores}", *batched, "eval.run=false",
@@ -374,8 +377,9 @@ def main() -> None:
     parser.add_argument("--sim-steps", type=int, default=None,
                         help="raw simulator steps per process (default: --frames)")
     parser.add_argument("--sb3-batch", type=int, default=256, help="SB3 PPO minibatch (SB3's default is 64)")
-    parser.add_argument("--envs-per-worker", type=int, default=8,
-                        help="collector.envs_per_worker of the batched-env rows (0: skip those rows)")
+    parser.add_argument("--envs-per-worker", type=int, default=1,
+                        help="collector.envs_per_worker of the '--envs-per-worker' rows (default 1, one episode "
+                             "per worker; 0: skip those rows)")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per measured run")
     parser.add_argument("--quick", action="store_true", help=f"smoke run: {FRAMES_PER_EPOCH} frames, 1 core")
     parser.add_argument("--json", type=Path, default=None, help="write the runs and the summary here")
@@ -405,7 +409,8 @@ def main() -> None:
     print(f"env {env_spec['env_id']}, density {env_spec['density']} {env_spec['env_config']['density_range']}; "
           f"{args.frames} frames per method and core setting ({FRAMES_PER_EPOCH} per update), raw simulator "
           f"{args.sim_steps} random-action steps per process; cores {cores}; {args.repeats} repetition(s); "
-          f"SB3 minibatch {args.sb3_batch}; batched-env rows: collector.envs_per_worker={args.envs_per_worker}")
+          f"SB3 minibatch {args.sb3_batch}; default rows: collector.envs_per_worker=auto, "
+          f"'--envs-per-worker' rows: collector.envs_per_worker={args.envs_per_worker}")
     if not have_sb3:
         print(SB3_MISSING)
     methods = [m for m in METHODS if (have_sb3 or m != SB3) and (args.envs_per_worker or m not in BATCHED)]

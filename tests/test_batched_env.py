@@ -11,7 +11,8 @@ from torchrl._utils import seed_generator
 import dsmop_torchrl.envs as envs
 from dsmop_torchrl.envs import make_merge_env
 from dsmop_torchrl.envs.batched import MergeRampBatchEnv
-from dsmop_torchrl.train.config import ConfigError
+from dsmop_torchrl.train.checkpoint import check_resume_compatible
+from dsmop_torchrl.train.config import AUTO_SLOT_STEPS, ConfigError, resolve_envs_per_worker
 from recipe_helpers import assert_same_metrics, metrics, recipe_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,7 +104,7 @@ def _load_recipe(name):
 
 @pytest.mark.parametrize("recipe,algo", [("merge_dsmop", "dsmop"), ("merge_baselines", "sac_lag")])
 def test_training_on_one_slot_is_training_on_the_gym_path(recipe, algo, tmp_path, monkeypatch):
-    """``collector.envs_per_worker=1`` (the default) trains on the same data as the GymEnv path:
+    """``collector.envs_per_worker=1`` trains on the same data as the GymEnv path:
     every logged metric of 2 epochs is equal (the SAC case covers the replay buffer's flattening)."""
     module = _load_recipe(recipe)
     runs = []
@@ -112,7 +113,7 @@ def test_training_on_one_slot_is_training_on_the_gym_path(recipe, algo, tmp_path
             gym_path = envs.make_merge_env
             monkeypatch.setattr(envs, "make_merge_env", lambda *a, num_envs=None, **k: gym_path(*a, **k))
         cfg = recipe_config(recipe, algo, ["epochs=2", "collector.frames_per_epoch=256", "collector.workers=1",
-                                           "eval.run=false", "logger.backend=none", "logger.video=false",
+                                           "collector.envs_per_worker=1", "eval.run=false", "logger.backend=none", "logger.video=false",
                                            "progress=false", f"output_dir={tmp_path / path}"])
         module.train(OmegaConf.create(cfg))
         runs.append(metrics(tmp_path / path))
@@ -159,3 +160,55 @@ def test_envs_per_worker_config_checks():
     with pytest.raises(ConfigError, match=r"collector.frames_per_epoch must be a multiple of .* \(12"):
         check(["collector.envs_per_worker=3", "collector.workers=2", "collector.frames_per_epoch=2048"])
     check(["collector.envs_per_worker=8", "collector.workers=2"])
+
+
+def _auto_by_brute_force(frames: int, workers: int) -> int:
+    """The definition: the largest N whose slots run >= AUTO_SLOT_STEPS steps and split the epoch evenly."""
+    fits = [n for n in range(1, frames + 1)
+            if frames >= workers * n * AUTO_SLOT_STEPS and frames % (2 * workers * n) == 0]
+    return max(fits, default=1)
+
+
+@pytest.mark.parametrize("frames", [2, 128, 256, 510, 512, 1000, 2048, 3000, 4096, 6144, 8192])
+@pytest.mark.parametrize("workers", [1, 2, 3, 5, 8, 16])
+def test_auto_envs_per_worker_keeps_256_steps_per_slot(frames, workers):
+    n = resolve_envs_per_worker({"workers": workers, "envs_per_worker": "auto", "frames_per_epoch": frames})
+    assert n == _auto_by_brute_force(frames, workers)
+    if n > 1:
+        assert frames // (workers * n) >= AUTO_SLOT_STEPS and frames % (2 * workers * n) == 0
+
+
+def test_auto_envs_per_worker_on_the_default_epoch():
+    resolve = lambda w: resolve_envs_per_worker({"workers": w, "envs_per_worker": "auto", "frames_per_epoch": 2048})
+    assert [resolve(w) for w in (1, 2, 4, 8, 16)] == [8, 4, 2, 1, 1]  # 8 slots of 256 steps up to 8 workers
+    assert resolve_envs_per_worker({"workers": 2, "envs_per_worker": 3, "frames_per_epoch": 2048}) == 3
+
+
+@pytest.mark.parametrize("bad", ["two", 0, -1, 1.5, True, None])
+def test_bad_envs_per_worker_names_the_key(bad):
+    with pytest.raises(ConfigError, match="collector.envs_per_worker must be"):
+        resolve_envs_per_worker({"workers": 1, "envs_per_worker": bad, "frames_per_epoch": 2048})
+
+
+def test_a_run_logs_what_auto_resolved_to(tmp_path):
+    """512 frames on one worker: auto is 2 slots of 256 steps, the batch is [2, 256], and the epoch's
+    metrics say so."""
+    module = _load_recipe("merge_dsmop")
+    cfg = recipe_config("merge_dsmop", "dsmop", ["epochs=1", "collector.frames_per_epoch=512", "collector.workers=1",
+                                                 "eval.run=false", "logger.backend=none", "logger.video=false",
+                                                 "progress=false", f"output_dir={tmp_path}"])
+    assert cfg["collector"]["envs_per_worker"] == "auto"  # the default
+    module.train(OmegaConf.create(cfg))
+    (row,) = metrics(tmp_path)
+    assert row["collector/workers"] == 1 and row["collector/envs_per_worker"] == 2
+
+
+def test_resume_keeps_auto_and_refuses_a_change_to_or_from_it():
+    """``auto`` is a setting like a count: a checkpoint trained with it resumes with it (the resolved N
+    follows ``collector.workers``, which may change on resume); one from before it existed (absent:
+    one episode per worker) or with a count is refused with ``auto``, naming the key."""
+    saved = {"collector": {"workers": 2, "envs_per_worker": "auto", "frames_per_epoch": 2048}}
+    check_resume_compatible(saved, {"collector": {**saved["collector"], "workers": 1}})
+    for before in ({"workers": 2, "frames_per_epoch": 2048}, {**saved["collector"], "envs_per_worker": 8}):
+        with pytest.raises(ValueError, match="collector.envs_per_worker"):
+            check_resume_compatible({"collector": before}, saved)

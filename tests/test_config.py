@@ -14,7 +14,8 @@ CONFIG_DIR = ROOT / "recipes" / "config"
 RECIPES = {"merge_dsmop": "dsmop", "merge_baselines": "ppo"}
 #: settings whose checks live elsewhere: the run directory (train/outputs.py), the env id
 #: (dsmop_torchrl.envs), the free-form env config (the env's own checks), "auto" worker counts
-CHECKED_ELSEWHERE = ("output_dir", "resume", "overwrite", "env.", "collector.workers", "eval.workers")
+CHECKED_ELSEWHERE = ("output_dir", "resume", "overwrite", "env.", "collector.workers", "eval.workers",
+                     "collector.envs_per_worker")
 
 
 def load_recipe(name):

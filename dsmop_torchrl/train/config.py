@@ -127,7 +127,6 @@ RANGES: dict[str, Range] = {
     "reward.flow_scale": _POSITIVE,
     "reward.crash_penalty": _NON_NEGATIVE,
     "collector.frames_per_epoch": _int(2),
-    "collector.envs_per_worker": _COUNT,
     "collector.backend": Range("choice", choices=("local", "ray")),  # ray: TorchRL's RayCollector (loop.py)
     # model
     "model.actor_hidden": _HIDDEN,
@@ -287,6 +286,34 @@ def resolve_workers(value, key: str = "collector.workers") -> int:
     return value
 
 
+#: the episode slot length ``collector.envs_per_worker=auto`` keeps: every slot (one of the N episodes a
+#: worker steps together) runs at least this many steps per epoch. benchmarks/envs_per_worker.py measured
+#: the batch's episode statistics (J included) unbiased at 256 steps per slot and J about 0.13 too high
+#: at 128 (docs/performance.md); the 250-epoch learning check ran at 256 (docs/results.md)
+AUTO_SLOT_STEPS = 256
+
+
+def resolve_envs_per_worker(collector: Mapping) -> int:
+    """``collector.envs_per_worker`` as a count. ``"auto"``: the largest N >= 1 whose episode slots keep
+    :data:`AUTO_SLOT_STEPS` steps per epoch (``frames_per_epoch >= workers x N x 256``) and split the
+    epoch evenly (``frames_per_epoch`` a multiple of ``2 x workers x N``); so the epoch has about
+    ``frames_per_epoch / 256`` slots of 256 steps whatever ``collector.workers`` resolves to (2048
+    frames: N = 8 on 1 worker, 4 on 2, 1 from 8 workers on). An int >= 1 as given."""
+    value = collector.get("envs_per_worker", 1)
+    if value == "auto":
+        workers = resolve_workers(collector.get("workers", "auto"))
+        frames = collector["frames_per_epoch"]
+        n = max(1, frames // (workers * AUTO_SLOT_STEPS))
+        while n > 1 and frames % (2 * workers * n):
+            n -= 1
+        return n
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"collector.envs_per_worker must be 'auto' or an integer >= 1, got {value!r}")
+    if value < 1:
+        raise ConfigError(f"collector.envs_per_worker must be >= 1, got {value}")
+    return value
+
+
 def check_ray_collector(collector: Mapping, workers: int) -> None:
     """``collector.backend=ray``: Ray installed, ``collector.ray_address`` null or an address, and
     ``frames_per_epoch`` a multiple of the workers (the RayCollector splits a batch evenly)."""
@@ -392,7 +419,7 @@ def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> 
     workers = resolve_workers(c["collector"]["workers"])
     if c["collector"]["frames_per_epoch"] < 2 * workers:
         raise ConfigError(f"collector.frames_per_epoch must be >= 2 per worker ({workers} workers)")
-    envs = c["collector"]["envs_per_worker"]
+    envs = resolve_envs_per_worker(c["collector"])
     if envs > 1 and c["collector"]["frames_per_epoch"] % (2 * workers * envs):
         raise ConfigError(f"collector.frames_per_epoch must be a multiple of 2 x collector.workers x "
                           f"collector.envs_per_worker ({2 * workers * envs}: at least 2 steps of every episode slot), "

@@ -34,7 +34,7 @@ from dsmop_torchrl.checkpoint import (
     ACTOR_FORMAT, ACTOR_NAME, CHECKPOINT_NAME, load_checkpoint, save_run_checkpoint, set_rng_state,
 )
 from dsmop_torchrl.train.checkpoint import check_resume_compatible
-from dsmop_torchrl.train.config import ConfigError, resolve_workers
+from dsmop_torchrl.train.config import ConfigError, resolve_envs_per_worker, resolve_workers
 from dsmop_torchrl.train.outputs import prepare_output_dir, resolve_output_dir
 from dsmop_torchrl.train.metrics import episode_metrics
 from dsmop_torchrl.train.run_logger import RunLogger
@@ -74,11 +74,12 @@ def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tu
 def env_factory(c: dict):
     """``(make_env, observation shape, action spec)``: a picklable env constructor and the specs of
     one episode. The env is the native ``MergeRampBatchEnv`` with ``collector.envs_per_worker``
-    episodes (batch ``[envs_per_worker]``; one gives the data of ``make_merge_env``'s GymEnv path)."""
+    episodes (batch ``[N]``, N as :func:`resolve_envs_per_worker` resolves it; one gives the data of
+    ``make_merge_env``'s GymEnv path)."""
     from dsmop_torchrl.envs import env_id_of_config, make_merge_env
 
     make_env = functools.partial(make_merge_env, c["env"]["density"], config=c["env"]["config"], reward=c["reward"],
-                                 env_id=env_id_of_config(c), num_envs=c["collector"]["envs_per_worker"])
+                                 env_id=env_id_of_config(c), num_envs=resolve_envs_per_worker(c["collector"]))
     proto = make_env()
     obs_shape, action_spec = proto.observation_spec_unbatched["observation"].shape, proto.action_spec_unbatched
     proto.close()
@@ -370,6 +371,9 @@ class TrainingRun:
         self.ckpt_path = out / CHECKPOINT_NAME
         self.stop = StopSignal()
         self._times = (0.0, 0.0)
+        # what "auto" resolved to on this machine (both may differ after a resume elsewhere)
+        self._layout = {"collector/workers": resolve_workers(c["collector"]["workers"]),
+                        "collector/envs_per_worker": resolve_envs_per_worker(c["collector"])}
 
     def __enter__(self) -> "TrainingRun":
         self.stop.__enter__()
@@ -402,9 +406,10 @@ class TrainingRun:
             yield epoch, batch
 
     def epoch_metrics(self, batch, crash_penalty: float = 0.0) -> dict[str, Any]:
-        """``epoch``, ``frames``, ``algo``, ``seed`` and the batch's ``train/*`` episode metrics."""
+        """``epoch``, ``frames``, ``algo``, ``seed``, the resolved ``collector/workers`` and
+        ``collector/envs_per_worker``, and the batch's ``train/*`` episode metrics."""
         c = self.c
-        return {"epoch": self._current, "frames": self.frames, "algo": c["algo"], "seed": c["seed"],
+        return {"epoch": self._current, "frames": self.frames, "algo": c["algo"], "seed": c["seed"], **self._layout,
                 **episode_metrics(batch, crash_penalty=crash_penalty)}
 
     def end_epoch(self, metrics: dict[str, Any]) -> None:

@@ -8,5 +8,5 @@ methods:
   DSMOP-Drive (heads absorbing): {recipe: merge_dsmop, overrides: [algo=dsmop, critic.head_rewards=absorbing,
                                                                    "critic.reward_scale=[1.0,1.0,1.0,1.0]"]}
 seeds: [0, 1, 2]
-overrides: [epochs=100, logger.backend=none, logger.video=false]
+overrides: [epochs=100, collector.envs_per_worker=1, logger.backend=none, logger.video=false]  # envs_per_worker: the default then
 trial: {num_cpus: 1, collector_workers: 1}

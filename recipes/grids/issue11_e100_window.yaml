@@ -6,5 +6,5 @@ table: null
 methods:
   DSMOP-Drive (absorbing, window 5, z 1): {recipe: merge_dsmop, overrides: [algo=dsmop, constraint.window=5, constraint.z=1.0]}
 seeds: [0, 1, 2]
-overrides: [epochs=100, logger.backend=none, logger.video=false]
+overrides: [epochs=100, collector.envs_per_worker=1, logger.backend=none, logger.video=false]  # envs_per_worker: the default then
 trial: {num_cpus: 1, collector_workers: 1}

@@ -10,5 +10,5 @@ methods:
   w/o DC-JEPA: {recipe: merge_dsmop, overrides: [algo=dsmop_no_jepa]}
   w/o DSR-MOPO: {recipe: merge_dsmop, overrides: [algo=dsmop_no_dsrmopo]}
 seeds: [0, 1, 2]
-overrides: [epochs=100, logger.backend=none, logger.video=false]
+overrides: [epochs=100, collector.envs_per_worker=1, logger.backend=none, logger.video=false]  # envs_per_worker: the default then
 trial: {num_cpus: 1, collector_workers: 1}
