@@ -246,6 +246,23 @@ def export_actor(checkpoint: str | os.PathLike | Mapping[str, Any], out: str | o
     return save_checkpoint(out, actor_export(ckpt), fmt=ACTOR_FORMAT)
 
 
+def refresh_actor_export(ckpt: Mapping[str, Any], path: str | os.PathLike) -> bool:
+    """Re-export ``path`` from the loaded training checkpoint ``ckpt`` unless it already is that
+    checkpoint's export (its ``source_sha256`` is ``ckpt``'s ``sha256``). A run writes its checkpoint,
+    then its ``actor.pt``: a kill between the two writes leaves the previous epoch's actor beside the
+    new checkpoint, and a missing or unreadable ``actor.pt`` is no export at all. Returns whether it
+    wrote."""
+    path = Path(path)
+    try:
+        current = load_checkpoint(path)
+        if current.get("format") == ACTOR_FORMAT and current.get("source_sha256") == ckpt["sha256"]:
+            return False
+    except (FileNotFoundError, ValueError):  # CheckpointError is a ValueError
+        pass
+    save_checkpoint(path, actor_export(ckpt), fmt=ACTOR_FORMAT)
+    return True
+
+
 # ----------------------------------------------------------------------------------------- reading
 def _safe_classes() -> list:
     """Classes a weights-only load may meet in actor_kwargs: the torch.nn activations."""

@@ -115,6 +115,28 @@ def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
     assert [r["epoch"] for r in metrics(out)] == list(range(done + 1))
 
 
+def test_resume_re_exports_a_stale_actor(tmp_path):
+    """A kill between the checkpoint's write and actor.pt's leaves the previous epoch's actor beside the
+    new checkpoint: resume re-exports it from the checkpoint (and leaves a current one alone)."""
+    from dsmop_torchrl.checkpoint import ACTOR_FORMAT, load_checkpoint, refresh_actor_export, save_checkpoint
+
+    out = tmp_path / "run"
+    run([*TINY, "epochs=1", f"output_dir={out}"])
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    assert not refresh_actor_export(ckpt, out / "actor.pt")  # the run's own export is current
+    stale = load_checkpoint(out / "actor.pt")
+    stale["source_sha256"], stale["epoch"] = "0" * 64, -1  # what an older checkpoint's export looks like
+    save_checkpoint(out / "actor.pt", stale, fmt=ACTOR_FORMAT)
+    proc = run([*TINY, "epochs=1", f"output_dir={out}", f"resume={out}"])
+    assert "re-exported" in proc.stderr
+    actor = load_checkpoint(out / "actor.pt")
+    assert actor["source_sha256"] == ckpt["sha256"] and actor["epoch"] == ckpt["epoch"] == 0
+    (out / "actor.pt").unlink()
+    assert refresh_actor_export(ckpt, out / "actor.pt") and (out / "actor.pt").is_file()
+    proc = run([*TINY, "epochs=1", f"output_dir={out}", f"resume={out}"])
+    assert "re-exported" not in proc.stderr
+
+
 @pytest.mark.parametrize("args, message", [
     (["+bogus=1"], "unknown config key 'bogus'"),
     (["+critic.bogus=1"], "unknown config key 'critic.bogus'"),

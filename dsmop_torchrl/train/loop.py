@@ -31,7 +31,8 @@ from typing import Any
 import torch
 
 from dsmop_torchrl.checkpoint import (
-    ACTOR_FORMAT, ACTOR_NAME, CHECKPOINT_NAME, load_checkpoint, save_run_checkpoint, set_rng_state,
+    ACTOR_FORMAT, ACTOR_NAME, CHECKPOINT_NAME, load_checkpoint, refresh_actor_export, save_run_checkpoint,
+    set_rng_state,
 )
 from dsmop_torchrl.train.checkpoint import check_resume_compatible
 from dsmop_torchrl.train.config import ConfigError, resolve_envs_per_worker, resolve_workers
@@ -68,6 +69,8 @@ def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tu
         sys.exit(2)
     if ckpt is not None:
         print(f"resuming {resume} (epoch {ckpt['epoch']}) in {out}", file=sys.stderr)
+        if refresh_actor_export(ckpt, out / ACTOR_NAME):  # killed between the checkpoint's and the actor's write
+            print(f"re-exported {out / ACTOR_NAME} from the checkpoint (epoch {ckpt['epoch']})", file=sys.stderr)
     return c, out, ckpt
 
 
