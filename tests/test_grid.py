@@ -137,9 +137,12 @@ def test_killed_trial_is_resumed_not_restarted(tmp_path):
     path.write_text(yaml.safe_dump(spec))
     out, run_dir = tmp_path / "kill", tmp_path / "kill" / "PPO-Lag" / "seed0"
     proc = grid([path, "--out", out, "--num-cpus", 1, "--reps", 200])
-    deadline = time.time() + 300
-    while time.time() < deadline and not ((run_dir / "checkpoint.pt").is_file() and len(metrics(run_dir)) >= 3):
+    deadline = time.time() + 600
+    while not ((run_dir / "checkpoint.pt").is_file() and len(metrics(run_dir)) >= 3):
         assert proc.poll() is None, proc.communicate()[1][-3000:]
+        if time.time() > deadline:  # interrupting now would test nothing: say so instead
+            proc.kill()
+            pytest.fail("the trial did not log 3 epochs within 600 s (a loaded machine?)")
         time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
