@@ -83,17 +83,20 @@ ISSUE_11_OPTIONS = ["constraint.window=3", "constraint.z=0.5", "updater.entropy_
                     "critic.head_rewards=absorbing", "critic.reward_scale=[1,1,1,1]"]
 
 
-@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS], ids=["defaults", "window_entropy_absorbing"])
+@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS, ["collector.frames_per_epoch=512"]],
+                         ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, options):
-    """With a constraint window the check's episode buffer is learned state: resume must restore it."""
+    """With a constraint window the check's episode buffer is learned state: resume must restore it.
+    512 frames on one worker: envs_per_worker=auto steps 2 episodes together, and resume keeps them."""
     full, split = tmp_path / "full", tmp_path / "split"
     run([*TINY, *options, "epochs=3", f"output_dir={full}"])
     run([*TINY, *options, "epochs=1", f"output_dir={split}"])
     run([*TINY, *options, "epochs=3", f"output_dir={split}", f"resume={split}"])
     assert [r["epoch"] for r in metrics(split)] == [0, 1, 2]
     assert_same_metrics(metrics(full), metrics(split))
-    if options:
+    if options == ISSUE_11_OPTIONS:
         assert metrics(full)[-1]["constraint/n_episodes"] > metrics(full)[-1]["constraint/n_batch_episodes"]
+    assert metrics(split)[-1]["collector/envs_per_worker"] == (2 if "collector.frames_per_epoch=512" in options else 1)
 
 
 def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
