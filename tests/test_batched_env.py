@@ -190,9 +190,9 @@ def test_bad_envs_per_worker_names_the_key(bad):
         resolve_envs_per_worker({"workers": 1, "envs_per_worker": bad, "frames_per_epoch": 2048})
 
 
-def test_a_run_logs_what_auto_resolved_to(tmp_path):
+def test_a_run_logs_what_auto_resolved_to(tmp_path, capsys):
     """512 frames on one worker: auto is 2 slots of 256 steps, the batch is [2, 256], and the epoch's
-    metrics say so."""
+    metrics say so; slots that long get no note about short slots."""
     module = _load_recipe("merge_dsmop")
     cfg = recipe_config("merge_dsmop", "dsmop", ["epochs=1", "collector.frames_per_epoch=512", "collector.workers=1",
                                                  "eval.run=false", "logger.backend=none", "logger.video=false",
@@ -201,6 +201,7 @@ def test_a_run_logs_what_auto_resolved_to(tmp_path):
     module.train(OmegaConf.create(cfg))
     (row,) = metrics(tmp_path)
     assert row["collector/workers"] == 1 and row["collector/envs_per_worker"] == 2
+    assert "steps per episode slot" not in capsys.readouterr().err
 
 
 def test_resume_keeps_auto_and_refuses_a_change_to_or_from_it():

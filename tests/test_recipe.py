@@ -132,6 +132,7 @@ def test_resume_re_exports_a_stale_actor(tmp_path):
     save_checkpoint(out / "actor.pt", stale, fmt=ACTOR_FORMAT)
     proc = run([*TINY, "epochs=1", f"output_dir={out}", f"resume={out}"])
     assert "re-exported" in proc.stderr
+    assert "note: 128 steps per episode slot" in proc.stderr  # TINY's 128-frame epoch: one short slot
     actor = load_checkpoint(out / "actor.pt")
     assert actor["source_sha256"] == ckpt["sha256"] and actor["epoch"] == ckpt["epoch"] == 0
     (out / "actor.pt").unlink()

@@ -35,7 +35,7 @@ from dsmop_torchrl.checkpoint import (
     set_rng_state,
 )
 from dsmop_torchrl.train.checkpoint import check_resume_compatible
-from dsmop_torchrl.train.config import ConfigError, resolve_envs_per_worker, resolve_workers
+from dsmop_torchrl.train.config import AUTO_SLOT_STEPS, ConfigError, resolve_envs_per_worker, resolve_workers
 from dsmop_torchrl.train.outputs import prepare_output_dir, resolve_output_dir
 from dsmop_torchrl.train.metrics import episode_metrics
 from dsmop_torchrl.train.run_logger import RunLogger
@@ -377,6 +377,12 @@ class TrainingRun:
         # what "auto" resolved to on this machine (both may differ after a resume elsewhere)
         self._layout = {"collector/workers": resolve_workers(c["collector"]["workers"]),
                         "collector/envs_per_worker": resolve_envs_per_worker(c["collector"])}
+        slot = c["collector"]["frames_per_epoch"] // (self._layout["collector/workers"]
+                                                    * self._layout["collector/envs_per_worker"])
+        if slot < AUTO_SLOT_STEPS:  # e.g. 2048 frames on 16 workers: no N can keep the slots long
+            print(f"note: {slot} steps per episode slot and epoch (collector.frames_per_epoch / (workers x "
+                  f"envs_per_worker)), under {AUTO_SLOT_STEPS}: the epoch's finished episodes, and so J, lean "
+                  f"towards short ones (docs/performance.md)", file=sys.stderr)
 
     def __enter__(self) -> "TrainingRun":
         self.stop.__enter__()
