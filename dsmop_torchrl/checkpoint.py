@@ -255,11 +255,11 @@ def refresh_actor_export(ckpt: Mapping[str, Any], path: str | os.PathLike) -> bo
     path = Path(path)
     try:
         current = load_checkpoint(path)
-        if current.get("format") == ACTOR_FORMAT and current.get("source_sha256") == ckpt["sha256"]:
+        if current.get("format") == ACTOR_FORMAT and current.get("source_sha256") == ckpt.get("sha256"):
             return False
     except (FileNotFoundError, ValueError):  # CheckpointError is a ValueError
         pass
-    save_checkpoint(path, actor_export(ckpt), fmt=ACTOR_FORMAT)
+    export_actor(ckpt, path)
     return True
 
 
