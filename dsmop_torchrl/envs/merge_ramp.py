@@ -314,11 +314,22 @@ class MergeRampEnv(MergeEnv):
 
     def step(self, action):
         """AbstractEnv.step, with the pre-step quantities of Eq. 11-14 recorded and info built once."""
+        applied, context = self._begin_step(action)
+        self._simulate(applied)
+        return self._end_step(action, context)
+
+    # step() is _begin_step, the frames, _end_step: the batched simulator (envs/batched_sim) runs the
+    # frames of N episodes together between the same two halves.
+    def _begin_step(self, action) -> tuple:
+        """What ``step`` does before the frames: the pre-step quantities (x, zone, the v0 prohibited
+        action, the vehicles' crash flags), the clock, and the action the frames apply (v1's lane-change
+        lock). Returns ``(applied action, context for _end_step)``."""
         if self.road is None or self.vehicle is None:
             raise RuntimeError("call reset() before step()")
         self._x_prev = float(self.vehicle.position[0])
         self._zone = self.zone()
         by_behaviour = self.config["prohibited_maneuvers"] == "behaviour"
+        lane_before = lat_before = None
         if by_behaviour:
             lane_before, lat_before = self.vehicle.lane_index, self._lateral_offset()
         else:
@@ -326,10 +337,17 @@ class MergeRampEnv(MergeEnv):
         self._vehicles_before = list(self.road.vehicles)
         self._crashed_before = [v.crashed for v in self._vehicles_before]
         self.time += 1 / self.config["policy_frequency"]
-        self._simulate(self._locked_lane_change(action) if self.config["lane_change_lock"] else action)
+        applied = self._locked_lane_change(action) if self.config["lane_change_lock"] else action
+        return applied, (by_behaviour, lane_before, lat_before)
+
+    def _end_step(self, action, context: tuple, obs=None) -> tuple:
+        """What ``step`` does after the frames (v1's prohibited maneuver, observation unless given,
+        info, reward, termination); returns ``step``'s tuple."""
+        by_behaviour, lane_before, lat_before = context
         if by_behaviour:
             self._invalid = self.prohibited_maneuver(self._zone, lane_before, lat_before)
-        obs = self.observation_type.observe()
+        if obs is None:
+            obs = self.observation_type.observe()
         info = self._info(obs, action)
         reward = self._utility(info["rewards"])
         terminated = self._is_terminated()

@@ -50,14 +50,19 @@ def _surely_apart(a, b, dt: float) -> bool:
     than 1 micrometre apart even with ``a``'s projection swept by the relative displacement over
     ``dt``.  Stock then returns (False, False, None) on that axis; its own rounding errors are
     ~1e-13 m, so the margin makes the decision safe.  Rectangles of half sizes (L/2, W/2)."""
-    ax, ay = float(a.position[0]), float(a.position[1])
-    bx, by = float(b.position[0]), float(b.position[1])
-    ca, sa = math.cos(a.heading), math.sin(a.heading)
-    cb, sb = math.cos(b.heading), math.sin(b.heading)
-    la, wa, lb, wb = a.LENGTH / 2, a.WIDTH / 2, b.LENGTH / 2, b.WIDTH / 2
+    return _boxes_surely_apart(float(a.position[0]), float(a.position[1]), a.heading, a.LENGTH, a.WIDTH, a.speed,
+                               float(b.position[0]), float(b.position[1]), b.heading, b.LENGTH, b.WIDTH, b.speed, dt)
+
+
+def _boxes_surely_apart(ax, ay, ha, length_a, width_a, va, bx, by, hb, length_b, width_b, vb, dt: float) -> bool:
+    """:func:`_surely_apart` on the two boxes' values (position, heading, length, width, speed); the
+    batched simulator calls it on its array slots."""
+    ca, sa = math.cos(ha), math.sin(ha)
+    cb, sb = math.cos(hb), math.sin(hb)
+    la, wa, lb, wb = length_a / 2, width_a / 2, length_b / 2, width_b / 2
     # relative displacement of a w.r.t. b over dt
-    rx = (a.speed * ca - b.speed * cb) * dt
-    ry = (a.speed * sa - b.speed * sb) * dt
+    rx = (va * ca - vb * cb) * dt
+    ry = (va * sa - vb * sb) * dt
     for nx, ny in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
         pa = ax * nx + ay * ny
         pb = bx * nx + by * ny
