@@ -22,10 +22,12 @@ medium, ``env.config`` as the recipes compose them), the same frames and the sam
   ``metrics.jsonl`` (the epoch loop: collection, update, weight sync; not the checkpoint or the log).
   The recipes' default ``collector.envs_per_worker=auto`` steps 256-step episode slots of the
   native ``MergeRampBatchEnv`` together in each worker, one policy call per step (2048 frames: 8
-  episodes on 1 worker, 4 on 2).
-- **our PPO / DSMOP-Drive, --envs-per-worker**: the same runs with ``collector.envs_per_worker=
-  --envs-per-worker`` (default 1: one episode per worker, the GymEnv path's data and the default
-  until 2026-12-17; ``--envs-per-worker 0`` skips these rows).
+  episodes on 1 worker, 4 on 2), and their default ``collector.simulator=auto`` simulates them with
+  the batched simulator (``dsmop_torchrl.envs.batched_sim``: the same episodes bit for bit).
+- **our PPO / DSMOP-Drive, --compare**: the same runs with the Hydra overrides ``--compare`` added
+  (default ``collector.simulator=serial``: the episodes stepped one after another, the default until
+  2026-12-17's batched simulator; e.g. ``--compare collector.envs_per_worker=1
+  collector.simulator=serial`` for one episode per worker; ``--compare none`` skips these rows).
 
 Every measured run is a fresh subprocess of this script (no warm caches or threads shared between
 methods; a crash costs one row, not the benchmark) with ``OMP_NUM_THREADS=1`` and
@@ -59,8 +61,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES_PER_EPOCH = 2048  # our recipes' collector.frames_per_epoch, SB3's rollout (n_steps * envs)
 SIM, SB3, OURS_PPO, OURS_DSMOP = "raw simulator", "SB3 PPO", "our PPO", "our DSMOP-Drive"
-#: our recipes with ``collector.envs_per_worker=--envs-per-worker`` (the other rows: the default, auto)
-OURS_PPO_VEC, OURS_DSMOP_VEC = "our PPO, --envs-per-worker", "our DSMOP-Drive, --envs-per-worker"
+#: our recipes with the ``--compare`` overrides added (the other rows: the recipes' defaults)
+OURS_PPO_VEC, OURS_DSMOP_VEC = "our PPO, --compare", "our DSMOP-Drive, --compare"
 METHODS = (SIM, SB3, OURS_PPO, OURS_DSMOP, OURS_PPO_VEC, OURS_DSMOP_VEC)
 RECIPES = {OURS_PPO: ("merge_baselines", ["algo=ppo"]), OURS_DSMOP: ("merge_dsmop", []),
            OURS_PPO_VEC: ("merge_baselines", ["algo=ppo"]), OURS_DSMOP_VEC: ("merge_dsmop", [])}
@@ -101,7 +103,7 @@ def summarize(runs: list[dict], cores: list[int]) -> dict:
             values = [v for v in values if v is not None]
             fps[m][n] = statistics.median(values) if values else None
     pairs = [(OURS_PPO, SB3), (OURS_DSMOP, SB3), (OURS_DSMOP, OURS_PPO), (OURS_PPO_VEC, SB3), (OURS_DSMOP_VEC, SB3),
-             (OURS_PPO, OURS_PPO_VEC), (OURS_DSMOP, OURS_DSMOP_VEC)]  # the default against --envs-per-worker
+             (OURS_PPO, OURS_PPO_VEC), (OURS_DSMOP, OURS_DSMOP_VEC)]  # the default against --compare
     pairs += [(m, SIM) for m in (SB3, OURS_PPO, OURS_DSMOP, OURS_PPO_VEC, OURS_DSMOP_VEC)]
     ratios = {}
     for a, b in pairs:
@@ -245,12 +247,13 @@ def worker_sb3(spec: dict) -> dict:
             "net_arch": str(model.policy.net_arch)}
 
 
-def recipe_overrides(method: str, frames: int, cores: int, output_dir: str, envs_per_worker: int = 1) -> list[str]:
-    """The Hydra overrides of a measured run of one of our recipes (``envs_per_worker`` for the
-    ``--envs-per-worker`` rows; the others run the recipes' default, ``auto``)."""
-    batched = [f"collector.envs_per_worker={envs_per_worker}"] if method in BATCHED else []
+def recipe_overrides(method: str, frames: int, cores: int, output_dir: str, compare=("collector.simulator=serial",)
+                     ) -> list[str]:
+    """The Hydra overrides of a measured run of one of our recipes (``compare`` added for the
+    ``--compare`` rows; the others run the recipes' defaults)."""
+    extra = list(compare) if method in BATCHED else []
     return [*RECIPES[method][1], f"epochs={frames // FRAMES_PER_EPOCH}",
-            f"collector.frames_per_epoch={FRAMES_PER_EPOCH}", f"collector.workers={cores}", *batched, "eval.run=false",
+            f"collector.frames_per_epoch={FRAMES_PER_EPOCH}", f"collector.workers={cores}", *extra, "eval.run=false",
             "logger.backend=none", "logger.video=false", "progress=false", f"output_dir={output_dir}"]
 
 
@@ -262,7 +265,7 @@ def worker_recipe(spec: dict) -> dict:
     name = RECIPES[spec["method"]][0]
     cfg = compose_config(ROOT / "recipes" / "config", name,
                          recipe_overrides(spec["method"], spec["frames"], spec["cores"], spec["output_dir"],
-                                          spec["envs_per_worker"]))
+                                          spec["compare"]))
     try:
         load_recipe(ROOT / "recipes", name).train(cfg)
     except SystemExit as exc:
@@ -338,7 +341,7 @@ def run_method(method: str, cores: int, repeat: int, args, env_spec: dict, tmp: 
             spec = {**base, "kind": "sb3", "sb3_batch": args.sb3_batch}
         else:
             spec = {**base, "kind": "recipe", "method": method, "output_dir": str(tmp / f"{tag}.run"),
-                    "envs_per_worker": args.envs_per_worker}
+                    "compare": args.compare}
         proc, spec = _start(spec, tmp, tag)
         result = _finish(proc, spec, tmp, tag, args.timeout)
         if result is not None:
@@ -377,9 +380,9 @@ def main() -> None:
     parser.add_argument("--sim-steps", type=int, default=None,
                         help="raw simulator steps per process (default: --frames)")
     parser.add_argument("--sb3-batch", type=int, default=256, help="SB3 PPO minibatch (SB3's default is 64)")
-    parser.add_argument("--envs-per-worker", type=int, default=1,
-                        help="collector.envs_per_worker of the '--envs-per-worker' rows (default 1, one episode "
-                             "per worker; 0: skip those rows)")
+    parser.add_argument("--compare", nargs="+", default=["collector.simulator=serial"], metavar="OVERRIDE",
+                        help="Hydra overrides of the '--compare' rows (default: collector.simulator=serial, the "
+                             "episodes stepped one after another; 'none': skip those rows)")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per measured run")
     parser.add_argument("--quick", action="store_true", help=f"smoke run: {FRAMES_PER_EPOCH} frames, 1 core")
     parser.add_argument("--json", type=Path, default=None, help="write the runs and the summary here")
@@ -394,9 +397,11 @@ def main() -> None:
         parser.error(f"--frames must be a positive multiple of {FRAMES_PER_EPOCH}, got {args.frames}")
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
-    if args.envs_per_worker < 0 or (args.envs_per_worker and FRAMES_PER_EPOCH % (4 * args.envs_per_worker)):
-        parser.error(f"--envs-per-worker must be 0 or divide {FRAMES_PER_EPOCH // 4} (2 steps of each of its "
-                     f"episodes on 2 workers per {FRAMES_PER_EPOCH}-frame epoch), got {args.envs_per_worker}")
+    if args.compare == ["none"]:
+        args.compare = []
+    bad = [o for o in args.compare if "=" not in o]
+    if bad:
+        parser.error(f"--compare takes Hydra overrides key=value (or 'none'), got {bad}")
     args.sim_steps = args.sim_steps or args.frames
     cores = sorted(set(args.cores))
 
@@ -409,11 +414,11 @@ def main() -> None:
     print(f"env {env_spec['env_id']}, density {env_spec['density']} {env_spec['env_config']['density_range']}; "
           f"{args.frames} frames per method and core setting ({FRAMES_PER_EPOCH} per update), raw simulator "
           f"{args.sim_steps} random-action steps per process; cores {cores}; {args.repeats} repetition(s); "
-          f"SB3 minibatch {args.sb3_batch}; default rows: collector.envs_per_worker=auto, "
-          f"'--envs-per-worker' rows: collector.envs_per_worker={args.envs_per_worker}")
+          f"SB3 minibatch {args.sb3_batch}; default rows: the recipes' defaults, "
+          f"'--compare' rows: {' '.join(args.compare) or 'skipped'}")
     if not have_sb3:
         print(SB3_MISSING)
-    methods = [m for m in METHODS if (have_sb3 or m != SB3) and (args.envs_per_worker or m not in BATCHED)]
+    methods = [m for m in METHODS if (have_sb3 or m != SB3) and (args.compare or m not in BATCHED)]
     runs = []
     with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
         for repeat in range(args.repeats):
@@ -423,8 +428,8 @@ def main() -> None:
                     runs.append(run_method(method, n, repeat, args, env_spec, Path(tmp)))
     summary = summarize(runs, cores)
     notes = {} if have_sb3 else {SB3: "skipped (pip install dsmop-torchrl[bench])"}
-    if not args.envs_per_worker:
-        notes.update({m: "skipped (--envs-per-worker 0)" for m in BATCHED})
+    if not args.compare:
+        notes.update({m: "skipped (--compare none)" for m in BATCHED})
     sb3_version = next((r["sb3_version"] for r in runs if r.get("sb3_version")), None)
     print(f"\nframes/s (median of {args.repeats}); ratios from the same repetition and core setting"
           + (f"; stable-baselines3 {sb3_version}" if sb3_version else "") + "\n")
@@ -432,7 +437,7 @@ def main() -> None:
     if args.json is not None:
         payload = {"frames": args.frames, "frames_per_update": FRAMES_PER_EPOCH, "sim_steps": args.sim_steps,
                    "cores": cores, "repeats": args.repeats, "sb3_batch": args.sb3_batch, "sb3_version": sb3_version,
-                   "envs_per_worker": args.envs_per_worker,
+                   "compare": args.compare,
                    "torch": torch.__version__, "cpus": os.cpu_count(), "env": env_spec, "runs": runs,
                    "fps": {m: {str(n): v for n, v in by.items()} for m, by in summary["fps"].items()},
                    "ratios": {k: {str(n): v for n, v in by.items()} for k, by in summary["ratios"].items()}}

@@ -105,7 +105,8 @@ def _load_recipe(name):
 @pytest.mark.parametrize("recipe,algo", [("merge_dsmop", "dsmop"), ("merge_baselines", "sac_lag")])
 def test_training_on_one_slot_is_training_on_the_gym_path(recipe, algo, tmp_path, monkeypatch):
     """``collector.envs_per_worker=1`` trains on the same data as the GymEnv path:
-    every logged metric of 2 epochs is equal (the SAC case covers the replay buffer's flattening)."""
+    every logged metric of 2 epochs is equal (the SAC case covers the replay buffer's flattening). The
+    native env runs the batched simulator (``collector.simulator=auto``), the GymEnv path the env's own."""
     module = _load_recipe(recipe)
     runs = []
     for path in ("native", "gym"):
@@ -117,6 +118,7 @@ def test_training_on_one_slot_is_training_on_the_gym_path(recipe, algo, tmp_path
                                            "progress=false", f"output_dir={tmp_path / path}"])
         module.train(OmegaConf.create(cfg))
         runs.append(metrics(tmp_path / path))
+    assert [[row.pop("collector/batched_simulator") for row in run] for run in runs] == [[1.0, 1.0], [0.0, 0.0]]
     assert_same_metrics(runs[0], runs[1])
     assert_same_metrics(runs[1], runs[0])
 
@@ -213,3 +215,92 @@ def test_resume_keeps_auto_and_refuses_a_change_to_or_from_it():
     for before in ({"workers": 2, "frames_per_epoch": 2048}, {**saved["collector"], "envs_per_worker": 8}):
         with pytest.raises(ValueError, match="collector.envs_per_worker"):
             check_resume_compatible({"collector": before}, saved)
+
+
+# ------------------------------------------------------------------ the batched simulator (issue 12)
+_W_ANY = torch.randn(100, 5, generator=torch.Generator().manual_seed(1))
+
+
+def any_shape_policy(td):
+    """``deterministic_policy`` for any observation size (v0's is 5 x 5)."""
+    flat = td["observation"].flatten(-2)
+    td["action"] = torch.nn.functional.one_hot((flat @ _W_ANY[: flat.shape[-1]]).argmax(-1), 5)
+    return td
+
+
+@pytest.mark.parametrize("env_id,density,n", [(V1, "high", 4), (V1, "low", 1), ("dsmop/MergeRamp-v0", "medium", 3)])
+def test_batched_simulator_rollout_is_the_serial_rollout(env_id, density, n):
+    """``simulator="batched"`` (BatchedMergeSim) gives the serial path's rollout bit for bit: every key,
+    dtype and value, over episodes that end and are reset inside the rollout."""
+    rollouts = []
+    for simulator in ("serial", "batched"):
+        env = MergeRampBatchEnv(n, density, env_id=env_id, simulator=simulator)
+        env.set_seed(7)
+        rollouts.append(env.rollout(200, any_shape_policy, break_when_any_done=False))
+        assert env.simulator == simulator
+    serial, batched = rollouts
+    assert int(serial["next", "done"].sum()) >= n  # episodes ended and were reset
+    assert_same_rollout(serial, batched)
+
+
+def test_batched_simulator_partial_resets_are_the_serial_ones():
+    outs = []
+    for simulator in ("serial", "batched"):
+        env = make_merge_env("medium", env_id=V1, seed=0, num_envs=3)
+        base = MergeRampBatchEnv(3, "medium", env_id=V1, simulator=simulator)
+        env = env.__class__(base, env.transform.clone())
+        env.set_seed(0)
+        td = env.reset()
+        for _ in range(5):
+            td = env.step(deterministic_policy(td))
+            td = td["next"].exclude("reward", "objectives", "cost")
+        td.set("_reset", torch.tensor([[True], [False], [True]]))
+        td = env.reset(td)
+        outs.append(env.rollout(30, deterministic_policy, tensordict=td, auto_reset=False,
+                                break_when_any_done=False))
+    assert_same_rollout(outs[0], outs[1])
+
+
+def test_batched_simulator_refuses_what_it_does_not_reproduce():
+    with pytest.raises(ValueError, match="action.type"):
+        MergeRampBatchEnv(2, "high", config={"action": {"type": "ContinuousAction"}}, env_id=V1, simulator="batched")
+    with pytest.raises(ValueError, match="simulator"):
+        MergeRampBatchEnv(2, "high", env_id=V1, simulator="vectorised")
+
+
+def test_auto_simulator_is_batched_where_supported_and_serial_otherwise():
+    assert MergeRampBatchEnv(2, "high", env_id=V1).simulator == "batched"
+    continuous = MergeRampBatchEnv(2, "high", config={"action": {"type": "ContinuousAction"}}, env_id=V1)
+    assert continuous.simulator == "serial"
+    with pytest.raises(ValueError, match="simulator='batched' needs num_envs"):
+        make_merge_env("high", env_id=V1, simulator="batched")
+
+
+@pytest.mark.parametrize("override, message", [
+    ("collector.simulator=vectorised", "collector.simulator must be one of"),
+    ("collector.simulator=batched +env.config.action.type=ContinuousAction",
+     "collector.simulator=batched: the batched simulator supports action.type='DiscreteMetaAction' only"),
+])
+def test_bad_simulator_settings_name_the_key_before_training(override, message):
+    cfg = recipe_config("merge_dsmop", "dsmop", override.split())
+    with pytest.raises(ConfigError, match=message):
+        _load_recipe("merge_dsmop").validate(OmegaConf.create(cfg))
+
+
+def test_training_with_the_batched_simulator_is_training_with_the_serial_one(tmp_path):
+    """The batched simulator is exact, so a run is the same run with either: every logged metric of 2
+    epochs of 2 episode slots is equal, and each run logs its simulator."""
+    module = _load_recipe("merge_dsmop")
+    runs = []
+    for simulator in ("serial", "batched"):
+        cfg = recipe_config("merge_dsmop", "dsmop", [
+            "epochs=2", "collector.frames_per_epoch=512", "collector.workers=1", "collector.envs_per_worker=2",
+            f"collector.simulator={simulator}", "eval.run=false", "logger.backend=none", "logger.video=false",
+            "progress=false", f"output_dir={tmp_path / simulator}"])
+        module.train(OmegaConf.create(cfg))
+        runs.append(metrics(tmp_path / simulator))
+    assert [row["collector/batched_simulator"] for row in runs[0]] == [0.0, 0.0]
+    assert [row["collector/batched_simulator"] for row in runs[1]] == [1.0, 1.0]
+    strip = [[{k: v for k, v in row.items() if k != "collector/batched_simulator"} for row in run] for run in runs]
+    assert_same_metrics(strip[0], strip[1])
+    assert_same_metrics(strip[1], strip[0])

@@ -54,5 +54,8 @@ def test_recipe_overrides(bench):
         "algo=ppo", "epochs=4", "collector.frames_per_epoch=2048", "collector.workers=2", "eval.run=false",
         "logger.backend=none", "logger.video=false", "progress=false", "output_dir=/tmp/x"]
     assert bench.recipe_overrides(bench.OURS_DSMOP, 2048, 1, "d")[:2] == ["epochs=1", "collector.frames_per_epoch=2048"]
-    assert "collector.envs_per_worker=4" in bench.recipe_overrides(bench.OURS_DSMOP_VEC, 2048, 2, "d", 4)
-    assert not any(o.startswith("collector.envs_per_worker") for o in bench.recipe_overrides(bench.OURS_PPO, 2048, 2, "d", 4))
+    assert "collector.simulator=serial" in bench.recipe_overrides(bench.OURS_DSMOP_VEC, 2048, 2, "d")
+    assert "collector.envs_per_worker=4" in bench.recipe_overrides(bench.OURS_DSMOP_VEC, 2048, 2, "d",
+                                                                   ["collector.envs_per_worker=4"])
+    assert "collector.envs_per_worker=4" not in bench.recipe_overrides(bench.OURS_PPO, 2048, 2, "d",
+                                                                       ["collector.envs_per_worker=4"])

@@ -15,8 +15,16 @@ The episodes are the same: each sub-env is the gymnasium env ``GymEnv`` would wr
 same actions, and the keys, specs, dtypes and values are those of ``make_merge_env`` with a leading
 batch dim (``tests/test_batched_env.py`` checks whole collections bit for bit).  Seeding follows
 ``SerialEnv``: sub-env i is seeded with the i-th seed of ``seed_generator``'s chain, so
-``num_envs=1`` is ``make_merge_env``'s env exactly.  The sub-envs are stepped one after another in
-this process; the simulation itself is not batched here.
+``num_envs=1`` is ``make_merge_env``'s env exactly.
+
+``simulator`` picks how the N episodes are simulated: ``"serial"`` steps the sub-envs one after
+another (``env.step``); ``"batched"`` advances all N episodes' frames together with
+:class:`~dsmop_torchrl.envs.batched_sim.BatchedMergeSim` (the vehicles of all episodes in one set of
+numpy arrays, issue 12), which reproduces the stock simulation exactly and gives the same rollouts
+bit for bit (``tests/test_batched_sim.py``, ``tests/test_batched_env.py``); it supports the discrete
+meta-actions only and refuses other configurations with a ValueError naming the key.  ``"auto"`` (the
+default) is ``"batched"`` where it is supported and ``"serial"`` otherwise; the resolved name is
+``env.simulator``.
 """
 from __future__ import annotations
 
@@ -33,7 +41,11 @@ from torchrl._utils import seed_generator
 
 from dsmop_torchrl.info import INFO_KEYS
 
-__all__ = ["MergeRampBatchEnv"]
+__all__ = ["MergeRampBatchEnv", "SIMULATORS"]
+
+#: ``MergeRampBatchEnv(simulator=...)``: "auto" (BatchedMergeSim where it runs the config, else serial),
+#: "serial" (the sub-envs stepped one after another), "batched" (BatchedMergeSim; refuses what it cannot run)
+SIMULATORS = ("auto", "serial", "batched")
 
 
 class MergeRampBatchEnv(EnvBase):
@@ -50,6 +62,7 @@ class MergeRampBatchEnv(EnvBase):
         num_envs: episodes stepped together (>= 1).
         density, config, env_id: as :func:`~dsmop_torchrl.envs.factory.make_merge_env`.
         reward: ``MultiObjectiveReward`` keyword arguments (validated the same way).
+        simulator: ``"auto"``, ``"serial"`` or ``"batched"`` (see the module docstring).
 
     Example:
         >>> env = MergeRampBatchEnv(4, "high")
@@ -67,9 +80,12 @@ class MergeRampBatchEnv(EnvBase):
         reward: Mapping[str, Any] | None = None,
         env_id: str | None = None,
         device: str = "cpu",
+        simulator: str = "auto",
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if simulator not in SIMULATORS:
+            raise ValueError(f"simulator must be one of {list(SIMULATORS)}, got {simulator!r}")
         import gymnasium
 
         from dsmop_torchrl.envs import ENV_ID, check_env_id, register_envs
@@ -86,6 +102,16 @@ class MergeRampBatchEnv(EnvBase):
         self.env_id = env_id
         self._rewards = MultiObjectiveReward(**dict(reward or {}))  # its step_rewards, settings checked
         self._envs = [gymnasium.make(env_id, config=env_config) for _ in range(num_envs)]
+        self._sim = None
+        if simulator != "serial":
+            from dsmop_torchrl.envs.batched_sim import BatchedMergeSim
+
+            try:
+                self._sim = BatchedMergeSim([env.unwrapped for env in self._envs])  # refuses what it cannot run
+            except ValueError:
+                if simulator == "batched":
+                    raise
+        self.simulator = "serial" if self._sim is None else "batched"
         self._info_dtypes = dict(MERGE_INFO_DTYPES)
         self._read_info = itemgetter(*INFO_KEYS)
         self._make_specs(self._envs[0])
@@ -187,8 +213,11 @@ class MergeRampBatchEnv(EnvBase):
         # GymEnv's read_action: the one-hot's argmax (numpy int64), or the box action as numpy
         actions = action.argmax(-1).cpu().numpy() if self._discrete else action.detach().cpu().numpy()
         observations, rows, terminated, truncated = [], [], [], []
-        for i, env in enumerate(self._envs):
-            obs, _, term, trunc, info = env.step(actions[i])
+        if self._sim is not None:
+            results = self._sim.step([actions[i] for i in range(len(self._envs))])
+        else:
+            results = (env.step(actions[i]) for i, env in enumerate(self._envs))
+        for obs, _, term, trunc, info in results:
             observations.append(obs)
             rows.append(self._info_row(info))
             terminated.append([bool(term)])
@@ -206,4 +235,5 @@ class MergeRampBatchEnv(EnvBase):
         for env in self._envs:
             env.close()
         self._envs = []
+        self._sim = None
         super().close(raise_if_closed=raise_if_closed)

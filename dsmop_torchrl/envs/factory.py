@@ -31,6 +31,7 @@ def make_merge_env(
     render_mode: str | None = None,
     env_id: str | None = None,
     num_envs: int | None = None,
+    simulator: str = "auto",
 ):
     """The merge-ramp scenario as a TorchRL env: GymEnv + ScalarInfoReader + MultiObjectiveReward +
     StepCounter + RewardSum over reward, objectives and cost (``episode_*`` keys).
@@ -49,6 +50,9 @@ def make_merge_env(
             ``"dsmop/MergeRamp-v1"`` (the calibrated scenario the recipes train on).
         num_envs: None for the ``GymEnv`` path (batch ``[]``, rendering supported); a positive int
             for the native batched env (``render_mode`` must then be None).
+        simulator: how the native batched env simulates its episodes (``MergeRampBatchEnv``): ``"auto"``
+            (the batched simulator where it runs the config, else serial), ``"serial"`` or ``"batched"``;
+            the episodes are the same with each.  Only with ``num_envs``.
 
     Picklable through ``functools.partial(make_merge_env, ...)``, so it works as a
     ``ParallelEnv``/collector ``create_env_fn`` under spawn.
@@ -73,11 +77,14 @@ def make_merge_env(
         if render_mode is not None:
             raise ValueError("render_mode needs the GymEnv path (num_envs=None); the batched env does not render")
         env = TransformedEnv(MergeRampBatchEnv(num_envs, density, config=config, reward=reward, env_id=env_id,
-                                               device=device), Compose(*episode_sums))
+                                               device=device, simulator=simulator), Compose(*episode_sums))
         if seed is not None:
             env.set_seed(seed)
         return env
 
+    if simulator != "auto":
+        raise ValueError(f"simulator={simulator!r} needs num_envs (the native batched env); the GymEnv path "
+                         "steps one episode with the env's own simulation")
     env_config = {"density_range": resolve_density(density)}
     env_config.update(dict(config or {}))
     base = GymEnv(env_id, config=env_config, device=device, render_mode=render_mode)

@@ -128,6 +128,8 @@ RANGES: dict[str, Range] = {
     "reward.crash_penalty": _NON_NEGATIVE,
     "collector.frames_per_epoch": _int(2),
     "collector.backend": Range("choice", choices=("local", "ray")),  # ray: TorchRL's RayCollector (loop.py)
+    # how each worker's envs_per_worker episodes are simulated (dsmop_torchrl.envs.batched.MergeRampBatchEnv)
+    "collector.simulator": Range("choice", choices=("auto", "serial", "batched")),
     # model
     "model.actor_hidden": _HIDDEN,
     "model.critic_hidden": _HIDDEN,
@@ -314,6 +316,27 @@ def resolve_envs_per_worker(collector: Mapping) -> int:
     return value
 
 
+def check_batched_simulator(c: Mapping) -> None:
+    """``collector.simulator=batched``: the batched simulator runs the env config (it supports the
+    discrete meta-actions and highway-env's IDM traffic only), else a ConfigError before training.
+    ``auto`` needs no check: it falls back to the serial path."""
+    import gymnasium
+
+    from dsmop_torchrl.envs import env_id_of_config, register_envs
+    from dsmop_torchrl.envs.batched_sim import check_supported
+    from dsmop_torchrl.envs.factory import resolve_density
+
+    register_envs()
+    config = {"density_range": resolve_density(c["env"]["density"]), **dict(c["env"]["config"])}
+    env = gymnasium.make(env_id_of_config(c), config=config)
+    try:
+        check_supported(env.unwrapped)
+    except ValueError as err:
+        raise ConfigError(f"collector.simulator=batched: {err} (collector.simulator=auto falls back to serial)") from None
+    finally:
+        env.close()
+
+
 def check_ray_collector(collector: Mapping, workers: int) -> None:
     """``collector.backend=ray``: Ray installed, ``collector.ray_address`` null or an address, and
     ``frames_per_epoch`` a multiple of the workers (the RayCollector splits a batch evenly)."""
@@ -426,6 +449,8 @@ def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> 
                           f"got {c['collector']['frames_per_epoch']}")
     if c["collector"].get("backend", "local") == "ray":
         check_ray_collector(c["collector"], workers)
+    if c["collector"].get("simulator", "auto") == "batched":
+        check_batched_simulator(c)
     if "logger" in c:
         from dsmop_torchrl.train.run_logger import BACKENDS
 

@@ -78,13 +78,19 @@ def env_factory(c: dict):
     """``(make_env, observation shape, action spec)``: a picklable env constructor and the specs of
     one episode. The env is the native ``MergeRampBatchEnv`` with ``collector.envs_per_worker``
     episodes (batch ``[N]``, N as :func:`resolve_envs_per_worker` resolves it; one gives the data of
-    ``make_merge_env``'s GymEnv path)."""
+    ``make_merge_env``'s GymEnv path), simulated as ``collector.simulator`` says (``auto`` resolved here:
+    the batched simulator where it runs the env config, the same episodes either way)."""
     from dsmop_torchrl.envs import env_id_of_config, make_merge_env
 
     make_env = functools.partial(make_merge_env, c["env"]["density"], config=c["env"]["config"], reward=c["reward"],
-                                 env_id=env_id_of_config(c), num_envs=resolve_envs_per_worker(c["collector"]))
+                                 env_id=env_id_of_config(c), num_envs=resolve_envs_per_worker(c["collector"]),
+                                 simulator=c["collector"].get("simulator", "auto"))
     proto = make_env()
     obs_shape, action_spec = proto.observation_spec_unbatched["observation"].shape, proto.action_spec_unbatched
+    # collector.simulator=auto resolved once here, so that every worker runs (and the run logs) the same one
+    simulator = getattr(proto.base_env, "simulator", None)  # None: not the native batched env
+    if simulator is not None:
+        make_env = functools.partial(make_env, simulator=simulator)
     proto.close()
     return make_env, obs_shape, action_spec
 
@@ -376,7 +382,9 @@ class TrainingRun:
         self._times = (0.0, 0.0)
         # what "auto" resolved to on this machine (both may differ after a resume elsewhere)
         self._layout = {"collector/workers": resolve_workers(c["collector"]["workers"]),
-                        "collector/envs_per_worker": resolve_envs_per_worker(c["collector"])}
+                        "collector/envs_per_worker": resolve_envs_per_worker(c["collector"]),
+                        "collector/batched_simulator": float(
+                            getattr(make_env, "keywords", {}).get("simulator") == "batched")}
         slot = c["collector"]["frames_per_epoch"] // (self._layout["collector/workers"]
                                                     * self._layout["collector/envs_per_worker"])
         if slot < AUTO_SLOT_STEPS:  # e.g. 2048 frames on 16 workers: no N can keep the slots long
