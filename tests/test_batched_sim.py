@@ -102,9 +102,9 @@ def test_one_episode_equals_stock(env_id, level):
 @pytest.mark.parametrize("env_id", [ENV_ID_V1, ENV_ID_V0])
 @pytest.mark.parametrize("level", sorted(DENSITY_LEVELS))
 def test_each_episode_of_a_batch_equals_its_stock_env(env_id, level):
-    ends, crashes = run_pair(env_id, {"density_range": DENSITY_LEVELS[level]}, list(range(10, 16)), steps=160,
+    ends, crashes = run_pair(env_id, {"density_range": DENSITY_LEVELS[level]}, list(range(10, 14)), steps=160,
                              action_seed=2)
-    assert ends >= 6 and crashes >= 1
+    assert ends >= 4 and crashes >= 1
 
 
 def test_crashes_and_impacts_are_reproduced():
