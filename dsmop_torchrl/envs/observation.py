@@ -292,21 +292,25 @@ class FastKinematicObservation(KinematicObservation):
         if self.normalize:
             if not self.features_range:
                 self.features_range = self._default_features_range()
-            col = self._col
-            norm = [
-                (col[f], r[0], r[1]) for f, r in self.features_range.items() if f in col
-            ]
-            if norm:
-                idx, lo, hi = (np.array(c) for c in zip(*norm))
-                lo, hi = lo.astype(np.float64), hi.astype(np.float64)
-                # same expression as highway_env.utils.lmap(v, f_range, [-1, 1])
-                v = -1 + (rows[:, idx] - lo) * (1 - -1) / (hi - lo)
-                if self.clip:
-                    v = np.clip(v, -1, 1)
-                rows[:, idx] = v
+            normalize_features(rows, self._col, self.features_range, self.clip)
         if self.order == "shuffled":
             self.env.np_random.shuffle(obs[1:])
         return obs.astype(self._dtype)
+
+
+def normalize_features(rows: np.ndarray, col: dict, features_range: dict, clip: bool) -> None:
+    """Map each ranged feature column (last axis of ``rows``, ``col[feature]``) from its
+    ``features_range`` onto [-1, 1], in place, clipped if ``clip``: the expression of
+    ``highway_env.utils.lmap(v, f_range, [-1, 1])``, elementwise, so any leading batch dims give the
+    rows' values exactly (the batched simulator normalizes all episodes' rows at once)."""
+    norm = [(col[f], r[0], r[1]) for f, r in features_range.items() if f in col]
+    if norm:
+        idx, lo, hi = (np.array(c) for c in zip(*norm))
+        lo, hi = lo.astype(np.float64), hi.astype(np.float64)
+        v = -1 + (rows[..., idx] - lo) * (1 - -1) / (hi - lo)
+        if clip:
+            v = np.clip(v, -1, 1)
+        rows[..., idx] = v
 
 
 class MergeKinematicObservation(FastKinematicObservation):

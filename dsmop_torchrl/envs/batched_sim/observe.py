@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dsmop_torchrl.envs.observation import MergeKinematicObservation, normalize_features
+
 _FEATURES = frozenset(("presence", "x", "y", "vx", "vy"))
 
 
@@ -108,18 +110,9 @@ def observe_all(sim, episodes: list[int]) -> dict[int, np.ndarray]:
         for f, j in col.items():
             rows[:, :, j] = columns[f]
         if normalize:
-            norm = [(col[f], lo, hi) for f, lo, hi in ranges if f in col]
-            if norm:
-                idx, lo, hi = (np.array(c) for c in zip(*norm))
-                lo, hi = lo.astype(np.float64), hi.astype(np.float64)
-                v = -1 + (rows[:, :, idx] - lo) * (1 - -1) / (hi - lo)
-                if clip:
-                    v = np.clip(v, -1, 1)
-                rows[:, :, idx] = v
+            normalize_features(rows, col, {f: (lo, hi) for f, lo, hi in ranges}, clip)
         rows[~present] = 0.0
         rows = rows.astype(dtype)
-        from dsmop_torchrl.envs.observation import MergeKinematicObservation
-
         for b_local, b in enumerate(bs.tolist()):
             e = episodes[b]
             o = sim.envs[e].observation_type
