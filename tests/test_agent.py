@@ -11,7 +11,7 @@ from torchrl.data import OneHot
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from dsmop_torchrl.modules import make_actor
-from dsmop_torchrl.train.agent import Agent, minibatches, shuffled_passes, standardize
+from dsmop_torchrl.train.agent import Agent, loss_inputs, minibatches, shuffled_passes, standardize
 from dsmop_torchrl.train.dsmop import ALGOS, DSMOPAgent
 from recipe_helpers import ROOT, metrics, recipe_config, run_recipe
 
@@ -239,3 +239,25 @@ def test_shared_helpers():
     assert passes == [[4, 4, 2]] * 2
     for p in shuffled_passes(td, 4, 1):
         assert sorted(torch.cat([sub["i"] for sub in p]).tolist()) == list(range(10))
+
+
+def test_loss_inputs_keeps_what_the_losses_read_and_their_masks():
+    """The minibatch loops index only the entries their losses read; a validity mask the losses would
+    look for stays, so selecting first changes no loss (here: the masked value loss)."""
+    c = small_config("dsmop")
+    actor, agent = build_agent(c)
+    batch = fixed_batch(actor)
+    agent.head_rewards(batch)
+    agent.value_loss.compute_advantage(batch)
+    flat = batch.reshape(-1)
+    mask = torch.rand(flat.shape, generator=torch.Generator().manual_seed(3)) < 0.7
+    flat["collector", "mask"] = mask
+    flat["junk"] = torch.zeros(flat.shape)
+    keys = [*agent.value_loss.in_keys, *agent.jepa_loss.in_keys, "not_in_the_batch"]
+    inputs = loss_inputs(flat, keys, [agent.value_loss, agent.jepa_loss])
+    assert "junk" not in inputs.keys() and ("next", "episode_cost") not in inputs.keys(True)
+    assert torch.equal(inputs["collector", "mask"], mask)
+    for loss in (agent.value_loss, agent.jepa_loss):
+        torch.testing.assert_close(loss(inputs), loss(flat), rtol=0, atol=0)
+    unmasked = agent.value_loss(flat.exclude(("collector", "mask")))["loss_value"]
+    assert not torch.equal(agent.value_loss(inputs)["loss_value"], unmasked)  # the mask was read

@@ -14,11 +14,11 @@ into freshly built objects continues a run exactly (``tests/test_recipe.py``, ``
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import Protocol, runtime_checkable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from torch import Tensor
 
 
@@ -72,6 +72,19 @@ def shuffled_passes(flat: TensorDictBase, size: int, passes: int, *,
         perm = torch.randperm(n)
         chunks = perm.tensor_split(math.ceil(n / size)) if equal else perm.split(min(size, n))
         yield (flat[idx] for idx in chunks)
+
+
+def loss_inputs(batch: TensorDictBase, keys: Iterable[NestedKey], losses: Iterable = ()) -> TensorDictBase:
+    """The entries of ``batch`` that a minibatch loop's losses read: ``keys``, plus every validity mask
+    the ``losses`` (TorchRL ``LossModule``) would look for (``_loss_mask_keys()``), where present.
+
+    Indexing a TensorDict costs per entry, and a collected batch holds some 60 (observations, infos,
+    objectives, ``"next"``, ...) where a loss reads 4-8; selecting them once before the minibatch
+    loop makes each minibatch's indexing that much cheaper. The values the losses see are the same
+    (a missing key fails in the loss as before: the selection is not strict).
+    """
+    wanted = list(dict.fromkeys([*keys, *(k for loss in losses for k in loss._loss_mask_keys())]))
+    return batch.select(*wanted, strict=False)
 
 
 def minibatches(flat: TensorDictBase, size: int, epochs: int) -> Iterator[TensorDictBase]:

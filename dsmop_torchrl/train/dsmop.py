@@ -29,7 +29,7 @@ from dsmop_torchrl import rewards
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
 from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
-from dsmop_torchrl.train.agent import optimizer_step, shuffled_passes, standardize
+from dsmop_torchrl.train.agent import loss_inputs, optimizer_step, shuffled_passes, standardize
 from dsmop_torchrl.train.metrics import diagnostics_metrics, ncrpg_metrics, policy_entropy
 
 ALGOS = ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")
@@ -143,7 +143,8 @@ class DSMOPAgent:
             updater.set_keys(advantage=SCALARIZED_ADVANTAGE)
         # the encoder is shared by both losses: one optimizer over the deduplicated parameters (Eq. 18)
         self.params = list(dict.fromkeys([*value_loss.parameters(), *jepa_loss.parameters()]))
-        self.optimizer = torch.optim.Adam(self.params, lr=lr)
+        # foreach: the multi-tensor Adam (on CPU torch defaults to a Python loop over the tensors); same values
+        self.optimizer = torch.optim.Adam(self.params, lr=lr, foreach=True)
         self.value_target = SoftUpdate(value_loss, eps=target_keep)
         self.jepa_target = SoftUpdate(jepa_loss, eps=jepa_tau)
         self.k_v, self.minibatch, self.max_grad_norm = int(k_v), int(minibatch), max_grad_norm
@@ -199,7 +200,9 @@ class DSMOPAgent:
         use_jepa = float(jepa_loss.jepa_coeff) > 0
         sums = {"loss_value": 0.0, "loss_jepa": 0.0}
         steps = 0
-        for one_pass in shuffled_passes(flat, self.minibatch, self.k_v, equal=False):
+        inputs = loss_inputs(flat, [*value_loss.in_keys, *(jepa_loss.in_keys if use_jepa else ())],
+                             [value_loss, jepa_loss] if use_jepa else [value_loss])
+        for one_pass in shuffled_passes(inputs, self.minibatch, self.k_v, equal=False):
             for sub in one_pass:
                 out = value_loss(sub)
                 loss = out["loss_value"]

@@ -22,7 +22,7 @@ from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives.crpo import CRPOUpdater
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
 from dsmop_torchrl.objectives.trpo import NaturalGradientUpdater
-from dsmop_torchrl.train.agent import minibatches, optimizer_step, standardize
+from dsmop_torchrl.train.agent import loss_inputs, minibatches, optimizer_step, standardize
 from dsmop_torchrl.train.baselines.common import constraint_step
 from dsmop_torchrl.train.metrics import diagnostics_metrics
 
@@ -82,7 +82,8 @@ class ValueCritics:
             self.estimators[name] = gae
         self.epochs, self.minibatch, self.max_grad_norm = int(epochs), int(minibatch), max_grad_norm
         self.params = [p for net in self.networks.values() for p in net.parameters()]
-        self.optimizer = torch.optim.Adam(self.params, lr=lr)
+        # foreach: the multi-tensor Adam (on CPU torch defaults to a Python loop over the tensors); same values
+        self.optimizer = torch.optim.Adam(self.params, lr=lr, foreach=True)
 
     @property
     def has_cost(self) -> bool:
@@ -116,8 +117,9 @@ class ValueCritics:
 
     def fit(self, batch: TensorDictBase) -> dict[str, float]:
         """``epochs`` passes of MSE regression on the value targets; returns ``critic/*`` metrics."""
-        flat = batch.reshape(-1)
         targets = {name: SIGNAL_KEYS[name]["value_target"] for name in self.networks}
+        flat = loss_inputs(batch.reshape(-1), [*(k for net in self.networks.values() for k in net.in_keys),
+                                               *targets.values()])
         sums, steps = dict.fromkeys(self.networks, 0.0), 0
         for sub in minibatches(flat, self.minibatch, self.epochs):
             losses = {name: (self._value(name, sub) - sub.get(key)).pow(2).mean() for name, key in targets.items()}
@@ -175,7 +177,8 @@ class PPOAgent:
         if lagrange is not None:
             self.loss.set_keys(advantage="lagrangian_advantage")
         self.params = [p for p in actor.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(self.params, lr=lr)
+        # foreach: the multi-tensor Adam (on CPU torch defaults to a Python loop over the tensors); same values
+        self.optimizer = torch.optim.Adam(self.params, lr=lr, foreach=True)
         self.epochs, self.minibatch, self.max_grad_norm = int(epochs), int(minibatch), max_grad_norm
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
@@ -184,8 +187,11 @@ class PPOAgent:
         if self.lagrange is not None:
             batch.set("lagrangian_advantage",
                       penalized_advantage(batch.get("advantage"), batch.get("cost_advantage"), self.lagrange.value))
+        keys = self.loss.tensor_keys
+        flat = loss_inputs(batch.reshape(-1), [*self.actor.in_keys, keys.action, keys.sample_log_prob, keys.advantage],
+                           [self.loss])
         sums, steps = {}, 0
-        for sub in minibatches(batch.reshape(-1), self.minibatch, self.epochs):
+        for sub in minibatches(flat, self.minibatch, self.epochs):
             out = self.loss(sub)
             optimizer_step(self.optimizer, out["loss_objective"] + out["loss_entropy"], self.params, self.max_grad_norm)
             for key in ("loss_objective", "entropy", "kl_approx", "clip_fraction"):
