@@ -202,3 +202,36 @@ def test_joint_value_and_jepa_training_reduces_both_losses():
     (v0, j0), (v1, j1) = history[0], history[-1]
     assert v1 < 0.15 * v0, (v0, v1)
     assert j1 < 0.05 * j0, (j0, j1)
+
+
+def test_the_value_networks_latent_stands_in_for_the_online_encoding():
+    """make_value_module(latent_key=...) passes z_t through MultiHeadValueLoss; JEPALoss given it computes
+    the same loss, and the joint loss (Eq. 18) the same gradient on every parameter, as encoding s_t itself."""
+    torch.manual_seed(0)
+    value_module = make_value_module(OBS_SHAPE, latent_dim=6, encoder_hidden=(8,), latent_key="latent")
+    value_loss = MultiHeadValueLoss(value_module)
+    jepa = JEPALoss(value_module, ActionEncoder(5, 4), LatentPredictor(6, 4))
+    perturb_(jepa.target_encoder_params)  # a target apart from the online encoder
+    td = make_batch()
+    td["value_target"] = torch.randn(10, 4, generator=torch.Generator().manual_seed(5))
+    params = list(dict.fromkeys([*value_loss.parameters(), *jepa.parameters()]))
+
+    def joint(share: bool):
+        out = value_loss(td.clone())
+        assert out["latent"].shape == (10, 6) and out["latent"].requires_grad
+        sub = td.clone()
+        if share:
+            sub["latent"] = out["latent"]
+        out_j = jepa(sub)
+        grads = torch.autograd.grad(out["loss_value"] + out_j["loss_jepa"], params)
+        return out_j["loss_jepa"].detach(), grads
+
+    loss_own, grads_own = joint(False)
+    loss_shared, grads_shared = joint(True)
+    torch.testing.assert_close(loss_shared, loss_own, rtol=0, atol=0)
+    for g_shared, g_own in zip(grads_shared, grads_own):
+        torch.testing.assert_close(g_shared, g_own, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="'latent' holds no graph"):
+        jepa(td.clone().set("latent", torch.zeros(10, 6)))
+    with pytest.raises(ValueError, match=r"'latent' has shape \(10, 2, 6\)"):
+        jepa(td.clone().set("latent", torch.zeros(10, 2, 6, requires_grad=True)))

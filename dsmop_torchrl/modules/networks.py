@@ -117,6 +117,8 @@ class MultiHeadValue(nn.Module):
         head_hidden: hidden widths of each head.
         activation: activation class of the heads.
         latent_dim: input size of the heads, defaults to ``encoder.latent_dim``.
+        return_latent: return ``(values, z)``, the latent beside the values, e.g. for
+            :class:`~dsmop_torchrl.objectives.jepa.JEPALoss` to reuse (``make_value_module(latent_key=...)``).
 
     Examples:
         >>> value = MultiHeadValue(SharedStateEncoder((7, 5), latent_dim=16, hidden=(32,)), num_heads=4)
@@ -131,8 +133,10 @@ class MultiHeadValue(nn.Module):
         head_hidden: Sequence[int] = (64,),
         activation: type[nn.Module] = nn.ELU,
         latent_dim: int | None = None,
+        return_latent: bool = False,
     ):
         super().__init__()
+        self.return_latent = bool(return_latent)
         latent_dim = latent_dim if latent_dim is not None else getattr(encoder, "latent_dim", None)
         if latent_dim is None:
             raise ValueError("latent_dim is required when the encoder has no `latent_dim` attribute")
@@ -145,9 +149,10 @@ class MultiHeadValue(nn.Module):
     def num_heads(self) -> int:
         return len(self.heads)
 
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+    def forward(self, observation: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         z = self.encoder(observation)
-        return torch.cat([head(z) for head in self.heads], dim=-1)
+        values = torch.cat([head(z) for head in self.heads], dim=-1)
+        return (values, z) if self.return_latent else values
 
 
 def make_value_module(
@@ -161,10 +166,14 @@ def make_value_module(
     layer_norm: bool = True,
     in_key: str = "observation",
     out_key: str = "state_value",
+    latent_key: str | None = None,
 ) -> ValueOperator:
     """A :class:`MultiHeadValue` wrapped as a TensorDict module reading ``in_key``, writing ``out_key`` ``[*, H]``.
 
     The shared encoder is ``value_module.module.encoder`` (pass it, or the module, to ``JEPALoss``).
+    ``latent_key``: also write the encoder's latent z there (TorchRL's ``ActorValueOperator`` writes
+    its shared ``"hidden"`` alike), so that ``JEPALoss`` reads z instead of encoding the observation
+    a second time (DSMOP-Drive's joint loss of Eq. 18: one encoder pass per minibatch step less).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -173,8 +182,8 @@ def make_value_module(
         torch.Size([2, 4])
     """
     encoder = SharedStateEncoder(obs_shape, latent_dim, encoder_hidden, activation, layer_norm)
-    value = MultiHeadValue(encoder, num_heads, head_hidden, activation)
-    return ValueOperator(value, in_keys=[in_key], out_keys=[out_key])
+    value = MultiHeadValue(encoder, num_heads, head_hidden, activation, return_latent=latent_key is not None)
+    return ValueOperator(value, in_keys=[in_key], out_keys=[out_key] if latent_key is None else [out_key, latent_key])
 
 
 def make_actor(

@@ -84,11 +84,16 @@ class JEPALoss(LossModule):
             observation: s_t at the root, s_{t+1} under ``"next"``. Defaults to ``"observation"``.
             action: a_t, one-hot or continuous vector. Defaults to ``"action"``.
             terminated: d_t of Eq. 17 ``[*, 1]`` bool, read under ``"next"``. Defaults to ``"terminated"``.
+            latent: the online latent z_t = φ(s_t) ``[*, latent_dim]``, optional. Where the input holds
+                it (with its graph to the encoder, e.g. the value network of
+                ``make_value_module(latent_key="latent")`` just computed it in the joint loss of Eq. 18),
+                Eq. 15 uses it instead of encoding s_t again. Defaults to ``"latent"``.
         """
 
         observation: NestedKey = "observation"
         action: NestedKey = "action"
         terminated: NestedKey = "terminated"
+        latent: NestedKey = "latent"
 
     #: the keys read at ``("next", key)`` (``observation`` at both the root and ``"next"``)
     NEXT_KEYS = ("observation", "terminated")
@@ -143,8 +148,15 @@ class JEPALoss(LossModule):
         action = _get_entry(self, tensordict, k.action)
         terminated_key = _next(k.terminated)
         terminated = _get_entry(self, tensordict, terminated_key)
-        with self.encoder_params.to_module(self.encoder):
-            z = self.encoder(observation)
+        z = tensordict.get(k.latent, None)
+        if z is None:
+            with self.encoder_params.to_module(self.encoder):
+                z = self.encoder(observation)
+        elif z.shape[:-1] != action.shape[:-1]:
+            raise ValueError(f"{k.latent!r} has shape {tuple(z.shape)}, expected {tuple(action.shape[:-1])} + [latent_dim]")
+        elif torch.is_grad_enabled() and not z.requires_grad:
+            raise ValueError(f"{k.latent!r} holds no graph to the online encoder: Eq. 15's gradient would not reach it "
+                             "(leave the key out to encode the observation here)")
         with torch.no_grad(), self.target_encoder_params.to_module(self.encoder):
             z_next_target = self.encoder(next_observation)
         z_next_pred = self.predictor(z, self.action_encoder(action))  # Eq. 15

@@ -65,7 +65,10 @@ class MultiHeadValueLoss(LossModule):
     *lagged target* parameters φ_targ and writes ``"advantage"`` Â and ``"value_target"``
     :math:`\hat R^i_t = \hat A^i_t + V_i(s_t; \phi_{targ})` ``[*, H]``. :meth:`forward` then returns
     ``loss_value`` :math:`= \sum_i \mathrm{mean}_t (V_i(s_t;\phi) - \hat R^i_t)^2` (Eq. 2) plus per-head
-    diagnostics ``value_loss_<head>`` and ``explained_variance_<head>`` (detached, not losses).
+    diagnostics ``value_loss_<head>`` and ``explained_variance_<head>`` (detached, not losses). The value
+    network's other outputs, e.g. the latent of ``make_value_module(latent_key="latent")``, are passed
+    on in the result as they are (with their graph, not losses: :class:`~dsmop_torchrl.objectives.JEPALoss`
+    reads that latent instead of encoding the observations again).
 
     The target params move only through a TorchRL updater: ``HardUpdate(loss, value_network_update_interval=N)``
     or ``SoftUpdate(loss, eps=...)`` (``eps`` is the weight kept on the target). After the K_v regression
@@ -336,7 +339,11 @@ class MultiHeadValueLoss(LossModule):
             result[f"value_loss_{name}"] = per_head[i].detach()
         for i, name in enumerate(self.head_names):
             result[f"explained_variance_{name}"] = explained[i]
-        return TensorDict(result, batch_size=[])
+        result = TensorDict(result, batch_size=[])
+        for key in self.value_network.out_keys:  # e.g. the shared latent: passed on, not a loss
+            if key != self.tensor_keys.state_value:
+                result.set(key, out.get(key))
+        return result
 
 
 def absorbing_terminal_rewards(

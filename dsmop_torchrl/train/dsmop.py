@@ -163,13 +163,15 @@ class DSMOPAgent:
         if c["algo"] not in ALGOS:
             raise ValueError(f"unknown algo {c['algo']!r}: one of {list(ALGOS)}")
         m, cr, u, r, k = c["model"], c["critic"], c["updater"], c["reward"], c["constraint"]
+        jepa_coef = 0.0 if c["algo"] == "dsmop_no_jepa" else c["jepa"]["coef"]
+        # with DC-JEPA the value network also writes its latent, which JEPALoss then reads (one encoder pass less)
         value_module = make_value_module(tuple(obs_shape), num_heads=4, latent_dim=m["latent_dim"],
-                                         encoder_hidden=tuple(m["critic_hidden"]), head_hidden=tuple(m["head_hidden"]))
+                                         encoder_hidden=tuple(m["critic_hidden"]), head_hidden=tuple(m["head_hidden"]),
+                                         latent_key=JEPALoss.default_keys.latent if jepa_coef > 0 else None)
         value_loss = MultiHeadValueLoss(value_module, reward_scale=cr["reward_scale"])
         heads = HeadRewards(cr["head_rewards"], v_max=r["v_max"], flow_scale=r["flow_scale"], w_steer=r["w_steer"],
                             horizon=episode_horizon(c) if horizon is None else horizon, gamma=cr["gamma"])
         value_loss.make_value_estimator(gamma=cr["gamma"], lmbda=cr["lmbda"])
-        jepa_coef = 0.0 if c["algo"] == "dsmop_no_jepa" else c["jepa"]["coef"]
         jepa_loss = JEPALoss(value_module, ActionEncoder(action_spec.shape[-1], m["action_embed"]),
                              LatentPredictor(m["latent_dim"], m["action_embed"], hidden=tuple(m["predictor_hidden"])),
                              jepa_coeff=jepa_coef)
@@ -207,6 +209,9 @@ class DSMOPAgent:
                 out = value_loss(sub)
                 loss = out["loss_value"]
                 if use_jepa:
+                    latent = out.get(jepa_loss.tensor_keys.latent, None)
+                    if latent is not None:  # the value network's z_t (Eq. 1 = Eq. 15's phi): encoded once
+                        sub.set(jepa_loss.tensor_keys.latent, latent)
                     out_j = jepa_loss(sub)
                     loss = loss + out_j["loss_jepa"]
                     sums["loss_jepa"] += out_j["loss_jepa"].item()
