@@ -80,8 +80,9 @@ def summarize(runs: list[dict], cores: list[int]) -> dict:
     ratios of two methods measured in the same repetition and core setting).
 
     ``runs``: ``{"method", "cores", "repeat", "fps"}`` records (``fps`` None for a failed run).
-    Returns ``{"fps": {method: {cores: median or None}}, "ratios": {name: {cores: median or None}}}``,
-    the ratios named ``"<a> / <b>"``.
+    Returns ``{"fps": {method: {cores: median or None}}, "ratios": {name: {cores: median or None}},
+    "ratio_ranges": {name: {cores: (min, max) or None}}}``, the ratios named ``"<a> / <b>"``; the
+    range is that of the per-repetition ratios (the spread a single repetition could have shown).
 
     >>> runs = [{"method": m, "cores": 1, "repeat": 0, "fps": f}
     ...         for m, f in ((SIM, 400.0), (SB3, 200.0), (OURS_PPO, 100.0), (OURS_DSMOP, 50.0))]
@@ -105,9 +106,9 @@ def summarize(runs: list[dict], cores: list[int]) -> dict:
     pairs = [(OURS_PPO, SB3), (OURS_DSMOP, SB3), (OURS_DSMOP, OURS_PPO), (OURS_PPO_VEC, SB3), (OURS_DSMOP_VEC, SB3),
              (OURS_PPO, OURS_PPO_VEC), (OURS_DSMOP, OURS_DSMOP_VEC)]  # the default against --compare
     pairs += [(m, SIM) for m in (SB3, OURS_PPO, OURS_DSMOP, OURS_PPO_VEC, OURS_DSMOP_VEC)]
-    ratios = {}
+    ratios, ranges = {}, {}
     for a, b in pairs:
-        ratios[f"{a} / {b}"] = {}
+        ratios[f"{a} / {b}"], ranges[f"{a} / {b}"] = {}, {}
         for n in cores:
             values = []
             for k in repeats:
@@ -115,7 +116,8 @@ def summarize(runs: list[dict], cores: list[int]) -> dict:
                 if x is not None and y:
                     values.append(x / y)
             ratios[f"{a} / {b}"][n] = statistics.median(values) if values else None
-    return {"fps": fps, "ratios": ratios}
+            ranges[f"{a} / {b}"][n] = (min(values), max(values)) if values else None
+    return {"fps": fps, "ratios": ratios, "ratio_ranges": ranges}
 
 
 def format_table(summary: dict, cores: list[int], notes: dict | None = None) -> str:
@@ -166,8 +168,14 @@ def format_table(summary: dict, cores: list[int], notes: dict | None = None) -> 
         lines.append(row)
     lines.append("")
     width = max(len(name) for name in ratios)
+    ranges = summary.get("ratio_ranges", {})
+
+    def spread(name, n):  # the per-repetition range, where there was more than one repetition
+        lo_hi = ranges.get(name, {}).get(n)
+        return f" [{lo_hi[0]:.2f}-{lo_hi[1]:.2f}]" if lo_hi and lo_hi[0] != lo_hi[1] else ""
+
     for name, by_cores in ratios.items():
-        cells = "   ".join(f"{n} core{'s' if n > 1 else ''}: {num(by_cores[n], 2):>5}" for n in cores)
+        cells = "   ".join(f"{n} core{'s' if n > 1 else ''}: {num(by_cores[n], 2):>5}{spread(name, n)}" for n in cores)
         lines.append(f"{name:<{width}}  {cells}")
     return "\n".join(lines)
 
@@ -440,7 +448,8 @@ def main() -> None:
                    "compare": args.compare,
                    "torch": torch.__version__, "cpus": os.cpu_count(), "env": env_spec, "runs": runs,
                    "fps": {m: {str(n): v for n, v in by.items()} for m, by in summary["fps"].items()},
-                   "ratios": {k: {str(n): v for n, v in by.items()} for k, by in summary["ratios"].items()}}
+                   "ratios": {k: {str(n): v for n, v in by.items()} for k, by in summary["ratios"].items()},
+                   "ratio_ranges": {k: {str(n): v for n, v in by.items()} for k, by in summary["ratio_ranges"].items()}}
         args.json.write_text(json.dumps(payload, indent=2) + "\n")
         print(f"\nwrote {args.json}")
 

@@ -34,6 +34,9 @@ def test_ratios_are_medians_of_per_repeat_ratios(bench):
     assert s["ratios"]["our PPO / SB3 PPO"][1] == pytest.approx(0.5)  # median of 0.5, 1.0, 0.3
     assert s["ratios"]["our DSMOP-Drive / SB3 PPO"][1] == pytest.approx(0.2)  # 0.25, 0.1, 0.2
     assert s["ratios"]["SB3 PPO / raw simulator"][1] == pytest.approx(0.5)  # 0.5, 0.5, 1/3
+    assert s["ratio_ranges"]["our PPO / SB3 PPO"][1] == pytest.approx((0.3, 1.0))
+    line = next(x for x in bench.format_table(s, [1]).splitlines() if x.startswith("our PPO / SB3 PPO"))
+    assert line.endswith("1 core:  0.50 [0.30-1.00]")
 
 
 def test_missing_sb3_and_failed_runs(bench):
