@@ -107,6 +107,14 @@ def test_each_episode_of_a_batch_equals_its_stock_env(env_id, level):
     assert ends >= 4 and crashes >= 1
 
 
+@pytest.mark.parametrize("env_id", [ENV_ID_V1, ENV_ID_V0])
+def test_a_road_with_fewer_items_than_observed_rows_equals_stock(env_id):
+    """No traffic (``vehicles_count=0``): an episode holds fewer vehicles and objects than the
+    observation has rows, so the observation pads with absent rows (this once failed to broadcast)."""
+    ends, _ = run_pair(env_id, {"vehicles_count": 0}, [5, 6], steps=200, action_seed=3)
+    assert ends >= 2  # whole episodes, resets included
+
+
 def test_crashes_and_impacts_are_reproduced():
     """Full density, the ego forcing its way in: it crashes into main-road vehicles (which counts as
     their crash too, ``other_crashes``), with impacts pending across decision steps; the stock

@@ -79,12 +79,12 @@ def observe_all(sim, episodes: list[int]) -> dict[int, np.ndarray]:
         if not include_obstacles:
             sel &= is_veh
         key_sort = np.where(sel, np.abs(ld), np.inf)
-        order = np.argsort(key_sort, axis=1, kind="stable")[:, : vc - 1]
+        order = np.argsort(key_sort, axis=1, kind="stable")[:, : vc - 1]  # K columns if K < vc - 1
         n_sel = np.minimum(sel.sum(axis=1), vc - 1)
         B = len(bs)
         slots = np.empty((B, vc), dtype=np.int64)
-        slots[:, 0] = g[bs]
-        slots[:, 1:] = np.take_along_axis(cols[bs], order, axis=1)
+        slots[:, :] = g[bs][:, None]  # rows past the K slots (a near-empty road) pad with the ego, not present
+        slots[:, 1 : 1 + order.shape[1]] = np.take_along_axis(cols[bs], order, axis=1)
         present = np.zeros((B, vc), dtype=bool)
         present[:, 0] = True
         present[:, 1:] = np.arange(vc - 1)[None, :] < n_sel[:, None]
