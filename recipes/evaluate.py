@@ -33,6 +33,7 @@ from dsmop_torchrl.checkpoint import checkpoint_path
 from dsmop_torchrl.checkpoint import env_id_from_checkpoint
 from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V1, ENV_IDS
 from dsmop_torchrl.eval import (
+    DEFAULT_ENVS_PER_WORKER,
     DEFAULT_EPISODES,
     CheckpointPolicy,
     aggregate_runs,
@@ -52,6 +53,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--levels", nargs="+", default=list(DENSITY_LEVELS), choices=list(DENSITY_LEVELS))
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     parser.add_argument("--max-steps", type=int, default=None, help="cap on the steps of an episode")
+    parser.add_argument("--envs-per-worker", type=int, default=DEFAULT_ENVS_PER_WORKER,
+                        help=f"episodes each worker steps together with the batched simulator (default "
+                             f"{DEFAULT_ENVS_PER_WORKER}; 1: one at a time; the results do not depend on it)")
     parser.add_argument("--out", default=None, help="output directory (default: the checkpoint's directory)")
     parser.add_argument("--name", default=None, help="row name in results.md (default: the checkpoint's algo)")
     parser.add_argument("--env-override", default=None, metavar="JSON",
@@ -123,7 +127,8 @@ def run_expert(args: argparse.Namespace) -> dict:
     name = args.name or "Expert (privileged)"
     t0 = time.perf_counter()
     results = evaluate(GapAcceptanceExpert(), _env_override(args), levels=tuple(args.levels),
-                       episodes=args.episodes, workers=args.workers, max_steps=args.max_steps, env_id=env_id)
+                       episodes=args.episodes, workers=args.workers, max_steps=args.max_steps, env_id=env_id,
+                       envs_per_worker=args.envs_per_worker)
     wall = time.perf_counter() - t0
     json_path, md_path = write_results(
         results, args.out, name, algo="expert", env_id=env_id, episodes=args.episodes,
@@ -150,7 +155,7 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     results = evaluate(CheckpointPolicy(str(ckpt_path), trusted=not args.weights_only), env_config,
                        levels=tuple(args.levels), episodes=args.episodes, workers=args.workers,
-                       max_steps=args.max_steps, env_id=env_id)
+                       max_steps=args.max_steps, env_id=env_id, envs_per_worker=args.envs_per_worker)
     wall = time.perf_counter() - t0
     json_path, md_path = write_results(
         results, out, name, checkpoint=ckpt_path, algo=ckpt["algo"], epoch=ckpt.get("epoch"),

@@ -436,3 +436,40 @@ def test_plot_curves_grouping_and_png(tmp_path):
         plot.load_run(tmp_path / "bad")
     with pytest.raises(SystemExit):
         plot.main([str(tmp_path / "a0"), "--out", str(out), "--metrics", "train/nothing"])
+
+
+class _ErraticPolicy:
+    """A deterministic function of the observation that changes lanes, brakes and crashes often."""
+
+    def __call__(self):
+        return lambda obs: int(np.abs(np.asarray(obs)).sum() * 1000) % 5
+
+
+@pytest.mark.parametrize("env_id", ["dsmop/MergeRamp-v0", "dsmop/MergeRamp-v1"])
+def test_batched_evaluation_gives_the_one_at_a_time_records(env_id):
+    """envs_per_worker > 1 steps the episodes together with the batched simulator; every record (and so
+    every metric) is the one of the one-at-a-time path, with crashes, successes and episodes that take
+    a slot's next seed; the expert (bind_env) runs one at a time."""
+    kwargs = dict(env_config={}, levels=("low", "high"), episodes=5, return_episodes=True, env_id=env_id)
+    for factory in (_ErraticPolicy(), ScriptedMergePolicy()):
+        cfg = {} if isinstance(factory, _ErraticPolicy) else {"observation": EMPTY_RAW_OBS["observation"]}
+        one = evaluate(factory, **{**kwargs, "env_config": cfg}, envs_per_worker=1)
+        for k in (2, 4):
+            assert evaluate(factory, **{**kwargs, "env_config": cfg}, envs_per_worker=k) == one, (factory, k)
+        outcomes = [(r["success"], r["crashed"]) for level in one["episodes"].values() for r in level]
+        if isinstance(factory, _ErraticPolicy):
+            assert (False, True) in outcomes  # crashes end episodes early, the slot takes the next seed
+        else:
+            assert (True, False) in outcomes
+    with pytest.raises(ValueError, match="envs_per_worker"):
+        evaluate(ConstantPolicy(IDLE), EMPTY, levels=("low",), episodes=1, envs_per_worker=0)
+
+
+def test_batched_evaluation_refuses_a_privileged_policy():
+    from dsmop_torchrl.eval.expert import GapAcceptanceExpert
+    from dsmop_torchrl.eval.protocol import make_eval_env, run_episodes_batched
+
+    env = make_eval_env({}, "low", "dsmop/MergeRamp-v1")
+    with pytest.raises(ValueError, match="bind_env"):
+        run_episodes_batched([env], GapAcceptanceExpert()(), [eval_seed("low", 0)])
+    env.close()

@@ -8,6 +8,7 @@ See :mod:`dsmop_torchrl.eval.protocol` for the seeds and the metric definitions,
 """
 from dsmop_torchrl.eval.protocol import (
     CHECKPOINT_FORMAT,
+    DEFAULT_ENVS_PER_WORKER,
     DEFAULT_EPISODES,
     EVAL_SEED_BASE,
     LEVEL_ORDER,
@@ -26,6 +27,7 @@ from dsmop_torchrl.eval.protocol import (
     make_eval_env,
     policy_from_checkpoint,
     run_episode,
+    run_episodes_batched,
     summarize,
 )
 from dsmop_torchrl.eval.tables import (
@@ -38,6 +40,7 @@ from dsmop_torchrl.eval.tables import (
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "DEFAULT_ENVS_PER_WORKER",
     "DEFAULT_EPISODES",
     "EVAL_SEED_BASE",
     "LEVEL_ORDER",
@@ -60,6 +63,7 @@ __all__ = [
     "make_eval_env",
     "policy_from_checkpoint",
     "run_episode",
+    "run_episodes_batched",
     "summarize",
     "write_results",
 ]

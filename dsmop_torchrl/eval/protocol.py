@@ -8,6 +8,13 @@ Seeds
     training episode ever sees an evaluation scene.  Each episode is reset with its own seed, so
     its outcome does not depend on which worker ran it or on what ran before it.
 
+Stepping
+    Each worker steps ``envs_per_worker`` episodes (default 16) together with the batched simulator
+    (:func:`run_episodes_batched`), the policy called on each episode's own observation; the
+    simulator is exact against stock, so every record is the one of :func:`run_episode`, one
+    episode at a time (``envs_per_worker=1``; ``tests/test_eval.py``). A privileged policy
+    (``bind_env``) and a config the batched simulator does not run go one at a time.
+
 Episode quantities (one record per episode, see :func:`run_episode`)
     ``success``: ``info["is_success"]`` on the last step (merged and past ``goal_x``);
     ``crashed``: the ego crashed on some step; ``offroad``: it left the road; ``timeout``: the
@@ -76,6 +83,8 @@ MAX_EPISODES = LEVEL_SEED_STRIDE
 LEVEL_ORDER: tuple[str, ...] = tuple(DENSITY_LEVELS)
 PROTOCOL_VERSION = "dsmop-torchrl/eval-1"
 DEFAULT_EPISODES = 400
+#: episodes a worker steps together with the batched simulator (the results do not depend on it)
+DEFAULT_ENVS_PER_WORKER = 16
 
 #: the episode-level quantities whose std / se are reported
 EPISODE_QUANTITIES = (
@@ -145,6 +154,55 @@ def make_eval_env(env_config: Mapping[str, Any], level: str, env_id: str = ENV_I
     return gym.make(env_id, config={**dict(env_config), "density_range": DENSITY_LEVELS[level]})
 
 
+class _EpisodeStats:
+    """The running sums of one evaluation episode, and its record (see the module docstring)."""
+
+    def __init__(self, seed: int, info: Mapping) -> None:
+        self.seed = int(seed)
+        self.length = 0
+        self.cost = self.crash_cost = self.ret = self.speed = 0.0
+        self.obj = dict.fromkeys(OBJECTIVE_NAMES, 0.0)
+        self.crashed = self.offroad = False
+        self.density = float(info.get("density", float("nan")))
+
+    def add(self, reward, info: Mapping) -> None:
+        """One step's reward and info."""
+        self.length += 1
+        self.ret += float(reward)
+        rewards = info["rewards"]
+        self.cost += float(rewards["cost"])
+        self.crash_cost += float(info["crashed"]) + float(info["other_crashes"])
+        for name in OBJECTIVE_NAMES:
+            self.obj[name] += float(rewards[name])
+        self.speed += float(info["speed"])
+        self.crashed = self.crashed or bool(info["crashed"])
+        self.offroad = self.offroad or bool(info["offroad"])
+
+    def ends(self, terminated: bool, truncated: bool, max_steps: int | None) -> bool:
+        return bool(terminated or truncated or (max_steps is not None and self.length >= max_steps))
+
+    def record(self, terminated: bool, info: Mapping) -> dict:
+        """The episode's record, from its last step's ``terminated`` and info."""
+        length = self.length
+        record = {
+            "seed": self.seed,
+            "success": bool(info["is_success"]),
+            "crashed": self.crashed,
+            "offroad": self.offroad,
+            "timeout": not terminated,
+            "length": length,
+            "cost": self.cost,
+            "crash_cost": self.crash_cost,
+            "return": self.ret,
+            "step_reward": self.ret / length,
+            "speed": self.speed / length,
+            "speed_sum": self.speed,
+            "density": self.density,
+        }
+        record.update({name: self.obj[name] / length for name in OBJECTIVE_NAMES})
+        return record
+
+
 def run_episode(env, policy: Callable[[np.ndarray], Any], seed: int, max_steps: int | None = None) -> dict:
     """One episode reset with ``seed``; returns its record (see the module docstring).
 
@@ -154,81 +212,114 @@ def run_episode(env, policy: Callable[[np.ndarray], Any], seed: int, max_steps: 
     bind = getattr(policy, "bind_env", None)
     if bind is not None:
         bind(env)
-    length = 0
-    cost = crash_cost = ret = speed = 0.0
-    obj = dict.fromkeys(OBJECTIVE_NAMES, 0.0)
-    crashed = offroad = False
-    terminated = False
-    density = float(info.get("density", float("nan")))
+    stats = _EpisodeStats(seed, info)
     while True:
         obs, reward, terminated, truncated, info = env.step(policy(obs))
-        length += 1
-        ret += float(reward)
-        rewards = info["rewards"]
-        cost += float(rewards["cost"])
-        crash_cost += float(info["crashed"]) + float(info["other_crashes"])
-        for name in OBJECTIVE_NAMES:
-            obj[name] += float(rewards[name])
-        speed += float(info["speed"])
-        crashed = crashed or bool(info["crashed"])
-        offroad = offroad or bool(info["offroad"])
-        if terminated or truncated or (max_steps is not None and length >= max_steps):
-            break
-    record = {
-        "seed": int(seed),
-        "success": bool(info["is_success"]),
-        "crashed": crashed,
-        "offroad": offroad,
-        "timeout": not terminated,
-        "length": length,
-        "cost": cost,
-        "crash_cost": crash_cost,
-        "return": ret,
-        "step_reward": ret / length,
-        "speed": speed / length,
-        "speed_sum": speed,
-        "density": density,
-    }
-    record.update({name: obj[name] / length for name in OBJECTIVE_NAMES})
-    return record
+        stats.add(reward, info)
+        if stats.ends(terminated, truncated, max_steps):
+            return stats.record(terminated, info)
+
+
+def run_episodes_batched(envs: Sequence, policy: Callable[[np.ndarray], Any], seeds: Sequence[int],
+                         max_steps: int | None = None) -> list[dict]:
+    """The records :func:`run_episode` gives for ``seeds``, with up to ``len(envs)`` episodes stepped
+    together by the batched simulator (:class:`~dsmop_torchrl.envs.batched_sim.BatchedMergeSim`).
+
+    Each env runs one episode at a time and takes the next seed when its episode ends; the policy is
+    called on each episode's own observation, as in :func:`run_episode`. The simulator gives every
+    episode bit for bit the stock steps (``tests/test_batched_sim.py``), so the records are those
+    of the one-at-a-time path (``tests/test_eval.py``), in the order the episodes end. Raises the
+    simulator's ValueError if it does not run the envs' config (e.g. continuous actions).
+    """
+    from dsmop_torchrl.envs.batched_sim import BatchedMergeSim, check_supported
+
+    if getattr(policy, "bind_env", None) is not None:
+        raise ValueError("a privileged policy (bind_env) sees one env: run it with run_episode")
+    for env in envs:
+        check_supported(env.unwrapped)
+    pending = [int(seed) for seed in reversed(seeds)]
+    records: list[dict] = []
+
+    def start(env) -> list:
+        seed = pending.pop()
+        obs, info = env.reset(seed=seed)
+        return [env, obs, _EpisodeStats(seed, info)]
+
+    active = [start(env) for env in list(envs)[: len(pending)]]
+    sim = BatchedMergeSim([slot[0].unwrapped for slot in active]) if active else None
+    while active:
+        results = sim.step([policy(slot[1]) for slot in active])
+        kept = []
+        for slot, (obs, reward, terminated, truncated, info) in zip(active, results):
+            stats = slot[2]
+            stats.add(reward, info)
+            if stats.ends(terminated, truncated, max_steps):
+                records.append(stats.record(terminated, info))
+                if pending:  # the same env (and simulator slot) takes the next seed
+                    kept.append(start(slot[0]))
+            else:
+                slot[1] = obs
+                kept.append(slot)
+        if len(kept) != len(active) and kept:  # seeds ran out: the simulator runs the envs left
+            sim = BatchedMergeSim([slot[0].unwrapped for slot in kept])
+        active = kept
+    return records
 
 
 class _Runner:
-    """Builds the policy once and one env per level; runs episodes."""
+    """Builds the policy once and the envs of each level; runs episodes, ``envs_per_worker`` at a time
+    with the batched simulator where it runs the config and the policy needs no env of its own."""
 
     def __init__(self, policy_factory, env_config: Mapping[str, Any], max_steps: int | None,
-                 env_id: str = ENV_ID_V0) -> None:
+                 env_id: str = ENV_ID_V0, envs_per_worker: int = 1) -> None:
         self.policy = policy_factory()
         self.env_id = env_id
         if not callable(self.policy):
             raise TypeError(f"policy_factory() must return a callable policy(obs) -> action, got {self.policy!r}")
         self.env_config = dict(env_config)
         self.max_steps = max_steps
-        self.envs: dict[str, Any] = {}
+        self.envs_per_worker = int(envs_per_worker)
+        self.envs: dict[str, list] = {}
+
+    def _batched(self, env) -> bool:
+        from dsmop_torchrl.envs.batched_sim import check_supported
+
+        if self.envs_per_worker < 2 or getattr(self.policy, "bind_env", None) is not None:
+            return False
+        try:
+            check_supported(env.unwrapped)
+        except ValueError:  # e.g. continuous actions: one episode at a time, the same records
+            return False
+        return True
 
     def run(self, level: str, seeds: Sequence[int]) -> list[dict]:
-        env = self.envs.get(level)
-        if env is None:
-            env = self.envs[level] = make_eval_env(self.env_config, level, self.env_id)
-        return [run_episode(env, self.policy, seed, self.max_steps) for seed in seeds]
+        envs = self.envs.setdefault(level, [])
+        if not envs:
+            envs.append(make_eval_env(self.env_config, level, self.env_id))
+        if not self._batched(envs[0]):
+            return [run_episode(envs[0], self.policy, seed, self.max_steps) for seed in seeds]
+        while len(envs) < min(self.envs_per_worker, len(seeds)):
+            envs.append(make_eval_env(self.env_config, level, self.env_id))
+        return run_episodes_batched(envs[: len(seeds)], self.policy, seeds, self.max_steps)
 
     def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
+        for envs in self.envs.values():
+            for env in envs:
+                env.close()
         self.envs.clear()
 
 
 _WORKER_RUNNER: tuple[str, _Runner] | None = None
 
 
-def _worker_run(token: str, policy_factory, env_config, max_steps, env_id: str, level: str,
-                seeds: list[int]) -> list[dict]:
+def _worker_run(token: str, policy_factory, env_config, max_steps, env_id: str, envs_per_worker: int,
+                level: str, seeds: list[int]) -> list[dict]:
     """Task of a spawned worker: (re)uses the worker's runner of this ``evaluate`` call."""
     global _WORKER_RUNNER
     if _WORKER_RUNNER is None or _WORKER_RUNNER[0] != token:
         if _WORKER_RUNNER is not None:
             _WORKER_RUNNER[1].close()
-        _WORKER_RUNNER = (token, _Runner(policy_factory, env_config, max_steps, env_id))
+        _WORKER_RUNNER = (token, _Runner(policy_factory, env_config, max_steps, env_id, envs_per_worker))
         torch = sys.modules.get("torch")
         if torch is not None:  # one thread per worker: the workers already use the cores
             torch.set_num_threads(1)
@@ -249,6 +340,7 @@ def evaluate(
     max_steps: int | None = None,
     return_episodes: bool = False,
     env_id: str = ENV_ID_V0,
+    envs_per_worker: int = DEFAULT_ENVS_PER_WORKER,
 ) -> dict:
     """Evaluate a deterministic policy over the density levels with the fixed evaluation seeds.
 
@@ -263,6 +355,10 @@ def evaluate(
         return_episodes: also return every episode record under ``"episodes"``.
         env_id: the gymnasium id of the scenario (``dsmop/MergeRamp-v0`` or ``-v1``); a checkpoint's
             id is :func:`env_id_from_checkpoint`.
+        envs_per_worker: episodes each worker steps together with the batched simulator
+            (:func:`run_episodes_batched`); 1 runs them one at a time. The results do not depend on
+            it. Policies with ``bind_env`` (the expert) and configs the batched simulator does not run
+            (continuous actions) go one at a time.
 
     Returns:
         ``{"protocol": {...}, "env_config": {...}, "policy": repr, "levels": {level: metrics}}``
@@ -290,13 +386,15 @@ def evaluate(
         isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1
     ):
         raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+    if isinstance(envs_per_worker, bool) or not isinstance(envs_per_worker, (int, np.integer)) or envs_per_worker < 1:
+        raise ValueError(f"envs_per_worker must be an int >= 1, got {envs_per_worker!r}")
     check_env_id(env_id)
     env_config = {k: v for k, v in dict(env_config).items() if k != "density_range"}
 
     seeds = {level: eval_seeds(level, episodes) for level in levels}
     records: dict[str, list[dict]] = {}
     if workers == 1:
-        runner = _Runner(policy_factory, env_config, max_steps, env_id)
+        runner = _Runner(policy_factory, env_config, max_steps, env_id, envs_per_worker)
         try:
             for level in levels:
                 records[level] = runner.run(level, seeds[level])
@@ -315,7 +413,8 @@ def evaluate(
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
             futures = [
-                pool.submit(_worker_run, token, policy_factory, env_config, max_steps, env_id, level, chunk)
+                pool.submit(_worker_run, token, policy_factory, env_config, max_steps, env_id, envs_per_worker,
+                            level, chunk)
                 for level, chunk in tasks
             ]
             for level in levels:
