@@ -356,6 +356,7 @@ def absorbing_terminal_rewards(
     high: Sequence[float] | torch.Tensor,
     horizon: int,
     gamma: float,
+    success_rate: torch.Tensor | None = None,
 ) -> torch.Tensor:
     r"""Per-head rewards ``[*, H]`` with the value of an absorbing end added at terminal steps.
 
@@ -373,6 +374,12 @@ def absorbing_terminal_rewards(
     success at t no less (dawdling never pays); in particular a crash at t is worth no more than a
     success at t, strictly less where ``low_i < high_i`` and R > 0. ``low = high = 0`` leaves a
     head as it was (the cost head: crashes are already costed per step).
+
+    ``success_rate`` (``[*, H]``, optional) replaces ``high`` as the per-step value a success continues
+    at: e.g. :func:`episode_mean_rewards`, the episode's own mean per-step reward so far. Then (for
+    ``gamma = 1``) a success's return is that mean times the horizon, whatever step it ends at, so a
+    head does not pay for finishing early (``high`` rewards every step saved at the best rate), and a
+    failure at t still loses the mean for each of the R steps left.
 
     Args:
         reward: per-head rewards ``[*, H]``.
@@ -415,6 +422,49 @@ def absorbing_terminal_rewards(
     left = (horizon - flag(step_count, "step_count").to(torch.float64)).clamp(min=0)
     # gamma * sum_{k < R} gamma^k, in float64 (gamma = 1: R)
     steps_value = gamma * (left if gamma == 1 else (1 - gamma ** left) / (1 - gamma))
-    bound = torch.where(success[..., None], high_t, low_t)
+    if success_rate is None:
+        success_value = high_t
+    else:
+        if success_rate.shape != reward.shape:
+            raise ValueError(f"success_rate has shape {tuple(success_rate.shape)}, expected the reward's "
+                             f"{tuple(reward.shape)}")
+        success_value = success_rate.to(reward.dtype)
+    bound = torch.where(success[..., None], success_value, low_t)
     bonus = torch.where(terminated[..., None], steps_value[..., None].to(reward.dtype) * bound, 0.0)
     return reward + bonus
+
+
+def episode_mean_rewards(reward: torch.Tensor, step_count: torch.Tensor) -> torch.Tensor:
+    r"""Each step's mean per-head reward over its episode so far, that step included: ``[*, T, H]``.
+
+    Episodes are contiguous along the time dimension ``T`` (the one before the heads); a step with
+    ``step_count == 1`` starts one, and so does the first step of each row. An episode that began
+    before the row is averaged over the steps the row holds.
+
+    .. math::  \bar r_t = \frac{1}{t - s_t + 1} \sum_{k=s_t}^{t} r_k, \qquad s_t = \text{the start of } t\text{'s episode}
+
+    Args:
+        reward: per-head rewards ``[*, T, H]``.
+        step_count: ``[*, T]`` or ``[*, T, 1]`` steps taken in the episode including this one
+            (``("next", "step_count")`` of TorchRL's ``StepCounter``).
+
+    Example:
+        >>> r = torch.tensor([[[1.0], [3.0], [2.0], [4.0]]])        # one row, one head
+        >>> episode_mean_rewards(r, torch.tensor([[1, 2, 1, 2]]))[0, :, 0].tolist()
+        [1.0, 2.0, 2.0, 3.0]
+    """
+    if reward.ndim < 2:
+        raise ValueError(f"reward needs shape [*, T, H], got {tuple(reward.shape)}")
+    if step_count.shape == reward.shape[:-1] + (1,):
+        step_count = step_count.squeeze(-1)
+    if step_count.shape != reward.shape[:-1]:
+        raise ValueError(f"step_count has shape {tuple(step_count.shape)}, expected {tuple(reward.shape[:-1])} [+ 1]")
+    steps = reward.shape[-2]
+    index = torch.arange(steps, device=reward.device).expand(step_count.shape)
+    start = (step_count == 1) | (index == 0)
+    # the index of each step's episode start: the latest start at or before it
+    first = torch.where(start, index, torch.zeros_like(index)).cummax(-1).values
+    total = reward.to(torch.float64).cumsum(-2)
+    before = torch.cat([torch.zeros_like(total[..., :1, :]), total[..., :-1, :]], -2)  # sum of the steps before t
+    total = total - before.gather(-2, first[..., None].expand(total.shape))
+    return (total / (index - first + 1)[..., None]).to(reward.dtype)

@@ -147,7 +147,7 @@ RANGES: dict[str, Range] = {
     "critic.target_keep": _FRACTION_BELOW_ONE,
     "critic.reward_scale": Range("float_list", 0, length=4),
     # what the objective heads learn (recipes/merge_dsmop.py::head_objectives; docs/method_map.md)
-    "critic.head_rewards": Range("choice", choices=("raw", "normalized", "absorbing")),
+    "critic.head_rewards": Range("choice", choices=("raw", "normalized", "absorbing", "absorbing_mean")),
     "critic.max_grad_norm": _POSITIVE,
     "jepa.coef": _NON_NEGATIVE,
     "jepa.tau": _FRACTION_BELOW_ONE,

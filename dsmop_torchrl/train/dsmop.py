@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 from dsmop_torchrl import rewards
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
-from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
+from dsmop_torchrl.objectives.value import absorbing_terminal_rewards, episode_mean_rewards
 from dsmop_torchrl.train.agent import loss_inputs, optimizer_step, shuffled_passes, standardize
 from dsmop_torchrl.train.metrics import diagnostics_metrics, ncrpg_metrics, policy_entropy
 
@@ -48,15 +48,19 @@ class HeadRewards:
     terminal steps (``absorbing_terminal_rewards``) at ``("next", "objectives_absorbing")``: a success
     continues at the best per-step reward (1) to the horizon, a crash or off-road end at the worst (0),
     so no head prefers a crash to a success, nor dawdling to succeeding (docs/method_map.md, "Episode ends").
+    ``absorbing_mean``: the same, but a success continues at the episode's own mean per-step reward so
+    far (``episode_mean_rewards``), at ``("next", "objectives_absorbing_mean")``: a success's return is
+    then about that mean times the horizon whenever it ends, so no head pays for finishing early either.
 
     Args:
-        mode: ``"raw"``, ``"normalized"`` or ``"absorbing"``.
+        mode: ``"raw"``, ``"normalized"``, ``"absorbing"`` or ``"absorbing_mean"``.
         v_max, flow_scale, w_steer: the utility's normalizations (``reward.*``).
-        horizon: the most decisions an episode can have (``absorbing`` only; :func:`episode_horizon`).
-        gamma: the critic's discount (``absorbing`` only).
+        horizon: the most decisions an episode can have (the absorbing modes only; :func:`episode_horizon`).
+        gamma: the critic's discount (the absorbing modes only).
     """
 
-    KEYS = {"raw": "objectives", "normalized": "objectives_normalized", "absorbing": "objectives_absorbing"}
+    KEYS = {"raw": "objectives", "normalized": "objectives_normalized", "absorbing": "objectives_absorbing",
+            "absorbing_mean": "objectives_absorbing_mean"}
 
     def __init__(self, mode: str = "raw", *, v_max: float = 30.0, flow_scale: float = 10.0, w_steer: float = 0.5,
                  horizon: int = 150, gamma: float = 0.99) -> None:
@@ -80,9 +84,10 @@ class HeadRewards:
             batch["next", self.key] = normalized
             return
         nxt = batch["next"]
+        rate = episode_mean_rewards(normalized, nxt["step_count"]) if self.mode == "absorbing_mean" else None
         batch["next", self.key] = absorbing_terminal_rewards(
             normalized, nxt["terminated"], nxt["is_success"], nxt["step_count"], low=NORMALIZED_BOUNDS[0],
-            high=NORMALIZED_BOUNDS[1], horizon=self.horizon, gamma=self.gamma)
+            high=NORMALIZED_BOUNDS[1], horizon=self.horizon, gamma=self.gamma, success_rate=rate)
 
 
 def episode_horizon(c: dict) -> int:
