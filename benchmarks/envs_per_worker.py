@@ -51,7 +51,8 @@ def measure(n: int, args) -> dict:
     torch.set_num_threads(1)
     cfg = compose_config(ROOT / "recipes" / "config", "merge_dsmop",
                          [f"collector.envs_per_worker={n}", "collector.workers=1",
-                          f"collector.frames_per_epoch={args.frames}", f"env.density={args.density}"])
+                          f"collector.frames_per_epoch={args.frames}", f"env.density={args.density}",
+                          "collector.carry_episodes=false"])  # what it measures: fresh episodes every epoch
     c = load_recipe(ROOT / "recipes", "merge_dsmop").validate(OmegaConf.create(cfg))  # as a run resolves it
     actor = build_actor(load_checkpoint(args.actor, trusted=False), args.actor)
     make_env, _, _ = env_factory(c)

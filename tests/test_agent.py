@@ -115,7 +115,7 @@ def test_update_on_a_fixed_batch_reproduces_the_pre_agent_recipe(case):
 def test_agent_in_a_custom_loop_matches_the_recipe_epoch(tmp_path):
     """The library agent driven by hand (seeded collector, one batch, update) logs exactly what
     recipes/merge_dsmop.py logged for that epoch, and leaves the same weights in the checkpoint."""
-    from dsmop_torchrl.train.loop import env_factory, make_collector, seed_epoch
+    from dsmop_torchrl.train.loop import env_factory, make_collector, start_episodes
 
     out = tmp_path / "run"
     tiny = ["epochs=1", "collector.frames_per_epoch=128", "collector.workers=1", "logger.backend=none",
@@ -135,7 +135,7 @@ def test_agent_in_a_custom_loop_matches_the_recipe_epoch(tmp_path):
     agent = DSMOPAgent.from_config(c, actor, obs_shape, action_spec)
     collector = make_collector(c, make_env, actor)
     try:
-        seed_epoch(collector, c, 0)
+        start_episodes(collector, c, 0)
         batch = next(iter(collector))
     finally:
         collector.shutdown()

@@ -314,9 +314,10 @@ def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path
 @pytest.mark.parametrize("algo", ["ppo_lag", "sac_lag"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, algo):
     full, split = tmp_path / "full", tmp_path / "split"
-    run([*tiny(algo), "epochs=3", f"output_dir={full}"])
-    run([*tiny(algo), "epochs=1", f"output_dir={split}"])
-    run([*tiny(algo), "epochs=3", f"output_dir={split}", f"resume={split}"])
+    every = "checkpoint.every=2"  # epoch 1 carries epoch 0's episodes on; the resume starts at epoch 2
+    run([*tiny(algo), every, "epochs=3", f"output_dir={full}"])
+    run([*tiny(algo), every, "epochs=2", f"output_dir={split}"])
+    run([*tiny(algo), every, "epochs=3", f"output_dir={split}", f"resume={split}"])
     assert [r["epoch"] for r in metrics(split)] == [0, 1, 2]
     assert_same_metrics(metrics(full), metrics(split))
 

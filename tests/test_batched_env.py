@@ -180,6 +180,65 @@ def test_auto_envs_per_worker_keeps_256_steps_per_slot(frames, workers):
         assert frames // (workers * n) >= AUTO_SLOT_STEPS and frames % (2 * workers * n) == 0
 
 
+def test_auto_envs_per_worker_with_carried_episodes_keeps_128_steps_per_slot():
+    """With collector.carry_episodes the slots keep 128 steps (at most 16 episodes per worker)."""
+    for frames in (128, 512, 2048, 3000, 8192, 65536):
+        for workers in (1, 2, 3, 8, 16):
+            n = resolve_envs_per_worker({"workers": workers, "envs_per_worker": "auto", "frames_per_epoch": frames,
+                                         "carry_episodes": True})
+            fits = [m for m in range(1, 17) if frames >= workers * m * 128 and frames % (2 * workers * m) == 0]
+            assert n == max(fits, default=1), (frames, workers)
+    resolve = lambda w: resolve_envs_per_worker({"workers": w, "envs_per_worker": "auto", "frames_per_epoch": 2048,
+                                                 "carry_episodes": True})
+    assert [resolve(w) for w in (1, 2, 4, 8, 16)] == [16, 8, 4, 2, 1]
+
+
+def test_carried_episodes_go_on_across_epochs_and_restart_from_the_seed():
+    """collector.carry_episodes: two epochs of T steps are one rollout of 2T steps (the same policy);
+    start_episodes restarts every slot from the epoch's seed, as the first epoch started."""
+    from recipe_helpers import recipe_config
+
+    from dsmop_torchrl.modules import make_actor
+    from dsmop_torchrl.train.loop import env_factory, make_collector, restarts_episodes, start_episodes
+
+    def collect(frames, epochs_to_restart):
+        c = recipe_config("merge_dsmop", overrides=["collector.workers=1", "collector.envs_per_worker=2",
+                                                     f"collector.frames_per_epoch={frames}"])
+        assert c["collector"]["carry_episodes"]  # the default
+        c["reward"]["crash_penalty"] = 0.0
+        torch.manual_seed(0)
+        make_env, obs_shape, action_spec = env_factory(c)
+        actor = make_actor(tuple(obs_shape), action_spec=action_spec, hidden=(16,))
+        collector = make_collector(c, make_env, actor)
+        batches = []
+        try:
+            iterator = iter(collector)
+            for epoch, restart in enumerate(epochs_to_restart):
+                if restart:
+                    start_episodes(collector, c, 0)  # seed 0's episodes each time
+                batches.append(next(iterator))
+        finally:
+            collector.shutdown()
+        return batches
+
+    long_batch, = collect(256, [True])
+    first, carried, restarted = collect(128, [True, False, True])
+    keys = ["observation", "action", ("next", "observation"), ("next", "step_count"), ("next", "cost")]
+    joined = torch.cat([first.select(*keys), carried.select(*keys)], dim=1)
+    for key in keys:
+        assert torch.equal(joined[key], long_batch.select(*keys)[key]), key
+    assert (carried["step_count"][:, 0] > 1).any()  # an episode went on from the previous epoch
+    assert (restarted["step_count"][:, 0] == 0).all()  # every slot starts afresh (StepCounter: 0 at reset)
+    for key in keys:
+        assert torch.equal(restarted[key], first[key]), key
+
+    c = {"collector": {"carry_episodes": True}, "checkpoint": {"every": 10}}
+    assert [e for e in range(25) if restarts_episodes(c, e, 0)] == [0, 10, 20]
+    assert [e for e in range(25) if restarts_episodes(c, e, 13)] == [0, 10, 13, 20]  # 0, 10: before the resume
+    c["collector"]["carry_episodes"] = False
+    assert all(restarts_episodes(c, e, 0) for e in range(25))
+
+
 def test_auto_envs_per_worker_on_the_default_epoch():
     resolve = lambda w: resolve_envs_per_worker({"workers": w, "envs_per_worker": "auto", "frames_per_epoch": 2048})
     assert [resolve(w) for w in (1, 2, 4, 8, 16)] == [8, 4, 2, 1, 1]  # 8 slots of 256 steps up to 8 workers
@@ -193,8 +252,8 @@ def test_bad_envs_per_worker_names_the_key(bad):
 
 
 def test_a_run_logs_what_auto_resolved_to(tmp_path, capsys):
-    """512 frames on one worker: auto is 2 slots of 256 steps, the batch is [2, 256], and the epoch's
-    metrics say so; slots that long get no note about short slots."""
+    """512 frames on one worker: auto is 4 slots of 128 steps (the default carries episodes on), the
+    batch is [4, 128], and the epoch's metrics say so; slots that long get no note about short slots."""
     module = _load_recipe("merge_dsmop")
     cfg = recipe_config("merge_dsmop", "dsmop", ["epochs=1", "collector.frames_per_epoch=512", "collector.workers=1",
                                                  "eval.run=false", "logger.backend=none", "logger.video=false",
@@ -202,7 +261,8 @@ def test_a_run_logs_what_auto_resolved_to(tmp_path, capsys):
     assert cfg["collector"]["envs_per_worker"] == "auto"  # the default
     module.train(OmegaConf.create(cfg))
     (row,) = metrics(tmp_path)
-    assert row["collector/workers"] == 1 and row["collector/envs_per_worker"] == 2
+    assert row["collector/workers"] == 1 and row["collector/envs_per_worker"] == 4
+    assert row["collector/episodes_restarted"] == 1.0  # a run's first epoch
     assert "steps per episode slot" not in capsys.readouterr().err
 
 
@@ -215,6 +275,15 @@ def test_resume_keeps_auto_and_refuses_a_change_to_or_from_it():
     for before in ({"workers": 2, "frames_per_epoch": 2048}, {**saved["collector"], "envs_per_worker": 8}):
         with pytest.raises(ValueError, match="collector.envs_per_worker"):
             check_resume_compatible({"collector": before}, saved)
+
+
+def test_a_checkpoint_from_before_carried_episodes_resumes_only_with_fresh_ones():
+    """Absent from a checkpoint, collector.carry_episodes meant false: resuming it with the new default
+    (true) would collect other data, so it is refused naming the key; with false it resumes."""
+    saved = {"collector": {"workers": 2, "envs_per_worker": "auto", "frames_per_epoch": 2048}}
+    check_resume_compatible(saved, {"collector": {**saved["collector"], "carry_episodes": False}})
+    with pytest.raises(ValueError, match="collector.carry_episodes: checkpoint False vs now True"):
+        check_resume_compatible(saved, {"collector": {**saved["collector"], "carry_episodes": True}})
 
 
 # ------------------------------------------------------------------ the batched simulator (issue 12)

@@ -87,16 +87,19 @@ ISSUE_11_OPTIONS = ["constraint.window=3", "constraint.z=0.5", "updater.entropy_
                          ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, options):
     """With a constraint window the check's episode buffer is learned state: resume must restore it.
-    512 frames on one worker: envs_per_worker=auto steps 2 episodes together, and resume keeps them."""
+    512 frames on one worker: envs_per_worker=auto steps 4 episodes together, and resume keeps them.
+    checkpoint.every=2: epoch 1 carries epoch 0's episodes on, epoch 2 (where the resume starts) restarts them."""
     full, split = tmp_path / "full", tmp_path / "split"
-    run([*TINY, *options, "epochs=3", f"output_dir={full}"])
-    run([*TINY, *options, "epochs=1", f"output_dir={split}"])
-    run([*TINY, *options, "epochs=3", f"output_dir={split}", f"resume={split}"])
+    every = "checkpoint.every=2"
+    run([*TINY, *options, every, "epochs=3", f"output_dir={full}"])
+    run([*TINY, *options, every, "epochs=2", f"output_dir={split}"])
+    run([*TINY, *options, every, "epochs=3", f"output_dir={split}", f"resume={split}"])
     assert [r["epoch"] for r in metrics(split)] == [0, 1, 2]
+    assert [r["collector/episodes_restarted"] for r in metrics(split)] == [1.0, 0.0, 1.0]
     assert_same_metrics(metrics(full), metrics(split))
     if options == ISSUE_11_OPTIONS:
         assert metrics(full)[-1]["constraint/n_episodes"] > metrics(full)[-1]["constraint/n_batch_episodes"]
-    assert metrics(split)[-1]["collector/envs_per_worker"] == (2 if "collector.frames_per_epoch=512" in options else 1)
+    assert metrics(split)[-1]["collector/envs_per_worker"] == (4 if "collector.frames_per_epoch=512" in options else 1)
 
 
 def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
@@ -132,7 +135,8 @@ def test_resume_re_exports_a_stale_actor(tmp_path):
     save_checkpoint(out / "actor.pt", stale, fmt=ACTOR_FORMAT)
     proc = run([*TINY, "epochs=1", f"output_dir={out}", f"resume={out}"])
     assert "re-exported" in proc.stderr
-    assert "note: 128 steps per episode slot" in proc.stderr  # TINY's 128-frame epoch: one short slot
+    # a resume at epoch 1 with checkpoint.every=10: the carried episodes restart there, and it says so
+    assert "note: resuming at epoch 1, between the epochs that restart the episodes" in proc.stderr
     actor = load_checkpoint(out / "actor.pt")
     assert actor["source_sha256"] == ckpt["sha256"] and actor["epoch"] == ckpt["epoch"] == 0
     (out / "actor.pt").unlink()

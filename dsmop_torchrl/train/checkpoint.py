@@ -47,6 +47,7 @@ KEYS_ADDED_LATER: dict[str, Any] = {
     "updater.rectify_max_kl": None,  # issue 11: rectification under max_kl
     "overwrite": False,
     "collector.envs_per_worker": 1,  # issue 12: one episode per worker (a batched env of one is the same data)
+    "collector.carry_episodes": False,  # issue 12: every epoch started fresh episodes
 }
 
 

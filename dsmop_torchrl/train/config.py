@@ -130,6 +130,8 @@ RANGES: dict[str, Range] = {
     "collector.backend": Range("choice", choices=("local", "ray")),  # ray: TorchRL's RayCollector (loop.py)
     # how each worker's envs_per_worker episodes are simulated (dsmop_torchrl.envs.batched.MergeRampBatchEnv)
     "collector.simulator": Range("choice", choices=("auto", "serial", "batched")),
+    # episodes go on from one epoch to the next, restarting only where a resume can start (loop.py)
+    "collector.carry_episodes": _BOOL,
     # model
     "model.actor_hidden": _HIDDEN,
     "model.critic_hidden": _HIDDEN,
@@ -293,19 +295,40 @@ def resolve_workers(value, key: str = "collector.workers") -> int:
 #: the batch's episode statistics (J included) unbiased at 256 steps per slot and J about 0.13 too high
 #: at 128 (docs/performance.md); the 250-epoch learning check ran at 256 (docs/results.md)
 AUTO_SLOT_STEPS = 256
+#: the same with ``collector.carry_episodes``: an episode cut at an epoch's end goes on in the next epoch,
+#: so the slot length no longer censors the batch's episodes, except in the epochs where all episodes
+#: restart (one in ``checkpoint.every``); 128 steps keep those as long as a 2048-frame epoch on 16 slots
+AUTO_SLOT_STEPS_CARRIED = 128
+#: the most episodes ``auto`` steps together in one worker (with carried episodes; 2048 frames on one worker)
+AUTO_MAX_ENVS = 16
+
+
+def carries_episodes(c: Mapping) -> bool:
+    """``collector.carry_episodes`` of a run config: episodes go on across epochs (absent, from before
+    it existed: no)."""
+    return bool(c["collector"].get("carry_episodes", False))
+
+
+def auto_slot_steps(collector: Mapping) -> int:
+    """The slot length ``envs_per_worker=auto`` keeps: :data:`AUTO_SLOT_STEPS`, or
+    :data:`AUTO_SLOT_STEPS_CARRIED` with ``collector.carry_episodes``."""
+    return AUTO_SLOT_STEPS_CARRIED if carries_episodes({"collector": collector}) else AUTO_SLOT_STEPS
 
 
 def resolve_envs_per_worker(collector: Mapping) -> int:
     """``collector.envs_per_worker`` as a count. ``"auto"``: the largest N >= 1 whose episode slots keep
-    :data:`AUTO_SLOT_STEPS` steps per epoch (``frames_per_epoch >= workers x N x 256``) and split the
-    epoch evenly (``frames_per_epoch`` a multiple of ``2 x workers x N``); so the epoch has about
-    ``frames_per_epoch / 256`` slots of 256 steps whatever ``collector.workers`` resolves to (2048
-    frames: N = 8 on 1 worker, 4 on 2, 1 from 8 workers on). An int >= 1 as given."""
+    ``S = auto_slot_steps(collector)`` steps per epoch (``frames_per_epoch >= workers x N x S``) and
+    split the epoch evenly (``frames_per_epoch`` a multiple of ``2 x workers x N``). With fresh episodes
+    every epoch S = 256 (2048 frames: N = 8 on 1 worker, 4 on 2, 1 from 8 workers on); with
+    ``carry_episodes`` S = 128 and N at most :data:`AUTO_MAX_ENVS` (2048 frames: 16 on 1 worker, 8 on 2,
+    1 from 16 on). An int >= 1 as given."""
     value = collector.get("envs_per_worker", 1)
     if value == "auto":
         workers = resolve_workers(collector.get("workers", "auto"))
         frames = collector["frames_per_epoch"]
-        n = max(1, frames // (workers * AUTO_SLOT_STEPS))
+        n = max(1, frames // (workers * auto_slot_steps(collector)))
+        if carries_episodes({"collector": collector}):
+            n = min(n, AUTO_MAX_ENVS)
         while n > 1 and frames % (2 * workers * n):
             n -= 1
         return n

@@ -35,7 +35,13 @@ from dsmop_torchrl.checkpoint import (
     set_rng_state,
 )
 from dsmop_torchrl.train.checkpoint import check_resume_compatible
-from dsmop_torchrl.train.config import AUTO_SLOT_STEPS, ConfigError, resolve_envs_per_worker, resolve_workers
+from dsmop_torchrl.train.config import (
+    ConfigError,
+    auto_slot_steps,
+    carries_episodes,
+    resolve_envs_per_worker,
+    resolve_workers,
+)
 from dsmop_torchrl.train.outputs import prepare_output_dir, resolve_output_dir
 from dsmop_torchrl.train.metrics import episode_metrics
 from dsmop_torchrl.train.run_logger import RunLogger
@@ -104,7 +110,7 @@ def make_collector(c: dict, make_env, actor):
 
     workers = resolve_workers(c["collector"]["workers"])
     common = dict(policy=actor, frames_per_batch=c["collector"]["frames_per_epoch"], total_frames=-1,
-                  reset_at_each_iter=True)
+                  reset_at_each_iter=not carries_episodes(c))
     if workers == 1:
         return Collector(make_env, **common)
     from torchrl.weight_update import SharedMemWeightSyncScheme
@@ -176,8 +182,10 @@ def make_ray_collector(c: dict, make_env, actor):
     try:
         collector = RayCollector(
             [make_env] * workers, policy=actor, frames_per_batch=c["collector"]["frames_per_epoch"],
-            total_frames=RAY_ENDLESS, reset_at_each_iter=True, sync=True,
-            collector_class=_seeded_collector_class(workers > 1), ray_init_config=ray_init_config(c),
+            total_frames=RAY_ENDLESS, reset_at_each_iter=not carries_episodes(c), sync=True,
+            # carried episodes restart on the seed (start_episodes), as a local Collector's do on its reset
+            collector_class=_seeded_collector_class(workers > 1 or carries_episodes(c)),
+            ray_init_config=ray_init_config(c),
             remote_configs={"num_cpus": 1}, postproc=_unstack_single if workers == 1 else None)
     finally:  # ray.init installs a SIGTERM handler that exits at once: StopSignal's (finish the epoch) again
         if threading.current_thread() is threading.main_thread() and sigterm is not None:
@@ -196,6 +204,26 @@ def seed_epoch(collector, c: dict, epoch: int) -> None:
     seed = epoch_seed(c, epoch)
     collector.set_seed(seed)
     torch.manual_seed(seed)
+
+
+def restarts_episodes(c: Mapping, epoch: int, start_epoch: int) -> bool:
+    """Whether ``epoch`` starts all episodes afresh from its seed (:func:`start_episodes`): every epoch
+    without ``carry_episodes``; with it, the run's first epoch (a resume's included) and every epoch a
+    resume from a periodic checkpoint starts at (``epoch % checkpoint.every == 0``). So a run resumed
+    from a periodic checkpoint collects what the uninterrupted run collects; one resumed from a
+    checkpoint written between them (a signal, the end of a shorter run) restarts its episodes there."""
+    return not carries_episodes(c) or epoch == start_epoch or epoch % c["checkpoint"]["every"] == 0
+
+
+def start_episodes(collector, c: dict, epoch: int) -> None:
+    """All episodes restart from the epoch's seed (:func:`seed_epoch`). Without ``carry_episodes`` the
+    collector's ``reset_at_each_iter`` resets them; with it, ``MultiSyncCollector.set_seed`` and the
+    remote collectors' (:func:`_seeded_collector_class`) reset, and a local ``Collector`` is reset here."""
+    from torchrl.collectors import Collector
+
+    seed_epoch(collector, c, epoch)
+    if carries_episodes(c) and isinstance(collector, Collector):
+        collector.reset()
 
 
 def restore(ckpt: Mapping | None, stateful: Mapping[str, Any]) -> tuple[int, int]:
@@ -361,7 +389,7 @@ class TrainingRun:
 
     ``TrainingRun(...)`` restores a checkpoint's state into ``stateful`` (and the RNGs) and opens the
     logger; ``with run:`` installs the signal handlers and starts the collector. ``run.epochs()``
-    yields ``(epoch, batch)``: each epoch seeded (:func:`seed_epoch`), none after the epoch in which
+    yields ``(epoch, batch)``: episodes restarted where :func:`restarts_episodes` says, none after the epoch in which
     SIGINT/SIGTERM arrived (or when it arrived during the collection). ``run.end_epoch(metrics)``
     sends the new weights to the workers, adds ``time/*``, logs, checkpoints every
     ``checkpoint.every`` epochs and moves the progress bar. Leaving the ``with`` block normally
@@ -387,10 +415,18 @@ class TrainingRun:
                             getattr(make_env, "keywords", {}).get("simulator") == "batched")}
         slot = c["collector"]["frames_per_epoch"] // (self._layout["collector/workers"]
                                                     * self._layout["collector/envs_per_worker"])
-        if slot < AUTO_SLOT_STEPS:  # e.g. 2048 frames on 16 workers: no N can keep the slots long
+        shortest = auto_slot_steps(c["collector"])
+        if slot < shortest:  # e.g. 2048 frames on 16 workers: no N can keep the slots long
+            where = " of the epochs that restart them" if carries_episodes(c) else ""
             print(f"note: {slot} steps per episode slot and epoch (collector.frames_per_epoch / (workers x "
-                  f"envs_per_worker)), under {AUTO_SLOT_STEPS}: the epoch's finished episodes, and so J, lean "
+                  f"envs_per_worker)), under {shortest}: the finished episodes{where}, and so J, lean "
                   f"towards short ones (docs/performance.md)", file=sys.stderr)
+        every = c["checkpoint"]["every"]
+        if ckpt is not None and carries_episodes(c) and self.start_epoch % every:
+            print(f"note: resuming at epoch {self.start_epoch}, between the epochs that restart the episodes "
+                  f"(multiples of checkpoint.every={every}): its episodes restart here, so from this epoch on "
+                  f"the run collects other data than an uninterrupted one would (collector.carry_episodes)",
+                  file=sys.stderr)
 
     def __enter__(self) -> "TrainingRun":
         self.stop.__enter__()
@@ -412,14 +448,16 @@ class TrainingRun:
         for epoch in range(self.start_epoch, self.c["epochs"]):
             if self.stop.requested:
                 return
-            seed_epoch(self.collector, self.c, epoch)
+            restart = restarts_episodes(self.c, epoch, self.start_epoch)
+            if restart:
+                start_episodes(self.collector, self.c, epoch)
             t0 = time.perf_counter()
             batch = next_batch(iterator, self.stop)
             if batch is None:  # interrupted while collecting: this epoch did not happen
                 return
             self._times = (t0, time.perf_counter())
             self.frames += batch.numel()
-            self._current, self._batch_frames = epoch, batch.numel()
+            self._current, self._batch_frames, self._restarted = epoch, batch.numel(), restart
             yield epoch, batch
 
     def epoch_metrics(self, batch, crash_penalty: float = 0.0) -> dict[str, Any]:
@@ -427,6 +465,7 @@ class TrainingRun:
         ``collector/envs_per_worker``, and the batch's ``train/*`` episode metrics."""
         c = self.c
         return {"epoch": self._current, "frames": self.frames, "algo": c["algo"], "seed": c["seed"], **self._layout,
+                "collector/episodes_restarted": float(self._restarted),
                 **episode_metrics(batch, crash_penalty=crash_penalty)}
 
     def end_epoch(self, metrics: dict[str, Any]) -> None:
