@@ -11,18 +11,15 @@ run logs ``policy/branch``. Prints a markdown table.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
+from plot import load_run  # recipes/plot.py: reads and checks a run's metrics.jsonl
+
 
 def load_rows(path: str | Path) -> list[dict]:
-    path = Path(path)
-    if path.is_dir():
-        path = path / "metrics.jsonl"
-    if not path.is_file():
-        raise FileNotFoundError(f"no metrics.jsonl at {path}")
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    """A run's records, one per epoch (``plot.load_run``, which merges an epoch's lines)."""
+    return list(load_run(path)["records"].values())
 
 
 def window_mean(rows: list[dict], key: str, lo: int, hi: int) -> float:
@@ -61,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"run {spec!r} must be NAME=path/to/run")
         try:
             runs[name] = load_rows(path)
-        except FileNotFoundError as err:
+        except (FileNotFoundError, ValueError) as err:
             parser.error(str(err))
     print(table(runs, args.keys, args.window, None if args.share_from < 0 else args.share_from))
 
