@@ -19,6 +19,11 @@ What is measured:
   time, relative to the start of the update. Python objects and allocator caching are not counted,
   and temporaries allocated and freed inside one aten op are netted out.
 - line-search evaluations (forward passes), as reported by the updaters' diagnostics.
+- CG space: with the closed form the solves run in parameter space (one Fisher product per row and
+  iteration) or in sample space (CG on the Gram matrix ``J J^T``, built once per update and shared
+  by the rows: ``LinearScoreJacobian.damped_solve``). The updaters' default ``cg_space="auto"``
+  picks by a multiply-add model; the rows marked "parameter-space CG" / "sample-space CG" force
+  one, so each update is also timed on the path it did not pick.
 
 PPO is ``torchrl.objectives.ClipPPOLoss`` (actor loss only, no critic, no entropy bonus: the other
 updaters do not train a value either) with Adam (lr 3e-4), run two ways: one full-batch step, and
@@ -117,6 +122,9 @@ def main() -> None:
     common = dict(max_kl=0.01, cg_iters=args.cg_iters)
     ncr = NCRPGUpdater(actor, psi2=0.01, **common)
     npg = NaturalGradientUpdater(actor, advantage_head=0, **common)
+    ncr_parameter = NCRPGUpdater(actor, psi2=0.01, cg_space="parameter", **common)
+    npg_sample = NaturalGradientUpdater(actor, advantage_head=0, cg_space="sample", **common)
+    npg_parameter = NaturalGradientUpdater(actor, advantage_head=0, cg_space="parameter", **common)
     ncr_autograd = NCRPGUpdater(actor, psi2=0.01, closed_form=False, **common)
     npg_autograd = NaturalGradientUpdater(actor, advantage_head=0, closed_form=False, **common)
 
@@ -125,6 +133,7 @@ def main() -> None:
             "num_fvp": int(info["num_fvp"]),
             "num_fvp_calls": int(info["num_fvp_calls"]),
             "closed_form": bool(info["fisher_closed_form"]),
+            "cg_space": "sample" if bool(info["cg_sample_space"]) else "parameter",
             "line_search_steps": int(info["line_search_steps"]),
             "accepted": bool(info["accepted"]),
         }
@@ -133,6 +142,9 @@ def main() -> None:
         "NCR-PG, 3 objectives (Eq. 8-9)": lambda: as_dict(ncr(batch)),
         "NCR-PG rectification (Eq. 10)": lambda: as_dict(ncr(batch, rectify=0)),
         "NPG/TRPO, 1 head": lambda: as_dict(npg(batch)),
+        "NCR-PG, 3 objectives, parameter-space CG": lambda: as_dict(ncr_parameter(batch)),
+        "NPG/TRPO, 1 head, parameter-space CG": lambda: as_dict(npg_parameter(batch)),
+        "NPG/TRPO, 1 head, sample-space CG": lambda: as_dict(npg_sample(batch)),
         "NCR-PG, 3 objectives, autograd Fisher": lambda: as_dict(ncr_autograd(batch)),
         "NPG/TRPO, 1 head, autograd Fisher": lambda: as_dict(npg_autograd(batch)),
         "PPO, 1 full-batch step": lambda: ppo_update(actor, batch, 1, 1),
@@ -165,15 +177,15 @@ def main() -> None:
     median = {name: statistics.median(t) for name, t in times.items()}
     t_npg, t_ppo = median["NPG/TRPO, 1 head"], median["PPO, 1 full-batch step"]
     print(
-        "| update | Fisher | time (ms) | x NPG/TRPO | x PPO 1 step | peak tensor memory (MiB) "
+        "| update | Fisher | CG space | time (ms) | x NPG/TRPO | x PPO 1 step | peak tensor memory (MiB) "
         "| FVPs (vectors) | Fisher calls | line-search evals |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for name, info in infos.items():
         fisher = "-" if "closed_form" not in info else ("closed form" if info["closed_form"] else "autograd")
         evals = info["line_search_steps"] if "accepted" in info else "-"
         print(
-            f"| {name} | {fisher} | {median[name] * 1e3:.1f} | {median[name] / t_npg:.2f} | "
+            f"| {name} | {fisher} | {info.get('cg_space', '-')} | {median[name] * 1e3:.1f} | {median[name] / t_npg:.2f} | "
             f"{median[name] / t_ppo:.2f} | {peaks[name] / 2**20:.1f} | {info['num_fvp']} | "
             f"{info.get('num_fvp_calls', 0)} | {evals} |"
         )
@@ -183,7 +195,19 @@ def main() -> None:
         return f"{statistics.median(per_round):.2f} (per-round range {min(per_round):.2f}-{max(per_round):.2f})"
 
     print()
-    print(f"NCR-PG / NPG, closed-form Fisher: {ratio('NCR-PG, 3 objectives (Eq. 8-9)', 'NPG/TRPO, 1 head')}")
+    print(f"NCR-PG / NPG, defaults (cg_space=auto): {ratio('NCR-PG, 3 objectives (Eq. 8-9)', 'NPG/TRPO, 1 head')}")
+    print(
+        "NCR-PG default / NPG parameter space:  "
+        f"{ratio('NCR-PG, 3 objectives (Eq. 8-9)', 'NPG/TRPO, 1 head, parameter-space CG')}"
+    )
+    print(
+        "NCR-PG default / NPG sample space:     "
+        f"{ratio('NCR-PG, 3 objectives (Eq. 8-9)', 'NPG/TRPO, 1 head, sample-space CG')}"
+    )
+    print(
+        "NCR-PG / NPG, both parameter space:    "
+        f"{ratio('NCR-PG, 3 objectives, parameter-space CG', 'NPG/TRPO, 1 head, parameter-space CG')}"
+    )
     print(
         "NCR-PG / NPG, autograd Fisher:    "
         f"{ratio('NCR-PG, 3 objectives, autograd Fisher', 'NPG/TRPO, 1 head, autograd Fisher')}"

@@ -106,8 +106,15 @@ def test_update_on_a_fixed_batch_reproduces_the_pre_agent_recipe(case):
     expected = json.loads(REFERENCE.read_text())[case]
     rows = fixed_batch_run(small_config(algo, **overrides))
     for epoch, (row, ref) in enumerate(zip(rows, expected)):
+        # logged since the references were recorded: which space CG ran in. These small batches take
+        # sample space (cg_space="auto"): the same step within the tolerance, but its Fisher-product
+        # counts are that path's (one product, the step's scale), not the recorded parameter space's.
+        sample_space = bool(row.pop("policy/cg_sample_space"))
         assert set(row) == set(ref), (epoch, set(row) ^ set(ref))
         for key, value in ref.items():
+            if sample_space and key in ("policy/num_fvp", "policy/num_fvp_calls"):
+                assert row[key] == 1.0, (case, epoch, key, row[key])
+                continue
             exact = key in ("policy/branch", "policy/accepted", "constraint/most_violated", "constraint/n_episodes")
             assert same(row[key], value, exact), (case, epoch, key, row[key], value)
 

@@ -405,6 +405,57 @@ def test_linear_score_jacobian_equals_autograd_jacobian_and_dense_fisher(kind):
     torch.testing.assert_close(product(V), mvp(V), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("blocks", [1, 3, 8])
+def test_linear_score_gram_is_the_explicit_j_jt(blocks):
+    """K = J J^T from the layer pieces, against J formed explicitly; weight-only and bias-only layers too."""
+    g = torch.Generator().manual_seed(9)
+    N = 13  # not a multiple of the tiling
+    H = [torch.randn(N, 4, generator=g, dtype=DTYPE), torch.randn(N, 2, generator=g, dtype=DTYPE)]
+    D = [torch.randn(N, 3, generator=g, dtype=DTYPE), torch.randn(N, 5, generator=g, dtype=DTYPE)]
+    for segments in ([(0, "weight"), (0, "bias"), (1, "weight"), (1, "bias")], [(1, "bias"), (0, "weight")]):
+        jac = LinearScoreJacobian(H, D, segments)
+        J = jac.vjp(torch.eye(N, dtype=DTYPE))  # row k: the score of sample k
+        torch.testing.assert_close(jac.gram(blocks), J @ J.T, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="blocks"):
+        jac.gram(0)
+
+
+def test_damped_solve_makes_the_parameter_space_iterates():
+    """CG in sample space against batched_conjugate_gradient on the explicit M = a J^T J + c I: the same
+    solutions, iterations and residuals after every iteration count, rows in and out of J's row
+    space, a zero and a non-finite row; the dense solve at convergence."""
+    g = torch.Generator().manual_seed(10)
+    N = 40
+    H = [torch.randn(N, 4, generator=g, dtype=DTYPE), torch.randn(N, 6, generator=g, dtype=DTYPE)]
+    D = [torch.randn(N, 6, generator=g, dtype=DTYPE), torch.randn(N, 3, generator=g, dtype=DTYPE)]
+    jac = LinearScoreJacobian(H, D, [(0, "weight"), (0, "bias"), (1, "weight"), (1, "bias")])
+    J = jac.vjp(torch.eye(N, dtype=DTYPE))
+    n = jac.num_params  # 51 > N: J^T J is singular, M is not
+    scale, shift = 1.0 / N, 0.05
+    M = scale * J.T @ J + shift * torch.eye(n, dtype=DTYPE)
+    B = torch.randn(5, n, generator=g, dtype=DTYPE)
+    B[1] = torch.randn(N, generator=g, dtype=DTYPE) @ J / N  # a policy gradient J^T w
+    B[3] = 0.0  # never started
+    B[4, 2] = float("inf")  # not started, and must not spoil the other rows
+    # Tolerance: while the residuals are far above rounding, the same iterates to float64 rounding
+    # (rtol 1e-8). Run to convergence, both lose orthogonality differently (as two parameter-space
+    # runs of other summation orders would): compare them with the dense solve instead.
+    for iters in (1, 4, 9):
+        ref = batched_conjugate_gradient(lambda V: V @ M, B, iters, 1e-10)
+        got = jac.damped_solve(B, scale, shift, iters, 1e-10)
+        torch.testing.assert_close(got.solution[:4], ref.solution[:4], rtol=1e-8, atol=1e-12)
+        assert not got.solution[4].any() and torch.isnan(got.residual_norms[4])
+        assert got.iterations.tolist() == ref.iterations.tolist() == [iters, iters, iters, 0, 0]
+        torch.testing.assert_close(got.residual_norms[:4], ref.residual_norms[:4], rtol=1e-8, atol=1e-14)
+    got = jac.damped_solve(B, scale, shift, 200, 1e-9)
+    rows = [0, 1, 2]
+    dense = torch.linalg.solve(M, B[rows].T).T  # relative error <= cond(M) (~100 here) x the residual's 1e-9
+    assert ((got.solution[rows] - dense).norm(dim=1) <= 1e-6 * dense.norm(dim=1)).all()
+    assert (got.residual_norms[rows] <= 1e-9 * B[rows].norm(dim=1) * 1.0001).all()
+    with pytest.raises(ValueError, match="B must be"):
+        jac.damped_solve(B[:, :-1], scale, shift)
+
+
 def test_linear_score_jacobian_layouts_and_bad_input():
     g = torch.Generator().manual_seed(8)
     N = 6

@@ -417,11 +417,58 @@ def test_closed_form_fisher_applies_to_the_package_actors_and_matches_autograd()
                 batch = actor(TensorDict({"observation": torch.randn(300, 7, 5, generator=g)}, [300]))
             batch["advantage"] = torch.randn(300, 4, generator=g)
             before = _params(actor)
-            info = NCRPGUpdater(actor, closed_form=closed_form)(batch)
+            info = NCRPGUpdater(actor, closed_form=closed_form, cg_space="parameter")(batch)
             assert bool(info["accepted"])
             assert bool(info["fisher_closed_form"]) == (closed and closed_form)
             steps.append(_params(actor) - before)
         torch.testing.assert_close(steps[0], steps[1], rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("rectify", [None, 0])
+def test_sample_space_cg_gives_the_parameter_space_step(rectify):
+    """cg_space="sample" (CG on the Gram matrix J J^T) against "parameter" on the same batch: the same
+    iterations, lambda and step up to float32 rounding; no Fisher product is spent on the solves."""
+    results = {}
+    for space in ("parameter", "sample"):
+        torch.manual_seed(42)
+        actor = make_actor((7, 5), hidden=(32, 32), n_actions=5)
+        g = torch.Generator().manual_seed(43)
+        with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+            batch = actor(TensorDict({"observation": torch.randn(300, 7, 5, generator=g)}, [300]))
+        batch["advantage"] = torch.randn(300, 4, generator=g)
+        before = _params(actor)
+        info = NCRPGUpdater(actor, cg_space=space, cg_iters=10)(batch, rectify=rectify)
+        assert bool(info["accepted"]) and bool(info["fisher_closed_form"])
+        assert bool(info["cg_sample_space"]) == (space == "sample")
+        results[space] = (_params(actor) - before, info)
+    (step_p, info_p), (step_s, info_s) = results["parameter"], results["sample"]
+    scale = float(step_p.abs().max())
+    torch.testing.assert_close(step_s, step_p, rtol=1e-4, atol=1e-4 * scale)
+    torch.testing.assert_close(info_s["lambda"], info_p["lambda"], rtol=0, atol=1e-5)
+    assert int(info_s["cg_iterations"]) == int(info_p["cg_iterations"]) == (10 if rectify is not None else 30)
+    assert int(info_s["line_search_steps"]) == int(info_p["line_search_steps"])
+    assert int(info_s["num_fvp"]) == 1  # only d^T F d; the solves made coordinate products
+    assert int(info_p["num_fvp"]) == int(info_s["cg_iterations"]) + 1
+
+
+def test_auto_cg_space_takes_sample_space_only_where_it_costs_less():
+    """"auto": NCR-PG's three solves on a wide actor run in sample space; the recipes' 64-64 actor on a
+    2048-frame batch, and any single solve there (rectification), stay in parameter space."""
+
+    def run(hidden, n, rectify=None):
+        torch.manual_seed(44)
+        actor = make_actor((7, 5), hidden=hidden, n_actions=5)
+        g = torch.Generator().manual_seed(45)
+        with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+            batch = actor(TensorDict({"observation": torch.randn(n, 7, 5, generator=g)}, [n]))
+        batch["advantage"] = torch.randn(n, 4, generator=g)
+        return NCRPGUpdater(actor)(batch, rectify=rectify)
+
+    assert bool(run((256, 256), 512)["cg_sample_space"])
+    assert not bool(run((64, 64), 2048)["cg_sample_space"])
+    assert not bool(run((64, 64), 2048, rectify=0)["cg_sample_space"])
+    with pytest.raises(ValueError, match="cg_space"):
+        NCRPGUpdater(make_actor((7, 5), n_actions=5), cg_space="gram")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -254,6 +254,146 @@ class LinearScoreJacobian:
 
         return mvp
 
+    def gram(self, blocks: int = 8) -> Tensor:
+        """The sample Gram matrix ``K = J J^T`` ``[N, N]``, ``K_kl = <score_k, score_l>``, without forming ``J``.
+
+        A linear layer adds ``(H H^T) * (Delta Delta^T)`` for its weight and ``Delta Delta^T`` for its
+        bias (elementwise products), ``N^2 (in + out)`` multiply-adds. ``K`` is symmetric, so only
+        the block upper triangle of a ``blocks x blocks`` tiling is computed (about
+        ``(blocks + 1) / (2 blocks)`` of the work) and mirrored.
+        """
+        if blocks < 1:
+            raise ValueError(f"blocks must be >= 1, got {blocks}")
+        n = self.num_samples
+        kinds: dict[int, set] = {}
+        for layer, kind in self.segments:
+            kinds.setdefault(layer, set()).add(kind)
+        ref = self.deltas[0]
+        K = ref.new_empty(n, n)
+        edges = [round(i * n / blocks) for i in range(blocks + 1)]
+        spans = [(a, b) for a, b in zip(edges, edges[1:]) if b > a]
+        for i, (a0, a1) in enumerate(spans):
+            for b0, b1 in spans[i:]:
+                tile = ref.new_zeros(a1 - a0, b1 - b0)
+                for layer, present in kinds.items():
+                    d = self.deltas[layer]
+                    dd = d[a0:a1] @ d[b0:b1].T
+                    if "weight" in present:
+                        h = self.inputs[layer]
+                        hh = h[a0:a1] @ h[b0:b1].T
+                        if "bias" in present:
+                            hh += 1.0  # the bias is a weight on a constant input 1
+                        tile += hh.mul_(dd)
+                    else:
+                        tile += dd
+                K[a0:a1, b0:b1] = tile
+                if b0 != a0:
+                    K[b0:b1, a0:a1] = tile.T
+        return K
+
+    def solve_costs(self, num_rhs: int, iters: int, blocks: int = 8) -> tuple[float, float]:
+        """Multiply-adds of ``num_rhs`` CG solves of ``iters`` products: ``(parameter space, sample space)``.
+
+        Parameter space: ``2 N n`` per product (:meth:`fisher_product`). Sample space
+        (:meth:`damped_solve`): :meth:`gram`'s tiles, one ``J B^T`` and one ``J^T U`` (``N n`` per
+        row each) and three ``N^2`` coordinate products per row and iteration. A model, not a
+        measurement: it ignores that large matmuls run faster per multiply-add than small ones.
+        """
+        N, n = self.num_samples, self.num_params
+        layers = {layer for layer, _ in self.segments}
+        widths = sum(self.inputs[layer].shape[1] + self.deltas[layer].shape[1] for layer in layers)
+        parameter = float(iters * num_rhs * 2 * N * n)
+        sample = N * N * widths * (blocks + 1) / (2 * blocks) + 2.0 * num_rhs * N * n + 3.0 * iters * num_rhs * N * N
+        return parameter, float(sample)
+
+    def damped_solve(
+        self, B: Tensor, scale: float, shift: float, iters: int = 10, tol: float = 1e-10, gram: Tensor | None = None
+    ) -> BatchedCGResult:
+        """:func:`batched_conjugate_gradient` on ``M = scale J^T J + shift I`` for the rows of ``B``, run in sample space.
+
+        Started at 0, CG's iterates for ``b`` stay in ``span(b, J^T J b, ...)``, inside
+        ``span(rows of B) + span(rows of J)``. Every vector of the run is therefore
+        ``v = beta^T B + u^T J`` (``beta [m]``, ``u [N]``), and CG runs on these coordinates with
+        each vector's image ``J v`` (``[N]``) beside them:
+
+        - ``J (M p) = shift J p + scale K (J p)`` with ``K = J J^T``: the one ``N x N`` product of an
+          iteration; ``M p``'s coordinates are ``(shift beta, shift u + scale J p)``;
+        - ``<v, v> = beta^T B B^T beta + beta^T (J B^T)^T u + u^T (J v)`` and
+          ``<p, M p> = shift <p, p> + scale ||J p||^2``;
+        - the residual's and direction's images follow the same recurrences as the vectors.
+
+        That is the iteration of :func:`batched_conjugate_gradient` (the same iterates, stops,
+        breakdowns and frozen rows, equal up to float rounding), but a product costs ``N^2`` per
+        row instead of ``2 N n``, and the ``m`` solves share ``K``. Building ``K`` (:meth:`gram`)
+        costs about ``N^2 sum(in + out) / 2`` once, one block ``J B^T`` and one ``J^T U`` ``N n`` per
+        row each (:meth:`solve_costs`). ``B``'s rows need not lie in the rows of ``J`` (e.g. an
+        entropy gradient).
+
+        Args:
+            B: right-hand sides ``[m, n]``.
+            scale, shift: ``M = scale J^T J + shift I``; ``psi1`` times the damped score Fisher of
+                :meth:`fisher_product`, plus ``psi2 I``, is ``scale = psi1 / N``,
+                ``shift = psi1 * damping + psi2``.
+            iters, tol: as in :func:`batched_conjugate_gradient`.
+            gram: ``K`` if already built.
+
+        Returns:
+            ``BatchedCGResult`` with the solutions in parameter space ``[m, n]``; ``num_products``
+            counts ``K`` products (no Fisher product is made).
+        """
+        if B.ndim != 2 or B.shape[1] != self.num_params:
+            raise ValueError(f"B must be [m, {self.num_params}], got shape {tuple(B.shape)}")
+        if iters < 0:
+            raise ValueError(f"iters must be >= 0, got {iters}")
+        m = B.shape[0]
+        bad = ~torch.isfinite(B).all(1)  # never started, as in parameter space (and kept out of K's sums)
+        B = torch.where(bad[:, None], 0.0, B)
+        K = self.gram() if gram is None else gram
+        QT = self.jvp(B).T.contiguous()  # [m, N], row i = J b_i
+        BB = B @ B.T
+
+        def sq_norm(beta: Tensor, u: Tensor, image: Tensor) -> Tensor:  # <v, v> per row
+            return ((beta @ BB + u @ QT.T) * beta).sum(1) + (u * image).sum(1)
+
+        x_beta, x_u = torch.zeros_like(BB), B.new_zeros(m, self.num_samples)
+        r_beta, r_u, r_img = torch.eye(m, dtype=B.dtype, device=B.device), x_u.clone(), QT.clone()
+        p_beta, p_u, p_img = r_beta.clone(), r_u.clone(), r_img.clone()
+        rr = sq_norm(r_beta, r_u, r_img)
+        threshold = tol * rr.sqrt()
+        active = torch.isfinite(rr) & (rr > 0)
+        iterations = torch.zeros(m, dtype=torch.long, device=B.device)
+        calls = 0
+        for _ in range(iters):
+            if not bool(active.any()):
+                break
+            k_img = p_img @ K  # the iteration's one N x N product (every row: K is read once either way)
+            calls += 1
+            iterations += active.long()
+            p_ap = shift * sq_norm(p_beta, p_u, p_img) + scale * (p_img * p_img).sum(1)
+            ok = torch.isfinite(p_ap) & (p_ap > 0)  # curvature breakdown stops the row where it is
+            run = active & ok
+            active = run
+            if not bool(run.any()):
+                break
+            alpha = torch.where(run, rr / torch.where(run, p_ap, 1.0), 0.0)[:, None]
+            x_beta, x_u = x_beta + alpha * p_beta, x_u + alpha * p_u
+            r_beta = r_beta - alpha * (shift * p_beta)
+            r_u = r_u - alpha * (shift * p_u + scale * p_img)
+            r_img = r_img - alpha * (shift * p_img + scale * k_img)
+            rr_new = torch.where(run, sq_norm(r_beta, r_u, r_img), rr)
+            going = run & ~(rr_new.sqrt() <= threshold)
+            gamma = torch.where(going, rr_new / torch.where(going, rr, 1.0), 0.0)[:, None]
+            keep = going[:, None]
+            p_beta = torch.where(keep, r_beta + gamma * p_beta, p_beta)
+            p_u = torch.where(keep, r_u + gamma * p_u, p_u)
+            p_img = torch.where(keep, r_img + gamma * p_img, p_img)
+            rr = rr_new
+            active = going
+        solution = x_beta @ B + self.vjp(x_u.T.contiguous())
+        residuals = rr.sqrt().to(torch.float64)
+        residuals[bad] = float("nan")
+        return BatchedCGResult(solution, residuals, iterations, calls)
+
 
 # ----------------------------------------------------------------------------------------------
 # Conjugate gradient
@@ -472,6 +612,7 @@ def ncr_direction(
     v0: Tensor | None = None,
     cg_iters: int = 10,
     cg_tol: float = 1e-10,
+    solve: Callable[[Tensor], BatchedCGResult] | None = None,
 ) -> tuple[Tensor, Tensor, dict]:
     """NCR-PG direction ``d*`` (Eq. 9) with ``lambda*`` from the exact dual (Eq. 8).
 
@@ -507,6 +648,10 @@ def ncr_direction(
             more solve. The solves run together in :func:`batched_conjugate_gradient`: at most
             ``cg_iters`` calls of ``mvp``, each on the block of rows still running.
         cg_iters, cg_tol: per-solve limits (each row stops on its own).
+        solve: ``rhs [r, n] -> BatchedCGResult`` solving ``M X = rhs`` with the same CG by other
+            means, e.g. in sample space (:meth:`LinearScoreJacobian.damped_solve` with
+            ``scale = psi1 / N``, ``shift = psi1 * damping + psi2``); replaces the block products
+            on ``mvp`` (``num_mvp`` then counts coordinate products, not Fisher products).
 
     Returns:
         ``(d, lambda, info)`` with ``info`` keys ``K``, ``b``, ``v0``, ``weighted_gain`` ``[m]``,
@@ -535,7 +680,10 @@ def ncr_direction(
         iterations = torch.zeros(0, dtype=torch.long)
         calls = 0
     else:
-        result = batched_conjugate_gradient(lambda V: psi1 * mvp(V) + psi2 * V, rhs, cg_iters, cg_tol)
+        if solve is None:
+            result = batched_conjugate_gradient(lambda V: psi1 * mvp(V) + psi2 * V, rhs, cg_iters, cg_tol)
+        else:
+            result = solve(rhs)
         solved, residuals, iterations, calls = result
     u = solved[:m]  # [m, n], u_i = M^{-1} g_i
     gram = grads @ u.T
@@ -600,13 +748,20 @@ def kl_bounded_step(direction: Tensor, mvp: MatVec, max_kl: float) -> KLStep:
 
 
 def natural_gradient_step(
-    grad: Tensor, mvp: MatVec, max_kl: float, cg_iters: int = 10, cg_tol: float = 1e-10
+    grad: Tensor, mvp: MatVec, max_kl: float, cg_iters: int = 10, cg_tol: float = 1e-10,
+    solve: Callable[[Tensor], BatchedCGResult] | None = None,
 ) -> KLStep:
     """Natural-gradient step of Eq. 10, ``beta F^+ g`` (CG from zero), scaled to the KL bound.
 
     Ascends ``g``; pass ``-grad g_j`` to descend a cost as in Eq. 10. ``cg_iters + 1`` products.
+    ``solve``: ``B [1, n] -> BatchedCGResult`` of the same CG on ``F`` by other means (e.g.
+    :meth:`LinearScoreJacobian.damped_solve`); ``mvp`` then only scales the step (one product).
     """
-    direction, residual, used = conjugate_gradient(mvp, grad, cg_iters, cg_tol)
+    if solve is None:
+        direction, residual, used = conjugate_gradient(mvp, grad, cg_iters, cg_tol)
+    else:
+        result = solve(grad[None])
+        direction, residual, used = result.solution[0], float(result.residual_norms[0]), int(result.iterations[0])
     scaled = kl_bounded_step(direction, mvp, max_kl)
     return scaled._replace(cg_residual=residual, cg_iterations=used)
 

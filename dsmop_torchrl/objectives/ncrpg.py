@@ -66,13 +66,16 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         normalize_advantage: standardise each advantage head over the batch (mean 0, std 1).
         closed_form: use the closed-form score Jacobian of ``nn.Linear`` actors where it applies
             (:class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`); ``False`` forces autograd.
+        cg_space: ``"auto"`` (default), ``"parameter"`` or ``"sample"``: where CG runs with the closed
+            form (see :class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`); the same iterates.
         entropy_coef: ``beta >= 0``, the weight of the mean policy entropy added to every objective
             of both branches (above); 0 (the paper) by default. Needs a distribution with
             ``entropy()`` (Categorical, OneHotCategorical, Normal, IndependentNormal; not TanhNormal).
 
     The ``m`` solves of ``M`` run together (:func:`~dsmop_torchrl.objectives.functional.batched_conjugate_gradient`):
     one Fisher product on the ``[m, n]`` block of the rows still running per CG iteration, each row
-    with its own stopping rule, the same iterates as ``m`` separate solves.
+    with its own stopping rule, the same iterates as ``m`` separate solves. Where it costs less (wide
+    actors), they run in sample space on one shared Gram matrix ``J J^T`` (``cg_space``).
 
     Keys (:meth:`set_keys`): ``advantage`` (``[*, H]``), ``action``, ``sample_log_prob`` (defaults to
     the actor's ``log_prob_key``, ``"action_log_prob"`` in torchrl 0.15), plus the actor's in_keys.
@@ -86,7 +89,7 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
     ``grad_cosine`` ``[m, m]``, ``grad_cosine_cost`` ``[k, m]``, ``cg_residual`` (largest),
     ``cg_iterations`` (total over the solves), ``num_fvp`` (vectors multiplied by the Fisher: ``m x
     cg_iters + 1`` here), ``num_fvp_calls`` (product evaluations: ``cg_iters + 1``),
-    ``fisher_closed_form``, ``line_search_steps``, ``accepted``, ``skip_reason``, ``entropy`` (mean
+    ``fisher_closed_form``, ``cg_sample_space``, ``line_search_steps``, ``accepted``, ``skip_reason``, ``entropy`` (mean
     policy entropy on the batch before the step, nats; nan where the distribution has no
     ``entropy()``) and ``entropy_improvement`` (its change at the applied step; measured only when
     ``entropy_coef > 0``, else 0).
@@ -265,8 +268,10 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         if not bool(objective_grads.abs().max() > 0):
             raise _Skip(SkipReason.ZERO_GRADIENT)
         xi = self.xi.to(objective_grads.dtype)
+        solve = self._sample_space_solver(ctx, m, self.psi1, self.psi2, out=out) if self.psi1 > 0 else None
         direction, lam, info = ncr_direction(
-            objective_grads, ctx.mvp, xi, self.psi1, self.psi2, cg_iters=self.cg_iters, cg_tol=self.cg_tol
+            objective_grads, ctx.mvp, xi, self.psi1, self.psi2, cg_iters=self.cg_iters, cg_tol=self.cg_tol,
+            solve=solve,
         )
         out["lambda"] = lam
         out["weighted_gain"] = info["weighted_gain"]

@@ -178,9 +178,20 @@ class TrustRegionUpdaterBase:
     the products, one vector at a time. ``closed_form=False`` forces autograd. ``fisher="kl"``
     always uses autograd for the Fisher. The diagnostics ``fisher_closed_form`` say which ran,
     ``num_fvp`` counts vectors multiplied and ``num_fvp_calls`` product evaluations (a block once).
+
+    Where to run CG (``cg_space``). With the closed form, the solves can also run in sample space
+    (:meth:`~dsmop_torchrl.objectives.functional.LinearScoreJacobian.damped_solve`): the same
+    iterates up to float rounding, from the ``N x N`` Gram matrix ``J J^T`` built once and shared by
+    every right-hand side. ``"auto"`` (default) takes it when its multiply-add count is below
+    the parameter-space products' (``LinearScoreJacobian.solve_costs``) and ``N <= 8192``: wide
+    actors and several solves (NCR-PG's ``m``), not the recipes' 64-64 actor. ``"parameter"`` and
+    ``"sample"`` force one (``"sample"`` still needs the closed form). The diagnostic
+    ``cg_sample_space`` says which ran.
     """
 
     _KL_SAMPLES = 16  # actions per state for the Monte Carlo KL of distributions without closed form
+    _CG_SPACES = ("auto", "parameter", "sample")
+    _MAX_SAMPLE_SPACE = 8192  # N above which K = J J^T (N^2 floats) is never built
 
     @dataclass
     class _AcceptedKeys:
@@ -213,6 +224,7 @@ class TrustRegionUpdaterBase:
         accept_ratio: float = 0.0,
         normalize_advantage: bool = True,
         closed_form: bool = True,
+        cg_space: str = "auto",
     ):
         if not hasattr(actor, "get_dist"):
             raise TypeError(
@@ -230,6 +242,8 @@ class TrustRegionUpdaterBase:
             raise ValueError(f"accept_ratio must be a finite number >= 0, got {accept_ratio!r}")
         if fisher not in ("score", "kl"):
             raise ValueError(f"fisher must be 'score' (Eq. 5) or 'kl' (KL Hessian), got {fisher!r}")
+        if cg_space not in self._CG_SPACES:
+            raise ValueError(f"cg_space must be one of {self._CG_SPACES}, got {cg_space!r}")
         if line_search_steps < 1 or not 0 < line_search_decay < 1:
             raise ValueError(
                 f"need line_search_steps >= 1 and 0 < line_search_decay < 1, "
@@ -253,6 +267,7 @@ class TrustRegionUpdaterBase:
         self._params = [p for _, p in named]
         # actors made of nn.Linear layers get Eq. 5 in closed form (checked against autograd per update)
         self.closed_form = bool(closed_form)
+        self.cg_space = cg_space
         self._linear_layout = _LinearLayout.of(self._dist_of, self._param_names) if self.closed_form else None
         self.tensor_keys = self.default_keys()
         self.num_calls = 0
@@ -532,6 +547,25 @@ class TrustRegionUpdaterBase:
         out["target_improvement"] = result.improvement
         out["head_improvement"] = ctx.last_surrogate[1] - ctx.raw_surrogate0
 
+    def _sample_space_solver(self, ctx: _BatchContext, num_rhs: int, psi1: float = 1.0, psi2: float = 0.0, out=None):
+        """``rhs -> BatchedCGResult`` for ``(psi1 F + psi2 I) X = rhs`` in sample space, or ``None``
+        (parameter space) as ``cg_space`` and the cost model decide; records ``cg_sample_space``."""
+        jacobian = getattr(ctx, "jacobian", None)
+        use = jacobian is not None and self.fisher == "score" and self.cg_space != "parameter"
+        if use and self.cg_space == "auto":
+            parameter, sample = jacobian.solve_costs(num_rhs, self.cg_iters)
+            use = sample < parameter and ctx.num_samples <= self._MAX_SAMPLE_SPACE
+        if out is not None:
+            out["cg_sample_space"] = bool(use)
+        if not use:
+            return None
+        scale, shift = psi1 / ctx.num_samples, psi1 * self.cg_damping + psi2
+
+        def solve(rhs: Tensor):
+            return jacobian.damped_solve(rhs.detach(), scale, shift, self.cg_iters, self.cg_tol)
+
+        return solve
+
     def _natural_gradient_ascent(self, ctx: _BatchContext, grad: Tensor, head_weights: Tensor, out: dict,
                                  max_kl: float | None = None) -> None:
         """Eq. 10 / NPG: step ``beta F^+ grad`` scaled to ``max_kl`` (default ``eps0``; ascends
@@ -539,7 +573,8 @@ class TrustRegionUpdaterBase:
         if not bool(grad.abs().max() > 0):
             raise _Skip(SkipReason.ZERO_GRADIENT)
         max_kl = self.max_kl if max_kl is None else max_kl
-        step = natural_gradient_step(grad, ctx.mvp, max_kl, self.cg_iters, self.cg_tol)
+        solve = self._sample_space_solver(ctx, 1, out=out)
+        step = natural_gradient_step(grad, ctx.mvp, max_kl, self.cg_iters, self.cg_tol, solve=solve)
         out["cg_residual"] = step.cg_residual
         out["cg_iterations"] = step.cg_iterations
         self._check_step(step, out)
@@ -571,6 +606,7 @@ class TrustRegionUpdaterBase:
             "num_fvp": 0,
             "num_fvp_calls": 0,
             "fisher_closed_form": False,
+            "cg_sample_space": False,
             "line_search_steps": 0,
             "accepted": False,
             "skip_reason": int(SkipReason.OK),
@@ -614,13 +650,15 @@ class NaturalGradientUpdater(TrustRegionUpdaterBase):
         normalize_advantage: standardise the advantage over the batch (mean 0, std 1).
         closed_form: use the closed-form score Jacobian of ``nn.Linear`` actors where it applies
             (see :class:`TrustRegionUpdaterBase`); ``False`` forces autograd products.
+        cg_space: ``"auto"`` (default), ``"parameter"`` or ``"sample"``: where CG runs with the closed
+            form (see :class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`); the same iterates.
 
     ``update(batch)`` returns a TensorDict of diagnostics: ``kl``, ``step_size`` (``beta`` times the
     accepted fraction), ``expected_improvement``, ``target_improvement`` (sign-adjusted, scaled-advantage
     units), ``head_improvement`` ``[1]`` (raw change of ``E[ratio * A]``), ``grad_norm``,
     ``cg_residual``, ``cg_iterations``, ``num_fvp`` (vectors multiplied by the Fisher),
-    ``num_fvp_calls`` (product evaluations), ``fisher_closed_form``, ``line_search_steps``,
-    ``accepted``, ``skip_reason`` (:class:`SkipReason`).
+    ``num_fvp_calls`` (product evaluations), ``fisher_closed_form``, ``cg_sample_space``,
+    ``line_search_steps``, ``accepted``, ``skip_reason`` (:class:`SkipReason`).
 
     Example:
         >>> import torch
