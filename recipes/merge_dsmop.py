@@ -53,6 +53,9 @@ def validate(cfg: DictConfig) -> dict:
     if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["entropy_coef"]:
         raise ConfigError("updater.entropy_coef applies to NCR-PG only: algo=dsmop_no_dsrmopo takes a plain "
                           "natural-gradient step (NaturalGradientUpdater) without an entropy term; set it to 0")
+    if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["cost_objective_xi"]:
+        raise ConfigError("updater.cost_objective_xi is a weight of NCR-PG's objectives, which "
+                          "algo=dsmop_no_dsrmopo does not run (its cost enters through scalarized_cost_weight); set it to 0")
     if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["rectify_max_kl"] is not None:
         raise ConfigError("updater.rectify_max_kl applies to the rectification step (Eq. 10), which "
                           "algo=dsmop_no_dsrmopo does not take; set it to null")

@@ -119,6 +119,17 @@ def test_update_on_a_fixed_batch_reproduces_the_pre_agent_recipe(case):
             assert same(row[key], value, exact), (case, epoch, key, row[key], value)
 
 
+def test_cost_objective_logs_the_cost_share_of_lambda():
+    """updater.cost_objective_xi > 0: the epoch logs policy/lambda_cost beside the objective heads' lambda*,
+    together on the simplex; with 0 (the default) the key is not logged (test above)."""
+    rows = fixed_batch_run(small_config("dsmop", **{**RAW_HEADS, "constraint.cost_limit": 10.0,
+                                                   "updater.cost_objective_xi": 1.0}))
+    for row in rows:
+        assert row["policy/branch"] == 0
+        share = sum(row[f"policy/lambda_{name}"] for name in ("eff", "flow", "comf")) + row["policy/lambda_cost"]
+        assert share == pytest.approx(1.0, abs=1e-5)
+
+
 def test_agent_in_a_custom_loop_matches_the_recipe_epoch(tmp_path):
     """The library agent driven by hand (seeded collector, one batch, update) logs exactly what
     recipes/merge_dsmop.py logged for that epoch, and leaves the same weights in the checkpoint."""

@@ -134,6 +134,7 @@ def test_the_shipped_configs_pass(name):
     ("merge_dsmop", "updater.fisher=exact", r"updater.fisher must be one of \['score', 'kl'\]"),
     ("merge_dsmop", "updater.entropy_coef=-0.1", "updater.entropy_coef must be a finite number >= 0"),
     ("merge_dsmop", "updater.rectify_max_kl=0", "updater.rectify_max_kl must be a finite number > 0"),
+    ("merge_dsmop", "updater.cost_objective_xi=-1", "updater.cost_objective_xi must be a finite number >= 0"),
     ("merge_dsmop", "constraint.window=0", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.window=2.5", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.z=-1", "constraint.z must be a finite number >= 0"),
@@ -202,6 +203,13 @@ def test_entropy_coef_is_refused_where_no_updater_reads_it():
         validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.entropy_coef=0.01"])
     validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.entropy_coef=0"])
     validate("merge_dsmop", ["updater.entropy_coef=0.01"])
+
+
+def test_cost_objective_xi_is_refused_where_ncr_pg_does_not_run():
+    with pytest.raises(ConfigError, match="updater.cost_objective_xi is a weight of NCR-PG's objectives"):
+        validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.cost_objective_xi=1.0"])
+    validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.cost_objective_xi=0"])
+    validate("merge_dsmop", ["updater.cost_objective_xi=1.0"])
 
 
 def test_rectify_max_kl_is_refused_where_nothing_rectifies():

@@ -162,6 +162,51 @@ def test_ncr_step_equals_dense_reference_on_linear_softmax_policy():
     )
 
 
+def test_cost_objective_ncr_step_equals_dense_reference_over_objectives_and_negated_cost():
+    """cost_objective_xi: Eq. 6-9 over the rows (g_eff, g_flow, g_comf, -g_cost) with weights (xi, xi_c),
+    against dense solves and SLSQP; lambda splits into the objective and the cost part."""
+    actor = _linear_actor()
+    batch = _batch(actor)
+    max_kl, damping, psi1, psi2, xi_c = 0.01, 0.01, 1.0, 0.2, 0.7
+    xi = torch.tensor([1.0, 0.5, 2.0])
+    updater = NCRPGUpdater(actor, xi=xi, psi1=psi1, psi2=psi2, max_kl=max_kl, cg_damping=damping, cg_iters=60,
+                           normalize_advantage=False, cost_objective_xi=xi_c)
+    J, F = _linear_softmax_reference(actor, batch, damping)
+    G = (batch["advantage"].double().T @ J) / len(J)
+    rows, xi_all = torch.cat([G[:3], -G[3:]]), torch.cat([xi, torch.tensor([xi_c])])
+    lam_ref, d_ref = _dense_ncr_reference(rows, F, xi_all, psi1, psi2)
+    before = _params(actor)
+    info = updater(batch)
+    assert bool(info["accepted"]) and int(info["branch"]) == 0
+    torch.testing.assert_close(info["lambda"].double(), lam_ref[:3], atol=1e-4, rtol=0)
+    torch.testing.assert_close(info["lambda_cost"].double(), lam_ref[3:], atol=1e-4, rtol=0)
+    _assert_parallel(_params(actor) - before, d_ref)
+    torch.testing.assert_close(info["weighted_gain_cost"].double(), xi_c * (-G[3:] @ d_ref), rtol=1e-3, atol=1e-6)
+    weights = torch.cat([info["lambda"] * xi, -info["lambda_cost"] * xi_c])  # the cost surrogate enters negated
+    improvement = torch.cat([info["objective_improvement"], info["cost_improvement"]])
+    assert float(info["target_improvement"]) == pytest.approx(float(weights @ improvement), rel=1e-4)
+
+
+def test_cost_objective_keeps_ncr_steps_from_raising_a_conflicting_cost():
+    """An objective that rewards the costly action: the paper's NCR-PG step raises the cost surrogate, the
+    one with the cost as an objective lowers it (both measured at the applied step)."""
+    results = {}
+    for xi_c in (0.0, 1.0):
+        actor = _linear_actor(seed=3)
+        batch = _batch(actor, seed=4)
+        a = batch["action"]
+        batch["advantage"][:, 0] = (a == 3).float() + 0.1 * batch["advantage"][:, 0]  # eff likes action 3
+        info = NCRPGUpdater(actor, psi2=0.01, max_kl=0.01, cost_objective_xi=xi_c)(batch)
+        assert bool(info["accepted"]) and int(info["branch"]) == 0
+        assert ("lambda_cost" in info.keys()) == (xi_c > 0)
+        results[xi_c] = info
+    assert float(results[0.0]["cost_improvement"][0]) > 0
+    assert float(results[1.0]["cost_improvement"][0]) < 0
+    assert float(results[1.0]["lambda_cost"].sum()) > 0
+    with pytest.raises(ValueError, match="cost_objective_xi"):
+        NCRPGUpdater(_linear_actor(), cost_objective_xi=-1.0)
+
+
 def test_rectification_step_is_natural_cost_descent_and_lowers_cost_surrogate():
     actor = _linear_actor(seed=2)
     batch = _batch(actor, seed=3)

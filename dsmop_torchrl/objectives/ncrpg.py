@@ -44,6 +44,16 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
     (the default) ``beta`` is in the units of PPO's entropy coefficient. ``entropy_coef=0`` runs
     none of this: the step is bit for bit the one without the argument.
 
+    Cost as an objective of NCR-PG (``cost_objective_xi = xi_c > 0``; a deviation from the paper,
+    whose default ``0`` is Eq. 6-9 as written): while the constraints hold, NCR-PG also takes each
+    cost head's ``-f_cost_j`` as an objective with weight ``xi_c``, so the minimax of Eq. 6 runs over
+    ``m + k`` objectives and ``lambda*`` lies on their simplex (``lambda`` reports the objective
+    heads' part, ``lambda_cost`` the cost heads'). Its step then never raises a cost to first order
+    (the equal-gain property: ``xi_c (-g_cost_j)^T d*`` is at least the common gain), where the paper's NCR-PG
+    may raise the cost until the check sends the next epoch to a rectification. Its line search
+    accepts a larger ``sum_i lambda*_i xi_i f_i - xi_c sum_j lambda*_j f_cost_j``. The rectification
+    branch is unchanged.
+
     A non-finite input or gradient, a degenerate Fisher or a failed line search leaves the actor's
     parameters untouched and is reported in ``skip_reason`` (:class:`~dsmop_torchrl.objectives.trpo.SkipReason`).
 
@@ -68,6 +78,8 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
             (:class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`); ``False`` forces autograd.
         cg_space: ``"auto"`` (default), ``"parameter"`` or ``"sample"``: where CG runs with the closed
             form (see :class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`); the same iterates.
+        cost_objective_xi: ``xi_c >= 0``, the weight of each cost head as an objective of NCR-PG
+            (above); 0 (the paper) by default.
         entropy_coef: ``beta >= 0``, the weight of the mean policy entropy added to every objective
             of both branches (above); 0 (the paper) by default. Needs a distribution with
             ``entropy()`` (Categorical, OneHotCategorical, Normal, IndependentNormal; not TanhNormal).
@@ -85,7 +97,8 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
     (``j`` or -1), ``kl``, ``step_size`` (``beta`` times the accepted fraction),
     ``expected_improvement`` and ``target_improvement`` (line-search target, in scaled-advantage units),
     ``objective_improvement`` ``[m]`` and ``cost_improvement`` ``[k]`` (raw changes of
-    ``E[ratio * A]`` per head at the applied step), ``weighted_gain`` ``[m]`` (``xi_i g_i^T d*``),
+    ``E[ratio * A]`` per head at the applied step), ``weighted_gain`` ``[m]`` (``xi_i g_i^T d*``;
+    with ``cost_objective_xi`` also ``lambda_cost`` and ``weighted_gain_cost`` ``[k]``),
     ``grad_cosine`` ``[m, m]``, ``grad_cosine_cost`` ``[k, m]``, ``cg_residual`` (largest),
     ``cg_iterations`` (total over the solves), ``num_fvp`` (vectors multiplied by the Fisher: ``m x
     cg_iters + 1`` here), ``num_fvp_calls`` (product evaluations: ``cg_iters + 1``),
@@ -130,6 +143,7 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         cost_heads: Sequence[int] = (3,),
         entropy_coef: float = 0.0,
         rectify_max_kl: float | None = None,
+        cost_objective_xi: float = 0.0,
         **trust_region,
     ):
         # max_kl, cg_*, fisher, line_search_*, accept_ratio, normalize_advantage: TrustRegionUpdaterBase
@@ -161,6 +175,10 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
                                            or not 0 < rectify_max_kl < math.inf):
             raise ValueError(f"rectify_max_kl must be None or a finite number > 0, got {rectify_max_kl!r}")
         self.rectify_max_kl = self.max_kl if rectify_max_kl is None else float(rectify_max_kl)
+        if isinstance(cost_objective_xi, bool) or not isinstance(cost_objective_xi, (int, float)) \
+                or not math.isfinite(cost_objective_xi) or cost_objective_xi < 0:
+            raise ValueError(f"cost_objective_xi must be a finite number >= 0, got {cost_objective_xi!r}")
+        self.cost_objective_xi = float(cost_objective_xi)
         self.num_rectified = 0
 
     def state_dict(self) -> dict:
@@ -184,6 +202,8 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
                 "entropy_improvement": 0.0,
             }
         )
+        if self.cost_objective_xi:
+            out.update({"lambda_cost": torch.zeros(k), "weighted_gain_cost": torch.zeros(k)})
         ctx = skip = None
         try:
             ctx = self._prepare(batch, self.objective_heads + self.cost_heads)
@@ -201,7 +221,7 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
             if rectify is None:
                 if self.entropy_coef:
                     objective_grads = objective_grads + self.entropy_coef * entropy_grad
-                self._ncr_step(ctx, objective_grads, head_weights, out)
+                self._ncr_step(ctx, objective_grads, head_weights, out, cost_grads)
             else:
                 head_weights[m + rectify] = -1.0  # Eq. 10 descends the cost surrogate
                 grad = -cost_grads[rectify]
@@ -263,24 +283,34 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
             raw = torch.cat([(ratio * ctx.raw_advantage).mean(0), entropy])
             return surrogate, raw, self._mean_kl(ctx, dist)
 
-    def _ncr_step(self, ctx, objective_grads: torch.Tensor, head_weights: torch.Tensor, out: dict) -> None:
-        m = objective_grads.shape[0]
+    def _ncr_step(self, ctx, objective_grads: torch.Tensor, head_weights: torch.Tensor, out: dict,
+                  cost_grads: torch.Tensor) -> None:
+        m, k = objective_grads.shape[0], cost_grads.shape[0]
         if not bool(objective_grads.abs().max() > 0):
             raise _Skip(SkipReason.ZERO_GRADIENT)
         xi = self.xi.to(objective_grads.dtype)
-        solve = self._sample_space_solver(ctx, m, self.psi1, self.psi2, out=out) if self.psi1 > 0 else None
+        grads = objective_grads
+        if self.cost_objective_xi:  # -f_cost_j as k more objectives (the class docstring)
+            grads = torch.cat([objective_grads, -cost_grads])
+            xi = torch.cat([xi, xi.new_full((k,), self.cost_objective_xi)])
+        solve = self._sample_space_solver(ctx, grads.shape[0], self.psi1, self.psi2, out=out) if self.psi1 > 0 else None
         direction, lam, info = ncr_direction(
-            objective_grads, ctx.mvp, xi, self.psi1, self.psi2, cg_iters=self.cg_iters, cg_tol=self.cg_tol,
-            solve=solve,
+            grads, ctx.mvp, xi, self.psi1, self.psi2, cg_iters=self.cg_iters, cg_tol=self.cg_tol, solve=solve,
         )
-        out["lambda"] = lam
-        out["weighted_gain"] = info["weighted_gain"]
+        out["lambda"] = lam[:m]
+        out["weighted_gain"] = info["weighted_gain"][:m]
+        if self.cost_objective_xi:
+            out["lambda_cost"] = lam[m:]
+            out["weighted_gain_cost"] = info["weighted_gain"][m:]
         if info["cg_residuals"].numel():
             out["cg_residual"] = float(info["cg_residuals"].max())
         out["cg_iterations"] = int(info["cg_iterations"].sum())
         step = self._scaled_step(ctx, direction, out)
-        head_weights[:m] = lam * xi
+        weights = lam * xi
+        head_weights[:m] = weights[:m]
+        if self.cost_objective_xi:
+            head_weights[m:m + k] = -weights[m:]  # the surrogates are f_cost_j; the objectives -f_cost_j
         if head_weights.numel() > ctx.grads.shape[0]:  # the entropy head: beta H inside every f_i
-            head_weights[-1] = self.entropy_coef * (lam * xi).sum()
-        expected = float(head_weights[:m] @ (objective_grads @ step.step))
+            head_weights[-1] = self.entropy_coef * weights[:m].sum()
+        expected = float(weights @ (grads @ step.step))
         self._search_and_apply(ctx, step.step, head_weights, expected, out)

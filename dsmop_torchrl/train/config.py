@@ -164,6 +164,7 @@ RANGES: dict[str, Range] = {
     "updater.scalarized_cost_weight": _NON_NEGATIVE,
     "updater.entropy_coef": _NON_NEGATIVE,
     "updater.rectify_max_kl": _float(0, open_low=True, none_ok=True),
+    "updater.cost_objective_xi": _NON_NEGATIVE,
     "trpo.max_kl": _POSITIVE,
     "trpo.cg_iters": _COUNT,
     "trpo.cg_damping": _NON_NEGATIVE,

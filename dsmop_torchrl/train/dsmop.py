@@ -186,7 +186,8 @@ class DSMOPAgent:
             updater = NaturalGradientUpdater(actor, **common)
         else:
             updater = NCRPGUpdater(actor, xi=r["xi"], psi1=u["psi1"], psi2=u["psi2"], entropy_coef=u["entropy_coef"],
-                                   rectify_max_kl=u["rectify_max_kl"], **common)
+                                   rectify_max_kl=u["rectify_max_kl"], cost_objective_xi=u["cost_objective_xi"],
+                                   **common)
         check = ConstraintCheck.from_config(k)
         return cls(actor, value_loss, jepa_loss, updater, check, head_rewards=heads, lr=cr["lr"], k_v=cr["k_v"],
                    minibatch=cr["minibatch"], max_grad_norm=cr["max_grad_norm"], target_keep=cr["target_keep"],

@@ -45,5 +45,9 @@ updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq
   # > 0, docs/method_map.md); the shipped run ended at 0.17-0.30 nats of max 1.61.  NCR-PG only:
   # dsmop_no_dsrmopo's plain natural-gradient step has no entropy term and refuses > 0.
   entropy_coef: 0.0
+  # xi_c: > 0 makes each cost head's -f_cost one more objective of NCR-PG's minimax (Eq. 6-9), so an
+  # NCR-PG step does not raise the cost to first order; 0: the paper (a deviation when > 0).
+  # NCR-PG only: dsmop_no_dsrmopo refuses > 0.
+  cost_objective_xi: 0.0
   scalarized_cost_weight: 1.0  # only for dsmop_no_dsrmopo: A = sum xi_i A_i - w A_cost
 
