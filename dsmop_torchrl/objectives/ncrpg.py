@@ -48,9 +48,10 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
     whose default ``0`` is Eq. 6-9 as written): while the constraints hold, NCR-PG also takes each
     cost head's ``-f_cost_j`` as an objective with weight ``xi_c``, so the minimax of Eq. 6 runs over
     ``m + k`` objectives and ``lambda*`` lies on their simplex (``lambda`` reports the objective
-    heads' part, ``lambda_cost`` the cost heads'). Its step then never raises a cost to first order
-    (the equal-gain property: ``xi_c (-g_cost_j)^T d*`` is at least the common gain), where the paper's NCR-PG
-    may raise the cost until the check sends the next epoch to a rectification. Its line search
+    heads' part, ``lambda_cost`` the cost heads'). By the equal-gain property ``xi_c (-g_cost_j)^T d*``
+    is then at least the gain common to the active objectives, so the step lowers each cost to first
+    order whenever that gain is positive (always with ``psi2 = 0``, where it is ``lambda^T K lambda``);
+    the paper's NCR-PG may raise the cost until the check sends the next epoch to a rectification. Its line search
     accepts a larger ``sum_i lambda*_i xi_i f_i - xi_c sum_j lambda*_j f_cost_j``. The rectification
     branch is unchanged.
 
