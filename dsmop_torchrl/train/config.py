@@ -304,16 +304,20 @@ AUTO_SLOT_STEPS_CARRIED = 128
 AUTO_MAX_ENVS = 16
 
 
+def _carries(collector: Mapping) -> bool:
+    return bool(collector.get("carry_episodes", False))  # absent (from before it existed): no
+
+
 def carries_episodes(c: Mapping) -> bool:
     """``collector.carry_episodes`` of a run config: episodes go on across epochs (absent, from before
     it existed: no)."""
-    return bool(c["collector"].get("carry_episodes", False))
+    return _carries(c["collector"])
 
 
 def auto_slot_steps(collector: Mapping) -> int:
     """The slot length ``envs_per_worker=auto`` keeps: :data:`AUTO_SLOT_STEPS`, or
     :data:`AUTO_SLOT_STEPS_CARRIED` with ``collector.carry_episodes``."""
-    return AUTO_SLOT_STEPS_CARRIED if carries_episodes({"collector": collector}) else AUTO_SLOT_STEPS
+    return AUTO_SLOT_STEPS_CARRIED if _carries(collector) else AUTO_SLOT_STEPS
 
 
 def resolve_envs_per_worker(collector: Mapping) -> int:
@@ -328,7 +332,7 @@ def resolve_envs_per_worker(collector: Mapping) -> int:
         workers = resolve_workers(collector.get("workers", "auto"))
         frames = collector["frames_per_epoch"]
         n = max(1, frames // (workers * auto_slot_steps(collector)))
-        if carries_episodes({"collector": collector}):
+        if _carries(collector):
             n = min(n, AUTO_MAX_ENVS)
         while n > 1 and frames % (2 * workers * n):
             n -= 1
