@@ -31,17 +31,19 @@ def _levels(results: Mapping[str, Any]) -> Mapping[str, Any]:
 
 
 def seed_intervals(runs: Sequence[Mapping[str, Any]], metrics: Sequence[str] = TABLE_I_METRICS,
-                   reps: int = 10_000, confidence: float = 0.95, seed: int = 0) -> dict:
+                   reps: int = 10_000, confidence: float = 0.95, seed: int = 0,
+                   levels: Sequence[str] | None = None) -> dict:
     """``{level: {metric: {"mean", "iqm", "mean_ci": [lo, hi], "iqm_ci": [lo, hi], "n_runs"}}}`` over
     ``runs`` (one evaluation result per training seed), by rliable's stratified bootstrap
-    (``reps`` replications, ``confidence`` coverage, percentile intervals; ``seed`` fixes them)."""
+    (``reps`` replications, ``confidence`` coverage, percentile intervals; ``seed`` fixes them).
+    ``levels``: the level names to read (default: the density levels every run has)."""
     from rliable import library as rly
     from rliable import metrics as rly_metrics
 
     runs = [_levels(r) for r in runs]
     if not runs:
         raise ValueError("seed_intervals needs at least one run")
-    levels = [lv for lv in DENSITY_LEVELS if all(lv in r for r in runs)]
+    levels = [lv for lv in (DENSITY_LEVELS if levels is None else levels) if all(lv in r for r in runs)]
     if not levels:
         raise ValueError("the runs share no density level")
 

@@ -15,7 +15,8 @@ checkpoints written before carry every algorithm's sections, which their run nev
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+import copy
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from dsmop_torchrl.checkpoint import (  # noqa: F401  (the format's names, importable from here as before)
@@ -50,6 +51,55 @@ KEYS_ADDED_LATER: dict[str, Any] = {
     "collector.envs_per_worker": 1,  # issue 12: one episode per worker (a batched env of one is the same data)
     "collector.carry_episodes": False,  # issue 12: every epoch started fresh episodes
 }
+
+
+def with_keys_added_later(saved_config: Mapping) -> dict:
+    """A copy of a checkpoint's config with every :data:`KEYS_ADDED_LATER` key it lacks set to the
+    value its absence means (where the key's section exists), so that today's builders read it."""
+    config = copy.deepcopy(dict(saved_config))
+    for key, absent_means in KEYS_ADDED_LATER.items():
+        *path, name = key.split(".")
+        section = config
+        for part in path:
+            section = section.get(part) if isinstance(section, Mapping) else None
+        if isinstance(section, dict):
+            section.setdefault(name, absent_means)
+    return config
+
+
+def with_settings(c: Mapping, settings: Mapping[str, Any]) -> dict:
+    """A copy of config ``c`` with ``{"section.key": value}`` set; refuses a key ``c`` does not have.
+
+    For a checkpoint's config, only settings that leave the learned state's shapes alone make sense
+    (the rebuilt objects then load the checkpoint's state): e.g. ``updater.max_kl``,
+    ``collector.frames_per_epoch``, ``epochs``.
+    """
+    out = copy.deepcopy(dict(c))
+    for key, value in settings.items():
+        *path, name = key.split(".")
+        section = out
+        for part in path:
+            section = section.get(part) if isinstance(section, Mapping) else None
+        if not isinstance(section, dict) or name not in section:
+            raise KeyError(f"unknown setting {key!r}: the checkpoint's config has no such key")
+        if isinstance(section[name], Mapping):
+            raise KeyError(f"setting {key!r} names a section: give one of its keys")
+        section[name] = value
+    return out
+
+
+def parse_settings(items: Sequence[str]) -> dict[str, Any]:
+    """``["a.b=0.1", "epochs=3"]`` -> ``{"a.b": 0.1, "epochs": 3}`` (values read as YAML, e.g. ``null``,
+    ``[1, 2]``); ValueError naming an item that is not ``KEY=VALUE``."""
+    from omegaconf import OmegaConf
+
+    settings = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"a setting is KEY=VALUE, got {item!r}")
+        settings[key] = OmegaConf.to_container(OmegaConf.create(f"v: {value}"))["v"]
+    return settings
 
 
 def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:

@@ -1,0 +1,260 @@
+"""What one DSR-MOPO policy step does to the policy's own cost, measured on fresh episodes.
+
+The constraint check reads J from the batch the step is computed on, and the training curves read
+the next batch. Both are one noisy batch (SE about 0.15 at 2048 frames), and the branch is chosen
+from that same J, so "the cost rose after NCR-PG epochs and fell after rectifications" mixes the
+step's effect with regression to the mean (docs/results.md, "The cost as an objective of NCR-PG").
+This module measures the effect without the selection:
+
+1. from one training checkpoint, collect a batch with the sampled policy;
+2. from the same state (agent, actor, RNG), take each branch's step on it: NCR-PG (Eq. 6-9) and
+   the rectification of the cost (Eq. 10), after the same critic update (stage A);
+3. run the same episodes with the policy before and after each step.
+
+The episodes sample the policy's actions (J is an expectation under the sampled training policy,
+not the evaluation protocol's deterministic one), with common random numbers: the uniform behind
+each action is a hash of the observation (:func:`coupled_uniform`), so two policies draw the same
+action wherever their probabilities do not straddle it, and a before/after difference over the same
+seeds is a paired one, with far less variance than two independent estimates.
+
+``recipes/step_effect.py`` is the command line.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+#: per-episode record fields compared before and after a step
+EFFECT_FIELDS = ("cost", "crash_cost", "success", "crashed", "speed", "length", "step_reward")
+
+
+def coupled_uniform(obs: np.ndarray, salt: bytes = b"") -> float:
+    """A uniform in [0, 1) that is a function of the observation's bytes (and ``salt``).
+
+    Two policies that see the same observation get the same number, so their inverse-CDF samples
+    coincide unless their probabilities straddle it; different observations (positions are
+    continuous, so an episode never repeats one) get independent-looking numbers.
+    """
+    digest = hashlib.blake2b(np.ascontiguousarray(obs, dtype=np.float32).tobytes(), digest_size=8,
+                             key=bytes(salt)[:64]).digest()
+    return int.from_bytes(digest, "little") / 2.0**64
+
+
+def inverse_cdf_action(probs: np.ndarray, u: float) -> int:
+    """The action ``a`` with ``P(A < a) <= u < P(A <= a)`` (the last action for rounding at u ~ 1)."""
+    cdf = np.cumsum(np.asarray(probs, dtype=np.float64))
+    return int(min(np.searchsorted(cdf, u * cdf[-1], side="right"), len(cdf) - 1))
+
+
+class _SampledPolicy:
+    def __init__(self, actor, salt: bytes) -> None:
+        self.actor, self.salt = actor, salt
+
+    def __call__(self, obs: np.ndarray) -> int:
+        import torch
+        from tensordict import TensorDict
+
+        with torch.no_grad():
+            td = TensorDict({"observation": torch.as_tensor(np.asarray(obs), dtype=torch.float32)}, batch_size=[])
+            probs = self.actor.get_dist(td).probs.reshape(-1).double().numpy()
+        return inverse_cdf_action(probs, coupled_uniform(obs, self.salt))
+
+
+class SampledActorPolicy:
+    """Picklable policy factory: the actor of an actor export / checkpoint dict, *sampled*, with
+    actions drawn by :func:`inverse_cdf_action` at :func:`coupled_uniform` of the observation.
+
+    Discrete (``OneHotCategorical``) actors only: a continuous action has no inverse CDF to couple.
+
+    Args:
+        ckpt: a dict with ``actor_builder``, ``actor_kwargs`` and ``actor`` (the state dict), e.g.
+            :func:`dsmop_torchrl.checkpoint.actor_export` of a training checkpoint.
+        salt: varies the random numbers (the same salt for policies that are to be compared).
+    """
+
+    def __init__(self, ckpt: Mapping[str, Any], salt: bytes = b"") -> None:
+        self.ckpt = {k: ckpt[k] for k in ("actor_builder", "actor_kwargs", "actor")}
+        self.salt = bytes(salt)
+
+    def __call__(self) -> _SampledPolicy:
+        from torch.distributions import Categorical, OneHotCategorical
+
+        from dsmop_torchrl.checkpoint import build_actor
+
+        actor = build_actor(self.ckpt)
+        dist_class = getattr(actor, "module", [None, None])[-1]
+        dist_class = getattr(dist_class, "distribution_class", None)
+        if not (isinstance(dist_class, type) and issubclass(dist_class, (Categorical, OneHotCategorical))):
+            raise ValueError(f"SampledActorPolicy needs a discrete (categorical) actor, got {dist_class!r}")
+        return _SampledPolicy(actor, self.salt)
+
+    def __repr__(self) -> str:
+        return f"SampledActorPolicy(salt={self.salt!r})"
+
+
+def paired_difference(before: Sequence[Mapping], after: Sequence[Mapping], field: str) -> dict[str, float]:
+    """Mean of ``after - before`` of ``field`` over episodes of the same seeds, its standard error
+    and a normal-approximation 95% interval; ``changed``: the share of episodes whose value moved."""
+    by_seed = {r["seed"]: float(r[field]) for r in before}
+    seeds = [r["seed"] for r in after]
+    if sorted(seeds) != sorted(by_seed):
+        raise ValueError(f"{field}: before and after must hold the same seeds")
+    diff = np.array([float(r[field]) - by_seed[r["seed"]] for r in after])
+    mean = float(diff.mean())
+    se = float(diff.std(ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 else math.nan
+    return {"mean": mean, "se": se, "low": mean - 1.96 * se, "high": mean + 1.96 * se,
+            "changed": float(np.mean(diff != 0))}
+
+
+def take_steps(agent, actor, batch, branches: Sequence[str], seed: int) -> dict[str, dict]:
+    """From the agent's and actor's current state, each branch's step on ``batch``.
+
+    ``branches``: ``"ncr"`` (NCR-PG, Eq. 6-9), ``"rectify"`` (Eq. 10 on the first cost head) or
+    ``"check"`` (whichever the constraint check picks, as training does). Each branch starts from
+    the same state with ``torch.manual_seed(seed)``, so stage A (the critic update) is the same
+    in all of them; the agent and actor are restored afterwards. Returns per branch the actor's new
+    state dict and the step's diagnostics (``kl``, ``objective_improvement`` and
+    ``cost_improvement`` per head, ``accepted``, the
+    check's J estimate and SE).
+    """
+    import torch
+
+    state = copy.deepcopy(agent.state_dict())
+    actor_state = copy.deepcopy(actor.state_dict())
+    out = {}
+    try:
+        for branch in branches:
+            if branch not in ("ncr", "rectify", "check"):
+                raise ValueError(f"branch must be 'ncr', 'rectify' or 'check', got {branch!r}")
+            agent.load_state_dict(copy.deepcopy(state))
+            actor.load_state_dict(actor_state)
+            torch.manual_seed(seed)
+            work = batch.clone()
+            agent.policy_evaluation(work)
+            agent.value_loss.compute_advantage(work, use_target=False)
+            report = agent.check(work)
+            rectify = {"ncr": None, "rectify": 0, "check": report.most_violated}[branch]
+            diag = agent.updater.update(work, rectify=rectify)
+            report_d = report.to_dict()
+            out[branch] = {
+                "actor": copy.deepcopy(actor.state_dict()),
+                "rectified": rectify is not None,
+                "kl": float(diag["kl"]),
+                "accepted": bool(diag["accepted"]),
+                # the raw surrogates' change on this batch (advantage units, per step)
+                "objective_improvement": [float(x) for x in diag["objective_improvement"].reshape(-1)],
+                "cost_improvement": [float(x) for x in diag["cost_improvement"].reshape(-1)],
+                "batch_j": {k: v for k, v in report_d.items() if k.startswith(("constraint/j_", "constraint/cost"))},
+            }
+    finally:
+        agent.load_state_dict(state)
+        actor.load_state_dict(actor_state)
+    return out
+
+
+def step_effect(checkpoint, *, batches: int = 3, episodes: int = 400, workers: int = 1, seed: int = 0,
+                branches: Sequence[str] = ("ncr", "rectify"), envs_per_worker: int = 16,
+                level: str = "medium", frames: int | None = None,
+                settings: Mapping[str, Any] | None = None) -> dict:
+    """The study of the module docstring on a DSMOP-Drive training checkpoint (``checkpoint.pt``).
+
+    ``batches`` replicates: each collects its own batch of ``frames`` (default: the run's
+    ``collector.frames_per_epoch``; seed ``seed + b``) from the checkpoint's policy and takes every
+    branch's step from the checkpoint's state. The episodes are the evaluation protocol's first
+    ``episodes`` seeds of ``level`` (``medium`` = the training density 0.5-0.9), each run by the
+    policy before and after each step, with the salt of the batch. ``settings``: config values to
+    take the steps with instead of the run's
+    (:func:`~dsmop_torchrl.train.checkpoint.with_settings`).
+    """
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from dsmop_torchrl.checkpoint import actor_export, build_actor, load_checkpoint
+    from dsmop_torchrl.eval.protocol import env_config_from_checkpoint, env_id_from_checkpoint, evaluate
+    from dsmop_torchrl.train.checkpoint import with_keys_added_later, with_settings
+    from dsmop_torchrl.train.dsmop import DSMOPAgent
+    from dsmop_torchrl.train.loop import env_factory
+
+    ckpt = load_checkpoint(checkpoint)
+    if "state" not in ckpt or "agent" not in ckpt.get("state", {}):
+        raise ValueError(f"{checkpoint}: a training checkpoint (with the agent's state) is needed, not an actor export")
+    c = with_settings(with_keys_added_later(ckpt["config"]), settings or {})
+    if c.get("algo") not in ("dsmop", "dsmop_no_jepa"):
+        raise ValueError(f"{checkpoint}: algo {c.get('algo')!r} has no rectification branch: needs dsmop or dsmop_no_jepa")
+    make_env, obs_shape, action_spec = env_factory(c)
+    actor = build_actor(ckpt, checkpoint)
+    agent = DSMOPAgent.from_config(c, actor, obs_shape, action_spec)
+    agent.load_state_dict(ckpt["state"]["agent"])
+    export = actor_export(ckpt)
+    env_config, env_id = env_config_from_checkpoint(ckpt), env_id_from_checkpoint(ckpt)
+    frames = int(c["collector"]["frames_per_epoch"] if frames is None else frames)
+
+    def run(actor_state, salt: bytes) -> list[dict]:
+        factory = SampledActorPolicy({**export, "actor": actor_state}, salt)
+        result = evaluate(factory, env_config, levels=(level,), episodes=episodes, workers=workers,
+                          return_episodes=True, env_id=env_id, envs_per_worker=envs_per_worker)
+        return result["episodes"][level]
+
+    rows = []
+    for b in range(batches):
+        env = make_env()
+        env.set_seed(seed + b)
+        torch.manual_seed(seed + b)
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+            batch = env.rollout(frames // env.batch_size[0], actor, break_when_any_done=False)
+        env.close()
+        steps = take_steps(agent, actor, batch, branches, seed + b)
+        salt = f"batch{seed + b}".encode()
+        before = run(copy.deepcopy(actor.state_dict()), salt)
+        row = {"batch": b, "seed": seed + b, "before": {f: float(np.mean([r[f] for r in before])) for f in EFFECT_FIELDS},
+               "branches": {}}
+        for branch, step in steps.items():
+            after = run(step["actor"], salt)
+            row["branches"][branch] = {
+                **{k: v for k, v in step.items() if k != "actor"},
+                "after": {f: float(np.mean([r[f] for r in after])) for f in EFFECT_FIELDS},
+                "effect": {f: paired_difference(before, after, f) for f in EFFECT_FIELDS},
+            }
+        # how alike the branches' parameter steps are (1: the same direction)
+        delta = {name: torch.cat([(step["actor"][k] - v).reshape(-1).double() for k, v in actor.state_dict().items()])
+                 for name, step in steps.items()}
+        names = list(delta)
+        row["step_cosine"] = {f"{a}/{b}": float(torch.nn.functional.cosine_similarity(delta[a], delta[b], dim=0))
+                              for i, a in enumerate(names) for b in names[i + 1:]}
+        rows.append(row)
+    return {"checkpoint": str(checkpoint), "epoch": int(ckpt.get("epoch", -1)), "level": level,
+            "episodes": episodes, "frames": frames, "settings": dict(settings or {}), "batches": rows, "head_names": list(agent.value_loss.head_names)}
+
+
+def summarize_effects(results: Sequence[Mapping], fields: Sequence[str] = ("cost", "success", "speed"),
+                      reps: int = 10_000) -> dict:
+    """Over every batch of ``results`` (:func:`step_effect` outputs, e.g. one per checkpoint): per
+    branch and field, the mean of the batches' paired changes and rliable's 95% stratified-bootstrap
+    interval of it (each batch one replicate, :func:`~dsmop_torchrl.eval.seeds.seed_intervals`), and
+    the mean in-batch cost surrogate change; ``"n_batches"`` and, where logged, the mean step cosine."""
+    from dsmop_torchrl.eval.seeds import seed_intervals
+
+    rows = [row for result in results for row in result["batches"]]
+    if not rows:
+        raise ValueError("summarize_effects needs at least one batch")
+    branches = [b for b in rows[0]["branches"] if all(b in row["branches"] for row in rows)]
+    replicates = []
+    for row in rows:
+        scores = {f"{b}/{f}": row["branches"][b]["effect"][f]["mean"] for b in branches for f in fields}
+        scores.update({f"{b}/cost_surrogate": row["branches"][b]["cost_improvement"][0] for b in branches})
+        replicates.append({"levels": {"all": scores}})
+    metrics = list(replicates[0]["levels"]["all"])
+    est = seed_intervals(replicates, metrics=metrics, reps=reps, levels=("all",))["all"]
+    out = {"n_batches": len(rows), "branches": {}}
+    for b in branches:
+        out["branches"][b] = {f: {"mean": est[f"{b}/{f}"]["mean"], "ci": est[f"{b}/{f}"]["mean_ci"]}
+                              for f in [*fields, "cost_surrogate"]}
+    cosines = [c for row in rows for c in row.get("step_cosine", {}).values()]
+    if cosines:
+        out["step_cosine"] = float(np.mean(cosines))
+    return out

@@ -1,0 +1,68 @@
+"""Fork a training run: its checkpoint in a new directory, with some settings changed, to resume there.
+
+    python recipes/fork_run.py outputs/v1/dsmop_e250_carry/seed0 outputs/v1/fork_f8192/seed0 \
+        collector.frames_per_epoch=8192 epochs=275
+    python recipes/merge_dsmop.py resume=outputs/v1/fork_f8192/seed0 collector.frames_per_epoch=8192 epochs=275 \
+        logger.backend=none logger.video=false
+
+``resume=`` refuses a config that differs from the checkpoint's in anything that shaped the training
+(dsmop_torchrl/train/checkpoint.py). A continuation study (what would more training under other settings do from this
+state?) needs exactly such a difference, so this writes a copy of the checkpoint whose recorded
+config has the new values, beside a copy of the run's metrics.jsonl (the curve goes on from it) and a
+``forked_from.json`` naming the source and the settings. The source run is not touched. Only settings
+that leave the learned state's shapes alone can work: the resumed run rebuilds every object from the
+config and loads the checkpoint's state into it (a network width cannot change). Episodes restart at
+the resumed epoch, as after any resume from a checkpoint written at the end of a run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from dsmop_torchrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from dsmop_torchrl.train.checkpoint import parse_settings, with_keys_added_later, with_settings
+
+
+def fork(source, target, settings: dict) -> Path:
+    """Write the fork of run directory (or checkpoint) ``source`` into the new directory ``target``."""
+    source, target = Path(source), Path(target)
+    src_dir = source.parent if source.suffix == ".pt" else source
+    ckpt = load_checkpoint(source)
+    if "state" not in ckpt:
+        raise ValueError(f"{source}: an actor-only export holds no training state to continue from")
+    if target.exists() and any(target.iterdir()):
+        raise FileExistsError(f"{target} exists and is not empty: the fork goes into a new directory")
+    config = with_settings(with_keys_added_later(ckpt["config"]), settings)
+    target.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(target / CHECKPOINT_NAME, {**ckpt, "config": config})
+    if (src_dir / "metrics.jsonl").is_file():
+        shutil.copyfile(src_dir / "metrics.jsonl", target / "metrics.jsonl")
+    (target / "forked_from.json").write_text(json.dumps(
+        {"source": str(source), "epoch": ckpt["epoch"], "settings": settings}, indent=1))
+    return target
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("source", help="a run directory or its checkpoint.pt")
+    parser.add_argument("target", help="the new run directory")
+    parser.add_argument("settings", nargs="*", metavar="KEY=VALUE", help="dotted config keys (YAML values)")
+    args = parser.parse_args(argv)
+    try:
+        settings = parse_settings(args.settings)
+    except ValueError as err:
+        parser.error(str(err))
+    try:
+        target = fork(args.source, args.target, settings)
+    except (KeyError, ValueError, FileExistsError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"forked into {target}; continue with: resume={target} " + " ".join(args.settings))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
