@@ -12,7 +12,9 @@ config has the new values, beside a copy of the run's metrics.jsonl (the curve g
 ``forked_from.json`` naming the source and the settings. The source run is not touched. Only settings
 that leave the learned state's shapes alone can work: the resumed run rebuilds every object from the
 config and loads the checkpoint's state into it (a network width cannot change). Episodes restart at
-the resumed epoch, as after any resume from a checkpoint written at the end of a run.
+the resumed epoch, as after any resume from a checkpoint written at the end of a run. The resume
+command repeats the fork's settings and every other non-default setting of the source run (e.g. its
+``seed=``): resume compares them all.
 """
 from __future__ import annotations
 
@@ -26,8 +28,9 @@ from dsmop_torchrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_chec
 from dsmop_torchrl.train.checkpoint import parse_settings, with_keys_added_later, with_settings
 
 
-def fork(source, target, settings: dict) -> Path:
-    """Write the fork of run directory (or checkpoint) ``source`` into the new directory ``target``."""
+def fork(source, target, settings: dict) -> dict:
+    """Write the fork of run directory (or checkpoint) ``source`` into the new directory ``target``;
+    returns the fork's config."""
     source, target = Path(source), Path(target)
     src_dir = source.parent if source.suffix == ".pt" else source
     ckpt = load_checkpoint(source)
@@ -42,7 +45,7 @@ def fork(source, target, settings: dict) -> Path:
         shutil.copyfile(src_dir / "metrics.jsonl", target / "metrics.jsonl")
     (target / "forked_from.json").write_text(json.dumps(
         {"source": str(source), "epoch": ckpt["epoch"], "settings": settings}, indent=1))
-    return target
+    return config
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,11 +59,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         parser.error(str(err))
     try:
-        target = fork(args.source, args.target, settings)
+        config = fork(args.source, args.target, settings)
     except (KeyError, ValueError, FileExistsError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"forked into {target}; continue with: resume={target} " + " ".join(args.settings))
+    print(f"forked into {args.target}; continue with: resume={args.target} seed={config.get('seed', 0)} "
+          + " ".join(args.settings) + " (and the source run's other non-default settings)")
     return 0
 
 
