@@ -69,7 +69,8 @@ class SampledActorPolicy:
     """Picklable policy factory: the actor of an actor export / checkpoint dict, *sampled*, with
     actions drawn by :func:`inverse_cdf_action` at :func:`coupled_uniform` of the observation.
 
-    Discrete (``OneHotCategorical``) actors only: a continuous action has no inverse CDF to couple.
+    Discrete (categorical, e.g. ``OneHotCategorical``) actors only: a continuous action has no
+    inverse CDF to couple.
 
     Args:
         ckpt: a dict with ``actor_builder``, ``actor_kwargs`` and ``actor`` (the state dict), e.g.
@@ -224,11 +225,12 @@ def step_effect(checkpoint, *, batches: int = 3, episodes: int = 400, workers: i
         delta = {name: torch.cat([(step["actor"][k] - v).reshape(-1).double() for k, v in actor.state_dict().items()])
                  for name, step in steps.items()}
         names = list(delta)
-        row["step_cosine"] = {f"{a}/{b}": float(torch.nn.functional.cosine_similarity(delta[a], delta[b], dim=0))
-                              for i, a in enumerate(names) for b in names[i + 1:]}
+        row["step_cosine"] = {f"{x}/{y}": float(torch.nn.functional.cosine_similarity(delta[x], delta[y], dim=0))
+                              for i, x in enumerate(names) for y in names[i + 1:]}
         rows.append(row)
     return {"checkpoint": str(checkpoint), "epoch": int(ckpt.get("epoch", -1)), "level": level,
-            "episodes": episodes, "frames": frames, "settings": dict(settings or {}), "batches": rows, "head_names": list(agent.value_loss.head_names)}
+            "episodes": episodes, "frames": frames, "settings": dict(settings or {}), "batches": rows,
+            "head_names": list(agent.value_loss.head_names)}
 
 
 def summarize_effects(results: Sequence[Mapping], fields: Sequence[str] = ("cost", "success", "speed"),
