@@ -5,11 +5,12 @@ batch with the recipe's env, computes the critic targets as ``policy_evaluation`
 the pieces of one minibatch step on a fixed 256-row minibatch: the value loss's forward, value +
 DC-JEPA forward, forward + backward, clipping, Adam, the DC-JEPA target EMA, and the whole step
 (``optimizer_step`` + EMA, as the agent runs it). Each is the mean of ``--repeats`` calls after one
-warm-up, one CPU thread. The steps change the agent's weights (it is a profile, not a training).
+warm-up, one CPU thread (``--threads``: more). The steps change the agent's weights (it is a profile, not a training).
 
 Usage::
 
     OMP_NUM_THREADS=1 python benchmarks/profile_critic_step.py
+    OMP_NUM_THREADS=2 python benchmarks/profile_critic_step.py --threads 2
 """
 from __future__ import annotations
 
@@ -26,8 +27,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as the recipes' update)")
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
     sys.path.insert(0, str(ROOT / "recipes"))
     from hydra import compose, initialize_config_dir
 
@@ -75,7 +79,7 @@ def main() -> None:
         "DC-JEPA target EMA": agent.jepa_target.step,
         "whole step (optimizer_step + EMA)": step,
     }
-    print(f"torch {torch.__version__}, 1 thread; minibatch {sub.shape[0]}, mean of {args.repeats} calls\n")
+    print(f"torch {torch.__version__}, {args.threads} thread(s); minibatch {sub.shape[0]}, mean of {args.repeats} calls\n")
     print("| piece | ms |\n|---|---:|")
     for name, fn in pieces.items():
         fn()
