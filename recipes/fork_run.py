@@ -6,9 +6,9 @@
         logger.backend=none logger.video=false
 
 ``resume=`` refuses a config that differs from the checkpoint's in anything that shaped the training
-(dsmop_torchrl/train/checkpoint.py). A continuation study (what would more training under other settings do from this
-state?) needs exactly such a difference, so this writes a copy of the checkpoint whose recorded
-config has the new values, beside a copy of the run's metrics.jsonl (the curve goes on from it) and a
+(dsmop_torchrl/train/checkpoint.py). A continuation study (what would more training under other
+settings do from this state?) needs exactly such a difference, so this writes a copy of the
+checkpoint whose recorded config has the new values, beside a copy of the run's metrics.jsonl (the curve goes on from it) and a
 ``forked_from.json`` naming the source and the settings. The source run is not touched. Only settings
 that leave the learned state's shapes alone can work: the resumed run rebuilds every object from the
 config and loads the checkpoint's state into it (a network width cannot change). Episodes restart at
