@@ -10,8 +10,11 @@
 settings do from this state?) needs exactly such a difference, so this writes a copy of the
 checkpoint whose recorded config has the new values, beside a copy of the run's metrics.jsonl (the curve goes on from it) and a
 ``forked_from.json`` naming the source and the settings. The source run is not touched. Only settings
-that leave the learned state's shapes alone can work: the resumed run rebuilds every object from the
-config and loads the checkpoint's state into it (a network width cannot change). Episodes restart at
+that stay out of the checkpoint's state can work: the resumed run rebuilds every object from the
+config and loads the checkpoint's state into it, so a setting the state also holds (a network
+width, a learning rate in the optimizer's state, GAE's lambda, the constraint's limit) would be set
+back. The fork refuses those, naming the state entries
+(:func:`~dsmop_torchrl.train.checkpoint.check_settings_outside_state`). Episodes restart at
 the resumed epoch, as after any resume from a checkpoint written at the end of a run. The resume
 command repeats the fork's settings and every other non-default setting of the source run (e.g. its
 ``seed=``): resume compares them all.
@@ -25,7 +28,23 @@ import sys
 from pathlib import Path
 
 from dsmop_torchrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
-from dsmop_torchrl.train.checkpoint import parse_settings, with_keys_added_later, with_settings
+from dsmop_torchrl.train.checkpoint import (
+    check_settings_outside_state, parse_settings, with_keys_added_later, with_settings,
+)
+
+
+def _built_state(c: dict) -> dict:
+    """The state a checkpoint holds, of the objects the recipe of ``c["algo"]`` builds from ``c``."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # the recipes, when imported from elsewhere
+    import merge_baselines
+    import merge_dsmop
+
+    from dsmop_torchrl.train.loop import env_factory
+
+    recipe = merge_baselines if c["algo"] in merge_dsmop.BASELINES else merge_dsmop
+    _, obs_shape, action_spec = env_factory(c)
+    parts = recipe.build(c, obs_shape, action_spec)
+    return {name: obj.state_dict() for name, obj in recipe.stateful(parts).items()}
 
 
 def fork(source, target, settings: dict) -> dict:
@@ -38,7 +57,9 @@ def fork(source, target, settings: dict) -> dict:
         raise ValueError(f"{source}: an actor-only export holds no training state to continue from")
     if target.exists() and any(target.iterdir()):
         raise FileExistsError(f"{target} exists and is not empty: the fork goes into a new directory")
-    config = with_settings(with_keys_added_later(ckpt["config"]), settings)
+    saved = with_keys_added_later(ckpt["config"])
+    config = with_settings(saved, settings)
+    check_settings_outside_state(_built_state, saved, config)  # e.g. critic.lr: the optimizer's is loaded back
     target.mkdir(parents=True, exist_ok=True)
     save_checkpoint(target / CHECKPOINT_NAME, {**ckpt, "config": config})
     if (src_dir / "metrics.jsonl").is_file():

@@ -15,7 +15,10 @@ from dsmop_torchrl.eval.step_effect import (
     SampledActorPolicy, coupled_uniform, inverse_cdf_action, paired_difference, summarize_effects, take_steps,
 )
 from dsmop_torchrl.modules import make_actor
-from dsmop_torchrl.train.checkpoint import KEYS_ADDED_LATER, parse_settings, with_keys_added_later, with_settings
+from dsmop_torchrl.train.checkpoint import (
+    KEYS_ADDED_LATER, check_settings_outside_state, parse_settings, state_differences, with_keys_added_later,
+    with_settings,
+)
 
 
 def test_coupled_uniform_is_a_deterministic_uniform_of_the_observation():
@@ -149,6 +152,21 @@ def test_summarize_effects_pools_batches_with_a_bootstrap_interval():
         summarize_effects([{"batches": []}])
 
 
+def test_state_differences_and_the_settings_check():
+    a = {"net": {"w": torch.ones(2), "lmbda": torch.tensor(0.95)}, "opt": [{"lr": 1e-3, "eps": math.nan}], "n": 1}
+    b = copy.deepcopy(a)
+    assert state_differences(a, b) == []  # nan equals nan here
+    b["net"]["lmbda"] = torch.tensor(0.8)
+    b["opt"][0]["lr"] = 3e-4
+    b["net"]["w"] = torch.ones(3)  # another shape
+    b["extra"] = 0
+    assert state_differences(a, b) == ["extra", "net.lmbda", "net.w", "opt.0.lr"]
+    states = {"old": a, "new": b}
+    with pytest.raises(ValueError, match="net.lmbda"):
+        check_settings_outside_state(lambda c: states[c["v"]], {"v": "old"}, {"v": "new"})
+    check_settings_outside_state(lambda c: copy.deepcopy(a), {"v": "old"}, {"v": "new"})  # nothing in the state
+
+
 def test_parse_settings_reads_yaml_values():
     assert parse_settings(["updater.rectify_max_kl=null", "epochs=275", "env.density=[0.5, 1.0]", "a=x"]) == {
         "updater.rectify_max_kl": None, "epochs": 275, "env.density": [0.5, 1.0], "a": "x"}
@@ -202,6 +220,9 @@ def test_fork_run_continues_under_other_settings(tiny_run, tmp_path):
     assert not (tiny_run / "forked_from.json").exists()  # the source is untouched
     assert fork.main([str(tiny_run), str(target), "epochs=3"]) == 2  # not into an existing run
     assert fork.main([str(tiny_run), str(tmp_path / "other"), "critic.nope=1"]) == 2
+    # GAE's lambda is a buffer of the loss: the resumed run would load the old one back, so it is refused
+    assert fork.main([str(tiny_run), str(tmp_path / "lmbda"), "critic.lmbda=0.5"]) == 2
+    assert not (tmp_path / "lmbda").exists()
 
 
 def test_step_effect_recipe_on_a_tiny_checkpoint(tiny_run, tmp_path):
@@ -224,4 +245,6 @@ def test_step_effect_recipe_on_a_tiny_checkpoint(tiny_run, tmp_path):
         recipe.main([str(run_dir), "--episodes", "0"])
     with pytest.raises(KeyError, match="updater.nope"):
         recipe.main([str(run_dir), "--episodes", "1", "--set", "updater.nope=1"])
+    with pytest.raises(ValueError, match="_value_estimator.lmbda"):
+        recipe.main([str(run_dir), "--episodes", "1", "--set", "critic.lmbda=0.5"])
     assert recipe.main(["--summary", str(out)]) == 0

@@ -177,17 +177,25 @@ def step_effect(checkpoint, *, batches: int = 3, episodes: int = 400, workers: i
 
     from dsmop_torchrl.checkpoint import actor_export, build_actor, load_checkpoint
     from dsmop_torchrl.eval.protocol import env_config_from_checkpoint, env_id_from_checkpoint, evaluate
-    from dsmop_torchrl.train.checkpoint import with_keys_added_later, with_settings
+    from dsmop_torchrl.train.checkpoint import check_settings_outside_state, with_keys_added_later, with_settings
     from dsmop_torchrl.train.dsmop import DSMOPAgent
     from dsmop_torchrl.train.loop import env_factory
 
     ckpt = load_checkpoint(checkpoint)
     if "state" not in ckpt or "agent" not in ckpt.get("state", {}):
         raise ValueError(f"{checkpoint}: a training checkpoint (with the agent's state) is needed, not an actor export")
-    c = with_settings(with_keys_added_later(ckpt["config"]), settings or {})
+    saved = with_keys_added_later(ckpt["config"])
+    c = with_settings(saved, settings or {})
     if c.get("algo") not in ("dsmop", "dsmop_no_jepa"):
         raise ValueError(f"{checkpoint}: algo {c.get('algo')!r} has no rectification branch: needs dsmop or dsmop_no_jepa")
     make_env, obs_shape, action_spec = env_factory(c)
+
+    def built_state(config: Mapping) -> dict:
+        fresh = build_actor(ckpt, checkpoint)
+        return {"actor": fresh.state_dict(),
+                "agent": DSMOPAgent.from_config(config, fresh, obs_shape, action_spec).state_dict()}
+
+    check_settings_outside_state(built_state, saved, c)  # e.g. critic.lmbda: the GAE's buffer is loaded back
     actor = build_actor(ckpt, checkpoint)
     agent = DSMOPAgent.from_config(c, actor, obs_shape, action_spec)
     agent.load_state_dict(ckpt["state"]["agent"])

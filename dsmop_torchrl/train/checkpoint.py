@@ -16,7 +16,7 @@ checkpoints written before carry every algorithm's sections, which their run nev
 from __future__ import annotations
 
 import copy
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from dsmop_torchrl.checkpoint import (  # noqa: F401  (the format's names, importable from here as before)
@@ -100,6 +100,56 @@ def parse_settings(items: Sequence[str]) -> dict[str, Any]:
             raise ValueError(f"a setting is KEY=VALUE, got {item!r}")
         settings[key] = OmegaConf.to_container(OmegaConf.create(f"v: {value}"))["v"]
     return settings
+
+
+def state_differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """The paths where two nested states (dicts, lists, tensors, plain values) differ.
+
+    Used on the states of two freshly built objects, one per config: a path where they differ is a
+    setting that also lives in the state (e.g. a loss's GAE lambda buffer, the optimizer's lr, the
+    constraint check's limit), which loading a checkpoint's state would set back to the checkpoint's.
+    """
+    import torch
+
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        out = [f"{prefix}{k}" for k in a.keys() ^ b.keys()]
+        for k in a.keys() & b.keys():
+            out += state_differences(a[k], b[k], f"{prefix}{k}.")
+        return sorted(out)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return [prefix.rstrip(".")]
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in state_differences(x, y, f"{prefix}{i}.")]
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        same = (isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and a.shape == b.shape
+                and a.dtype == b.dtype and torch.equal(a, b))
+        return [] if same else [prefix.rstrip(".")]
+    try:
+        same = bool(a == b) or (a != a and b != b)  # nan == nan here
+    except (TypeError, ValueError):
+        same = False
+    return [] if same else [prefix.rstrip(".")]
+
+
+def check_settings_outside_state(build: Callable[[Mapping], Any], before: Mapping, after: Mapping) -> None:
+    """Refuse config ``after`` if it differs from ``before`` in a setting that also lives in the state.
+
+    ``build(config)`` returns the state (e.g. ``{"actor": ..., "agent": ...}`` state dicts) of
+    objects freshly built from ``config``; both are built from the same torch seed. Raises
+    ValueError naming the state paths that differ: loading a checkpoint into objects built from
+    ``after`` would silently set those back to the checkpoint's values.
+    """
+    import torch
+
+    torch.manual_seed(0)
+    state_before = build(before)
+    torch.manual_seed(0)
+    state_after = build(after)
+    paths = state_differences(state_before, state_after)
+    if paths:
+        shown = ", ".join(paths[:6]) + (f" and {len(paths) - 6} more" if len(paths) > 6 else "")
+        raise ValueError(f"these settings also live in the checkpoint's state ({shown}): loading the "
+                         "checkpoint would set them back to its values, so they cannot be changed here")
 
 
 def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
