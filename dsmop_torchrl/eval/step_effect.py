@@ -112,6 +112,17 @@ def paired_difference(before: Sequence[Mapping], after: Sequence[Mapping], field
             "changed": float(np.mean(diff != 0))}
 
 
+def _vector(metrics: Mapping[str, float], name: str) -> list[float]:
+    """A vector diagnostic back from the flat metrics (``name``, or ``name_0``, ``name_1``, ...)."""
+    if name in metrics:
+        return [metrics[name]]
+    values, i = [], 0
+    while f"{name}_{i}" in metrics:
+        values.append(metrics[f"{name}_{i}"])
+        i += 1
+    return values
+
+
 def take_steps(agent, actor, batch, branches: Sequence[str], seed: int) -> dict[str, dict]:
     """From the agent's and actor's current state, each branch's step on ``batch``.
 
@@ -136,21 +147,17 @@ def take_steps(agent, actor, batch, branches: Sequence[str], seed: int) -> dict[
             actor.load_state_dict(actor_state)
             torch.manual_seed(seed)
             work = batch.clone()
-            agent.policy_evaluation(work)
-            agent.value_loss.compute_advantage(work, use_target=False)
-            report = agent.check(work)
-            rectify = {"ncr": None, "rectify": 0, "check": report.most_violated}[branch]
-            diag = agent.updater.update(work, rectify=rectify)
-            report_d = report.to_dict()
+            agent.policy_evaluation(work)  # stage A, then the agent's own stage B / C with the branch forced
+            m = agent.policy_improvement(work, rectify={"ncr": None, "rectify": 0, "check": "check"}[branch])
             out[branch] = {
                 "actor": copy.deepcopy(actor.state_dict()),
-                "rectified": rectify is not None,
-                "kl": float(diag["kl"]),
-                "accepted": bool(diag["accepted"]),
+                "rectified": m["policy/branch"] == 1,
+                "kl": m["policy/kl"],
+                "accepted": bool(m["policy/accepted"]),
                 # the raw surrogates' change on this batch (advantage units, per step)
-                "objective_improvement": [float(x) for x in diag["objective_improvement"].reshape(-1)],
-                "cost_improvement": [float(x) for x in diag["cost_improvement"].reshape(-1)],
-                "batch_j": {k: v for k, v in report_d.items() if k.startswith(("constraint/j_", "constraint/cost"))},
+                "objective_improvement": _vector(m, "policy/objective_improvement"),
+                "cost_improvement": _vector(m, "policy/cost_improvement"),
+                "batch_j": {k: v for k, v in m.items() if k.startswith(("constraint/j_", "constraint/cost"))},
             }
     finally:
         agent.load_state_dict(state)

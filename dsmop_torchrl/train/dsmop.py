@@ -233,16 +233,22 @@ class DSMOPAgent:
         out.update({f"critic/{k}": float(v) for k, v in diag.items() if k.startswith("explained_variance")})
         return out
 
-    def policy_improvement(self, batch: TensorDictBase) -> dict[str, float]:
+    def policy_improvement(self, batch: TensorDictBase, rectify: int | None | str = "check") -> dict[str, float]:
         """Advantages from the refined critic, ConstraintCheck, then NCR-PG or rectification (Eq. 3-10).
 
         Logs ``constraint/*`` (the report), ``policy/*`` (the updater's diagnostics) and, per epoch,
         ``policy/entropy`` (the policy's mean entropy on the batch, before the step) and for DSR-MOPO
         ``policy/ncr_share`` and ``policy/lambda_<head>`` (``ncrpg_metrics``).
+
+        ``rectify``: ``"check"`` (training) takes the branch the check picks; a study may force one
+        instead (``None``: NCR-PG; an index: the rectification of that cost head), the check still
+        running and reporting (``dsmop_torchrl.eval.step_effect``). DSR-MOPO only.
         """
         self.value_loss.compute_advantage(batch, use_target=False)
         report = self.check(batch)
         metrics = report.to_dict()
+        if rectify != "check" and not self.ncrpg:
+            raise ValueError("only DSR-MOPO (NCRPGUpdater) has branches to force; this agent takes one plain step")
         if not self.ncrpg:
             adv = standardize(batch["advantage"], correction=1, eps=1e-8)
             xi = torch.tensor(self.xi, dtype=adv.dtype)
@@ -251,7 +257,7 @@ class DSMOPAgent:
             diag = self.updater.update(batch)
             metrics.update(diagnostics_metrics(diag, "policy/"))
         else:
-            diag = self.updater.update(batch, rectify=report.most_violated)
+            diag = self.updater.update(batch, rectify=report.most_violated if rectify == "check" else rectify)
             metrics.update(diagnostics_metrics(diag, "policy/"))  # policy/entropy: the updater's, before the step
             metrics.update(ncrpg_metrics(diag, self.check.history))
         return metrics
