@@ -20,10 +20,11 @@ medium, ``env.config`` as the recipes compose them), the same frames and the sam
   ``MultiSyncCollector`` with two worker processes), no evaluation, no logger backend, no video, no
   progress bar. Timed: the sum of the epochs' ``time/collect_s + time/update_s`` in the run's
   ``metrics.jsonl`` (the epoch loop: collection, update, weight sync; not the checkpoint or the log).
-  The recipes' default ``collector.envs_per_worker=auto`` steps 256-step episode slots of the
-  native ``MergeRampBatchEnv`` together in each worker, one policy call per step (2048 frames: 8
-  episodes on 1 worker, 4 on 2), and their default ``collector.simulator=auto`` simulates them with
-  the batched simulator (``dsmop_torchrl.envs.batched_sim``: the same episodes bit for bit).
+  The recipes' default ``collector.envs_per_worker=auto`` with carried episodes steps 128-step episode
+  slots of the native ``MergeRampBatchEnv`` together in each worker, one policy call per step (2048
+  frames: 16 episodes on 1 worker, 8 on each of 2), and their default ``collector.simulator=auto``
+  simulates them with the batched simulator (``dsmop_torchrl.envs.batched_sim``: the same episodes
+  bit for bit).
 - **our PPO / DSMOP-Drive, --compare**: the same runs with the Hydra overrides ``--compare`` added
   (default ``collector.simulator=serial``: the episodes stepped one after another, the default until
   2026-12-17's batched simulator; e.g. ``--compare collector.envs_per_worker=1
@@ -31,7 +32,10 @@ medium, ``env.config`` as the recipes compose them), the same frames and the sam
 
 Every measured run is a fresh subprocess of this script (no warm caches or threads shared between
 methods; a crash costs one row, not the benchmark) with ``OMP_NUM_THREADS=1`` and
-``torch.set_num_threads(1)``; process start-up, imports and env/worker construction are not timed,
+``torch.set_num_threads(1)``. ``--threads N`` gives each method's training process N torch threads
+instead, at most the core setting's cores: SB3's model process and our recipes' (``threads=N``:
+the update; the collector's workers wait while it runs, as SB3's ``SubprocVecEnv`` workers do). The
+env processes and the raw simulator keep 1. Process start-up, imports and env/worker construction are not timed,
 on either side. The methods are interleaved: for each repetition, for each core setting, each
 method once (the order rotated by one each repetition), so the ratios compare numbers measured side
 by side. With ``--repeats`` > 1 the table gives median frames/s, and each ratio is the median of the
@@ -68,7 +72,7 @@ RECIPES = {OURS_PPO: ("merge_baselines", ["algo=ppo"]), OURS_DSMOP: ("merge_dsmo
            OURS_PPO_VEC: ("merge_baselines", ["algo=ppo"]), OURS_DSMOP_VEC: ("merge_dsmop", [])}
 BATCHED = (OURS_PPO_VEC, OURS_DSMOP_VEC)
 SB3_MISSING = "stable-baselines3 is not installed: pip install dsmop-torchrl[bench]  (its rows are skipped)"
-THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "WANDB_SILENT": "true"}
+THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "WANDB_SILENT": "true"}  # every process's start
 
 
 # ---------------------------------------------------------------------------------------------
@@ -195,11 +199,11 @@ def make_raw_env(env_id: str, config: dict):
     return gymnasium.make(env_id, config=config)
 
 
-def _limit_threads() -> None:
-    os.environ.update(THREAD_ENV)
+def _limit_threads(threads: int = 1) -> None:
+    os.environ.update(THREAD_ENV)  # inherited by the processes this one starts (env workers): 1 thread
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
 
 
 def worker_sim(spec: dict) -> dict:
@@ -232,7 +236,7 @@ def worker_sim(spec: dict) -> dict:
 
 
 def worker_sb3(spec: dict) -> dict:
-    _limit_threads()
+    _limit_threads(spec["threads"])
     import stable_baselines3
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
@@ -255,13 +259,14 @@ def worker_sb3(spec: dict) -> dict:
             "net_arch": str(model.policy.net_arch)}
 
 
-def recipe_overrides(method: str, frames: int, cores: int, output_dir: str, compare=("collector.simulator=serial",)
-                     ) -> list[str]:
+def recipe_overrides(method: str, frames: int, cores: int, output_dir: str, compare=("collector.simulator=serial",),
+                     threads: int = 1) -> list[str]:
     """The Hydra overrides of a measured run of one of our recipes (``compare`` added for the
-    ``--compare`` rows; the others run the recipes' defaults)."""
+    ``--compare`` rows; the others run the recipes' defaults; ``threads``: the update's)."""
     extra = list(compare) if method in BATCHED else []
     return [*RECIPES[method][1], f"epochs={frames // FRAMES_PER_EPOCH}",
-            f"collector.frames_per_epoch={FRAMES_PER_EPOCH}", f"collector.workers={cores}", *extra, "eval.run=false",
+            f"collector.frames_per_epoch={FRAMES_PER_EPOCH}", f"collector.workers={cores}", f"threads={threads}",
+            *extra, "eval.run=false",
             "logger.backend=none", "logger.video=false", "progress=false", f"output_dir={output_dir}"]
 
 
@@ -273,7 +278,7 @@ def worker_recipe(spec: dict) -> dict:
     name = RECIPES[spec["method"]][0]
     cfg = compose_config(ROOT / "recipes" / "config", name,
                          recipe_overrides(spec["method"], spec["frames"], spec["cores"], spec["output_dir"],
-                                          spec["compare"]))
+                                          spec["compare"], spec["threads"]))
     try:
         load_recipe(ROOT / "recipes", name).train(cfg)
     except SystemExit as exc:
@@ -323,7 +328,7 @@ def _finish(proc: subprocess.Popen, spec: dict, tmp: Path, tag: str, timeout: fl
 
 def run_method(method: str, cores: int, repeat: int, args, env_spec: dict, tmp: Path) -> dict:
     tag = f"r{repeat}-c{cores}-{re.sub(r'[^A-Za-z0-9]+', '_', method)}"  # a path and a Hydra value
-    base = {**env_spec, "frames": args.frames, "cores": cores, "seed": 0}
+    base = {**env_spec, "frames": args.frames, "cores": cores, "seed": 0, "threads": min(args.threads, cores)}
     start = time.perf_counter()
     if method == SIM:  # one process per core, stepping together after their set-up
         go = tmp / f"{tag}.go"
@@ -391,6 +396,9 @@ def main() -> None:
     parser.add_argument("--compare", nargs="+", default=["collector.simulator=serial"], metavar="OVERRIDE",
                         help="Hydra overrides of the '--compare' rows (default: collector.simulator=serial, the "
                              "episodes stepped one after another; 'none': skip those rows)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads of each method's training process (SB3's, ours: threads=N), at most "
+                             "the core setting's cores; env processes keep 1 (default 1)")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per measured run")
     parser.add_argument("--quick", action="store_true", help=f"smoke run: {FRAMES_PER_EPOCH} frames, 1 core")
     parser.add_argument("--json", type=Path, default=None, help="write the runs and the summary here")
@@ -405,6 +413,8 @@ def main() -> None:
         parser.error(f"--frames must be a positive multiple of {FRAMES_PER_EPOCH}, got {args.frames}")
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
     if args.compare == ["none"]:
         args.compare = []
     bad = [o for o in args.compare if "=" not in o]
@@ -418,7 +428,8 @@ def main() -> None:
     import torch
 
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
-          f"load average {os.getloadavg()[0]:.1f}; OMP_NUM_THREADS=1, torch.set_num_threads(1) in every run")
+          f"load average {os.getloadavg()[0]:.1f}; OMP_NUM_THREADS=1 in every process; torch threads of the "
+          f"training processes: {', '.join(f'{min(args.threads, n)} on {n} core(s)' for n in sorted(set(args.cores)))}")
     print(f"env {env_spec['env_id']}, density {env_spec['density']} {env_spec['env_config']['density_range']}; "
           f"{args.frames} frames per method and core setting ({FRAMES_PER_EPOCH} per update), raw simulator "
           f"{args.sim_steps} random-action steps per process; cores {cores}; {args.repeats} repetition(s); "
@@ -444,7 +455,8 @@ def main() -> None:
     print(format_table(summary, cores, notes))
     if args.json is not None:
         payload = {"frames": args.frames, "frames_per_update": FRAMES_PER_EPOCH, "sim_steps": args.sim_steps,
-                   "cores": cores, "repeats": args.repeats, "sb3_batch": args.sb3_batch, "sb3_version": sb3_version,
+                   "cores": cores, "repeats": args.repeats, "threads": args.threads, "sb3_batch": args.sb3_batch,
+                   "sb3_version": sb3_version,
                    "compare": args.compare,
                    "torch": torch.__version__, "cpus": os.cpu_count(), "env": env_spec, "runs": runs,
                    "fps": {m: {str(n): v for n, v in by.items()} for m, by in summary["fps"].items()},

@@ -54,8 +54,9 @@ def test_missing_sb3_and_failed_runs(bench):
 
 def test_recipe_overrides(bench):
     assert bench.recipe_overrides(bench.OURS_PPO, 8192, 2, "/tmp/x") == [
-        "algo=ppo", "epochs=4", "collector.frames_per_epoch=2048", "collector.workers=2", "eval.run=false",
-        "logger.backend=none", "logger.video=false", "progress=false", "output_dir=/tmp/x"]
+        "algo=ppo", "epochs=4", "collector.frames_per_epoch=2048", "collector.workers=2", "threads=1",
+        "eval.run=false", "logger.backend=none", "logger.video=false", "progress=false", "output_dir=/tmp/x"]
+    assert "threads=2" in bench.recipe_overrides(bench.OURS_DSMOP, 2048, 2, "d", threads=2)
     assert bench.recipe_overrides(bench.OURS_DSMOP, 2048, 1, "d")[:2] == ["epochs=1", "collector.frames_per_epoch=2048"]
     assert "collector.simulator=serial" in bench.recipe_overrides(bench.OURS_DSMOP_VEC, 2048, 2, "d")
     assert "collector.envs_per_worker=4" in bench.recipe_overrides(bench.OURS_DSMOP_VEC, 2048, 2, "d",

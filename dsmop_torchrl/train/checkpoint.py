@@ -31,9 +31,10 @@ from dsmop_torchrl.checkpoint import (  # noqa: F401  (the format's names, impor
 
 #: config keys (dotted prefixes) a resumed run may change: how long and where it runs and what it
 #: logs, none of which the checkpoint's learned state depends on (collector.simulator: every simulator
-#: gives the same episodes bit for bit)
-RESUME_FREE_KEYS = ("epochs", "output_dir", "resume", "overwrite", "progress", "device", "logger", "eval",
-                    "checkpoint", "collector.workers", "collector.backend", "collector.ray_address",
+#: gives the same episodes bit for bit; threads: the update's floats after the resume differ in their
+#: last bits from another count's, as on another machine)
+RESUME_FREE_KEYS = ("epochs", "output_dir", "resume", "overwrite", "progress", "device", "threads", "logger",
+                    "eval", "checkpoint", "collector.workers", "collector.backend", "collector.ray_address",
                     "collector.simulator")
 _MISSING = "<absent>"
 

@@ -291,6 +291,21 @@ def resolve_workers(value, key: str = "collector.workers") -> int:
     return value
 
 
+def resolve_threads(value, key: str = "threads") -> int:
+    """The torch threads of the training process (the update). ``"auto"``: torch's own count as this
+    process has it before any collector changes it (the cores, ``OMP_NUM_THREADS``, or a grid
+    trial's CPUs); an int >= 1 as given."""
+    import torch
+
+    if value in (None, "auto"):
+        return max(1, torch.get_num_threads())
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{key} must be 'auto' or an integer >= 1, got {value!r}")
+    if value < 1:
+        raise ConfigError(f"{key} must be >= 1, got {value}")
+    return value
+
+
 #: the episode slot length ``collector.envs_per_worker=auto`` keeps: every slot (one of the N episodes a
 #: worker steps together) runs at least this many steps per epoch. benchmarks/envs_per_worker.py measured
 #: the batch's episode statistics (J included) unbiased at 256 steps per slot and J about 0.13 too high
@@ -458,6 +473,7 @@ def check_run_config(c: Mapping, reference: Mapping, algos: tuple[str, ...]) -> 
     check_ranges(c)
     if "device" in c:
         check_device(c["device"])
+    resolve_threads(c.get("threads", "auto"))
     check_env_config(c["env"]["config"])
     try:
         resolve_density(c["env"]["density"])

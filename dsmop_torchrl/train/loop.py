@@ -40,6 +40,7 @@ from dsmop_torchrl.train.config import (
     auto_slot_steps,
     carries_episodes,
     resolve_envs_per_worker,
+    resolve_threads,
     resolve_workers,
 )
 from dsmop_torchrl.train.outputs import prepare_output_dir, resolve_output_dir
@@ -409,10 +410,14 @@ class TrainingRun:
         self.stop = StopSignal()
         self._times = (0.0, 0.0)
         # what "auto" resolved to on this machine (both may differ after a resume elsewhere)
+        # resolved before the collector starts: TorchRL's MultiSyncCollector lowers this process's
+        # threads to (threads - workers), which would leave the update one thread on 2 cores
+        self.threads = resolve_threads(c.get("threads", "auto"))
         self._layout = {"collector/workers": resolve_workers(c["collector"]["workers"]),
                         "collector/envs_per_worker": resolve_envs_per_worker(c["collector"]),
                         "collector/batched_simulator": float(
-                            getattr(make_env, "keywords", {}).get("simulator") == "batched")}
+                            getattr(make_env, "keywords", {}).get("simulator") == "batched"),
+                        "run/threads": self.threads}
         slot = c["collector"]["frames_per_epoch"] // (self._layout["collector/workers"]
                                                     * self._layout["collector/envs_per_worker"])
         shortest = auto_slot_steps(c["collector"])
@@ -430,7 +435,9 @@ class TrainingRun:
 
     def __enter__(self) -> "TrainingRun":
         self.stop.__enter__()
+        self._threads_before = torch.get_num_threads()
         self.collector = make_collector(self.c, self.make_env, self.actor)
+        torch.set_num_threads(self.threads)  # the workers wait during the update (on-policy, synchronous)
         self.progress = Progress(self.c, self.start_epoch)
         return self
 
@@ -441,6 +448,7 @@ class TrainingRun:
             if exc_type is None and self.epoch >= self.start_epoch:  # an epoch completed since the last checkpoint
                 self.save()
         finally:
+            torch.set_num_threads(self._threads_before)  # the collector's change and ours end with the run
             self.stop.__exit__(exc_type, exc, tb)
 
     def epochs(self):

@@ -6,6 +6,10 @@ resume: null                 # a run directory (or its checkpoint.pt) to continu
 overwrite: false             # true: replace the run already in output_dir
 epochs: 250                  # [paper]
 device: cpu
+threads: auto                # torch threads of the training process, i.e. the update: the collector's workers (1
+                             # thread each) wait while it runs. auto: torch's own count (the cores, or
+                             # OMP_NUM_THREADS). The episodes do not depend on it; the update's floats do (a weight
+                             # gradient's sum over the batch is split by thread), so a fixed seed repeats per count
 progress: true
 checkpoint:
   every: 10                  # epochs
