@@ -13,12 +13,15 @@ update does the same work. The table gives the median update per version; the ra
 first, so a load change moves both sides alike.
 
 Not timed: start-up, imports, the collection. One CPU thread (``OMP_NUM_THREADS=1``,
-``torch.set_num_threads(1)``) in every subprocess.
+``torch.set_num_threads(1)``) in every subprocess, unless ``--threads`` (this checkout's) or
+``--against-threads`` (the other version's; default ``--threads``) give another count, as the
+recipes' ``threads`` setting gives their update.
 
 Usage::
 
     OMP_NUM_THREADS=1 python benchmarks/bench_agent_update.py --against 33b74fa            # ~4 min
     OMP_NUM_THREADS=1 python benchmarks/bench_agent_update.py --against HEAD~3 --algos dsmop --rounds 5
+    OMP_NUM_THREADS=1 python benchmarks/bench_agent_update.py --against e30719b --threads 2 --against-threads 1
 """
 from __future__ import annotations
 
@@ -36,7 +39,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def worker(root: Path, algo: str, frames: int, updates: int) -> list[float]:
+def worker(root: Path, algo: str, frames: int, updates: int, threads: int = 1) -> list[float]:
     """Seconds of each of ``updates`` updates of ``algo``'s agent, as the tree at ``root`` builds it."""
     sys.path[:0] = [str(root / "recipes"), str(root)]
     import torch
@@ -47,7 +50,7 @@ def worker(root: Path, algo: str, frames: int, updates: int) -> list[float]:
 
     if not Path(dsmop_torchrl.__file__).resolve().is_relative_to(root.resolve()):
         raise RuntimeError(f"imported {dsmop_torchrl.__file__}, not the tree at {root}")
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     name, overrides = ("merge_baselines", ["algo=ppo"]) if algo == "ppo" else ("merge_dsmop", [f"algo={algo}"])
     recipe = __import__(name)
     with initialize_config_dir(config_dir=str(root / "recipes" / "config"), version_base=None):
@@ -76,10 +79,10 @@ def worker(root: Path, algo: str, frames: int, updates: int) -> list[float]:
     return times
 
 
-def run_worker(root: Path, algo: str, args) -> float:
+def run_worker(root: Path, algo: str, args, threads: int = 1) -> float:
     env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(root), "--algos", algo,
-           "--frames", str(args.frames), "--updates", str(args.updates)]
+           "--frames", str(args.frames), "--updates", str(args.updates), "--threads", str(threads)]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
     if proc.returncode:
         raise RuntimeError(f"{algo} at {root} failed:\n{proc.stderr[-3000:]}")
@@ -94,11 +97,17 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=2048, help="frames of the batch (the recipes' default)")
     parser.add_argument("--updates", type=int, default=5, help="timed updates per subprocess (median taken)")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of this checkout's updates")
+    parser.add_argument("--against-threads", type=int, default=None,
+                        help="torch threads of the other version's updates (default: --threads)")
     parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        print(json.dumps(worker(args.worker, args.algos[0], args.frames, args.updates)))
+        print(json.dumps(worker(args.worker, args.algos[0], args.frames, args.updates, args.threads)))
         return
+    args.against_threads = args.threads if args.against_threads is None else args.against_threads
+    if min(args.threads, args.against_threads) < 1:
+        parser.error("--threads and --against-threads must be >= 1")
     if not args.against:
         parser.error("--against REV is required (the revision to compare this checkout with)")
     rev = subprocess.run(["git", "rev-parse", "--short", args.against], cwd=ROOT, capture_output=True, text=True)
@@ -110,16 +119,18 @@ def main() -> None:
         other = Path(tmp) / "against"
         subprocess.run(["git", "worktree", "add", "--detach", "-q", str(other), args.against], cwd=ROOT, check=True)
         try:
-            versions = {f"this checkout ({head})": ROOT, f"--against {rev.stdout.strip()}": other}
+            versions = {f"this checkout ({head}), {args.threads} thr": ROOT,
+                        f"--against {rev.stdout.strip()}, {args.against_threads} thr": other}
+            threads = dict(zip(versions, (args.threads, args.against_threads)))
             names = list(versions)
             print(f"{args.frames}-frame batch, {args.updates} timed updates per subprocess, {args.rounds} rounds; "
-                  f"1 thread; load average {os.getloadavg()[0]:.1f}", flush=True)
+                  f"threads {args.threads} / {args.against_threads}; load average {os.getloadavg()[0]:.1f}", flush=True)
             medians = {(a, v): [] for a in args.algos for v in names}
             for r in range(args.rounds):
                 for algo in args.algos:
                     for v in (names if r % 2 == 0 else names[::-1]):
-                        medians[algo, v].append(run_worker(versions[v], algo, args))
-                        print(f"  round {r}, {algo:<16} {v:<28} {medians[algo, v][-1] * 1e3:8.1f} ms", flush=True)
+                        medians[algo, v].append(run_worker(versions[v], algo, args, threads[v]))
+                        print(f"  round {r}, {algo:<16} {v:<36} {medians[algo, v][-1] * 1e3:8.1f} ms", flush=True)
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT, check=False)
     print(f"\n| algo | {names[0]}: ms | {names[1]}: ms | ratio (median of rounds) | per-round range |")

@@ -93,6 +93,19 @@ def minibatches(flat: TensorDictBase, size: int, epochs: int) -> Iterator[Tensor
         yield from one_pass
 
 
+def make_adam(params: Sequence[Tensor], lr: float) -> torch.optim.Adam:
+    """Adam over ``params``: torch's fused kernel (each tensor updated in one C++ pass) where it runs,
+    CPU or CUDA floating tensors, else the multi-tensor path (``foreach``; torch's default on the CPU is
+    a Python loop over the tensors). Fused computes the same update as foreach in another order of
+    float operations: the values differ in the last bits (docs/performance.md, "The update's
+    optimizer and threads"). A checkpoint's optimizer state loads into either; its saved ``fused`` /
+    ``foreach`` flags come with it, so a run resumed from a checkpoint written before this default
+    goes on with the path it was trained with."""
+    params = list(params)
+    fused = bool(params) and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params)
+    return torch.optim.Adam(params, lr=lr, fused=True) if fused else torch.optim.Adam(params, lr=lr, foreach=True)
+
+
 def optimizer_step(optimizer: torch.optim.Optimizer, loss: Tensor, params: Sequence[Tensor],
                    max_grad_norm: float | None) -> None:
     """zero_grad, backward, clip the gradients' global norm to ``max_grad_norm`` (if given), step."""

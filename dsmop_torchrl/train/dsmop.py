@@ -29,7 +29,7 @@ from dsmop_torchrl import rewards
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
 from dsmop_torchrl.objectives.value import absorbing_terminal_rewards, episode_mean_rewards
-from dsmop_torchrl.train.agent import loss_inputs, optimizer_step, shuffled_passes, standardize
+from dsmop_torchrl.train.agent import loss_inputs, make_adam, optimizer_step, shuffled_passes, standardize
 from dsmop_torchrl.train.metrics import diagnostics_metrics, ncrpg_metrics, policy_entropy
 
 ALGOS = ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")
@@ -148,8 +148,7 @@ class DSMOPAgent:
             updater.set_keys(advantage=SCALARIZED_ADVANTAGE)
         # the encoder is shared by both losses: one optimizer over the deduplicated parameters (Eq. 18)
         self.params = list(dict.fromkeys([*value_loss.parameters(), *jepa_loss.parameters()]))
-        # foreach: the multi-tensor Adam (on CPU torch defaults to a Python loop over the tensors); same values
-        self.optimizer = torch.optim.Adam(self.params, lr=lr, foreach=True)
+        self.optimizer = make_adam(self.params, lr)
         self.value_target = SoftUpdate(value_loss, eps=target_keep)
         self.jepa_target = SoftUpdate(jepa_loss, eps=jepa_tau)
         self.k_v, self.minibatch, self.max_grad_norm = int(k_v), int(minibatch), max_grad_norm

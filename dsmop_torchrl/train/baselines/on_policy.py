@@ -22,7 +22,7 @@ from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives.crpo import CRPOUpdater
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
 from dsmop_torchrl.objectives.trpo import NaturalGradientUpdater
-from dsmop_torchrl.train.agent import loss_inputs, minibatches, optimizer_step, standardize
+from dsmop_torchrl.train.agent import loss_inputs, make_adam, minibatches, optimizer_step, standardize
 from dsmop_torchrl.train.baselines.common import constraint_step
 from dsmop_torchrl.train.metrics import diagnostics_metrics
 
@@ -82,8 +82,7 @@ class ValueCritics:
             self.estimators[name] = gae
         self.epochs, self.minibatch, self.max_grad_norm = int(epochs), int(minibatch), max_grad_norm
         self.params = [p for net in self.networks.values() for p in net.parameters()]
-        # foreach: the multi-tensor Adam (on CPU torch defaults to a Python loop over the tensors); same values
-        self.optimizer = torch.optim.Adam(self.params, lr=lr, foreach=True)
+        self.optimizer = make_adam(self.params, lr)
 
     @property
     def has_cost(self) -> bool:
@@ -177,8 +176,7 @@ class PPOAgent:
         if lagrange is not None:
             self.loss.set_keys(advantage="lagrangian_advantage")
         self.params = [p for p in actor.parameters() if p.requires_grad]
-        # foreach: the multi-tensor Adam (on CPU torch defaults to a Python loop over the tensors); same values
-        self.optimizer = torch.optim.Adam(self.params, lr=lr, foreach=True)
+        self.optimizer = make_adam(self.params, lr)
         self.epochs, self.minibatch, self.max_grad_norm = int(epochs), int(minibatch), max_grad_norm
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
