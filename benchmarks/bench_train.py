@@ -34,8 +34,9 @@ Every measured run is a fresh subprocess of this script (no warm caches or threa
 methods; a crash costs one row, not the benchmark) with ``OMP_NUM_THREADS=1`` and
 ``torch.set_num_threads(1)``. ``--threads N`` gives each method's training process N torch threads
 instead, at most the core setting's cores: SB3's model process and our recipes' (``threads=N``:
-the update; the collector's workers wait while it runs, as SB3's ``SubprocVecEnv`` workers do). The
-env processes and the raw simulator keep 1. Process start-up, imports and env/worker construction are not timed,
+the update; the collector's workers wait while it runs, as SB3's ``SubprocVecEnv`` workers do);
+``--sb3-threads M`` gives SB3 another count than ours (each at its fastest: SB3 runs slower with 2
+threads on 2 cores, docs/performance.md). The env processes and the raw simulator keep 1. Process start-up, imports and env/worker construction are not timed,
 on either side. The methods are interleaved: for each repetition, for each core setting, each
 method once (the order rotated by one each repetition), so the ratios compare numbers measured side
 by side. With ``--repeats`` > 1 the table gives median frames/s, and each ratio is the median of the
@@ -351,7 +352,7 @@ def run_method(method: str, cores: int, repeat: int, args, env_spec: dict, tmp: 
             result["fps"] = sum(result["fps_per_process"])
     else:
         if method == SB3:
-            spec = {**base, "kind": "sb3", "sb3_batch": args.sb3_batch}
+            spec = {**base, "kind": "sb3", "sb3_batch": args.sb3_batch, "threads": min(args.sb3_threads, cores)}
         else:
             spec = {**base, "kind": "recipe", "method": method, "output_dir": str(tmp / f"{tag}.run"),
                     "compare": args.compare}
@@ -365,6 +366,17 @@ def run_method(method: str, cores: int, repeat: int, args, env_spec: dict, tmp: 
           f"{'failed' if fps is None else f'{fps:8.1f} frames/s'}   ({wall:.0f} s with start-up)", flush=True)
     return {"method": method, "cores": cores, "repeat": repeat, "fps": fps, "wall_s": round(wall, 2),
             **({} if result is None else {k: v for k, v in result.items() if k != "fps"})}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; else ``platform``): the runs of one machine type compare."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def env_spec_of_recipes() -> dict:
@@ -399,6 +411,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads of each method's training process (SB3's, ours: threads=N), at most "
                              "the core setting's cores; env processes keep 1 (default 1)")
+    parser.add_argument("--sb3-threads", type=int, default=None,
+                        help="torch threads of SB3's training process (default: --threads), at most the cores")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per measured run")
     parser.add_argument("--quick", action="store_true", help=f"smoke run: {FRAMES_PER_EPOCH} frames, 1 core")
     parser.add_argument("--json", type=Path, default=None, help="write the runs and the summary here")
@@ -413,8 +427,9 @@ def main() -> None:
         parser.error(f"--frames must be a positive multiple of {FRAMES_PER_EPOCH}, got {args.frames}")
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
-    if args.threads < 1:
-        parser.error(f"--threads must be >= 1, got {args.threads}")
+    args.sb3_threads = args.threads if args.sb3_threads is None else args.sb3_threads
+    if min(args.threads, args.sb3_threads) < 1:
+        parser.error(f"--threads and --sb3-threads must be >= 1, got {args.threads} and {args.sb3_threads}")
     if args.compare == ["none"]:
         args.compare = []
     bad = [o for o in args.compare if "=" not in o]
@@ -427,9 +442,10 @@ def main() -> None:
     have_sb3 = importlib.util.find_spec("stable_baselines3") is not None
     import torch
 
-    print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
+    print(f"torch {torch.__version__}, {cpu_model()}, {os.cpu_count()} cpus, "
           f"load average {os.getloadavg()[0]:.1f}; OMP_NUM_THREADS=1 in every process; torch threads of the "
-          f"training processes: {', '.join(f'{min(args.threads, n)} on {n} core(s)' for n in sorted(set(args.cores)))}")
+          f"training processes (ours / SB3's): "
+          f"{', '.join(f'{min(args.threads, n)} / {min(args.sb3_threads, n)} on {n} core(s)' for n in cores)}")
     print(f"env {env_spec['env_id']}, density {env_spec['density']} {env_spec['env_config']['density_range']}; "
           f"{args.frames} frames per method and core setting ({FRAMES_PER_EPOCH} per update), raw simulator "
           f"{args.sim_steps} random-action steps per process; cores {cores}; {args.repeats} repetition(s); "
@@ -455,7 +471,8 @@ def main() -> None:
     print(format_table(summary, cores, notes))
     if args.json is not None:
         payload = {"frames": args.frames, "frames_per_update": FRAMES_PER_EPOCH, "sim_steps": args.sim_steps,
-                   "cores": cores, "repeats": args.repeats, "threads": args.threads, "sb3_batch": args.sb3_batch,
+                   "cores": cores, "repeats": args.repeats, "threads": args.threads, "sb3_threads": args.sb3_threads,
+                   "cpu": cpu_model(), "sb3_batch": args.sb3_batch,
                    "sb3_version": sb3_version,
                    "compare": args.compare,
                    "torch": torch.__version__, "cpus": os.cpu_count(), "env": env_spec, "runs": runs,

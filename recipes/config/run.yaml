@@ -8,8 +8,9 @@ epochs: 250                  # [paper]
 device: cpu
 threads: auto                # torch threads of the training process, i.e. the update: the collector's workers (1
                              # thread each) wait while it runs. auto: torch's own count (the cores, or
-                             # OMP_NUM_THREADS). The episodes do not depend on it; the update's floats do (a weight
-                             # gradient's sum over the batch is split by thread), so a fixed seed repeats per count
+                             # OMP_NUM_THREADS). Beside other work on the same cores use 1: a 2-thread update
+                             # then waits for the busy core (docs/performance.md). The episodes do not depend on
+                             # it; the update's floats do (a weight gradient's sum over the batch is split by thread)
 progress: true
 checkpoint:
   every: 10                  # epochs
