@@ -409,10 +409,10 @@ class TrainingRun:
         self.ckpt_path = out / CHECKPOINT_NAME
         self.stop = StopSignal()
         self._times = (0.0, 0.0)
-        # what "auto" resolved to on this machine (both may differ after a resume elsewhere)
         # resolved before the collector starts: TorchRL's MultiSyncCollector lowers this process's
         # threads to (threads - workers), which would leave the update one thread on 2 cores
         self.threads = resolve_threads(c.get("threads", "auto"))
+        # what "auto" resolved to on this machine (all may differ after a resume elsewhere)
         self._layout = {"collector/workers": resolve_workers(c["collector"]["workers"]),
                         "collector/envs_per_worker": resolve_envs_per_worker(c["collector"]),
                         "collector/batched_simulator": float(
