@@ -47,8 +47,12 @@ def test_the_update_runs_with_the_threads_set_and_the_run_restores_them(tmp_path
 
     seen = []
     update = DSMOPAgent.update
-    monkeypatch.setattr(DSMOPAgent, "update", lambda self, batch: (seen.append(torch.get_num_threads()),
-                                                                   update(self, batch))[1])
+
+    def recording_update(self, batch):
+        seen.append(torch.get_num_threads())
+        return update(self, batch)
+
+    monkeypatch.setattr(DSMOPAgent, "update", recording_update)
     before = torch.get_num_threads()
     want = before + 1  # a count neither torch nor TorchRL would pick
     cfg = recipe_config("merge_dsmop", "dsmop", [
