@@ -130,6 +130,22 @@ def test_cost_objective_logs_the_cost_share_of_lambda():
         assert share == pytest.approx(1.0, abs=1e-5)
 
 
+def test_cost_lmbda_gives_the_cost_head_its_own_gae_lambda():
+    """critic.cost_lmbda: the cost head's advantage is the GAE at that lambda, the objective heads'
+    stay at critic.lmbda; null (the default) builds the one-lambda estimator, without a per-head buffer."""
+    actor, agent = build_agent(small_config("dsmop", **{"critic.cost_lmbda": 0.5}))
+    _, default = build_agent(small_config("dsmop"))
+    assert torch.equal(agent.value_loss.head_lmbda, torch.tensor([0.95, 0.95, 0.95, 0.5]))
+    assert "head_lmbda" not in default.value_loss.state_dict()
+    batches = []
+    for a in (agent, default):
+        batch = fixed_batch(actor)
+        a.head_rewards(batch)
+        batches.append(a.value_loss.compute_advantage(batch)["advantage"])
+    assert torch.equal(batches[0][..., :3], batches[1][..., :3])  # same initial critic (seeded), same heads
+    assert not torch.allclose(batches[0][..., 3], batches[1][..., 3])
+
+
 def test_agent_in_a_custom_loop_matches_the_recipe_epoch(tmp_path):
     """The library agent driven by hand (seeded collector, one batch, update) logs exactly what
     recipes/merge_dsmop.py logged for that epoch, and leaves the same weights in the checkpoint."""

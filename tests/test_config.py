@@ -110,6 +110,7 @@ def test_the_shipped_configs_pass(name):
     ("merge_dsmop", "critic.gamma=1.5", r"critic.gamma must be a finite number in \(0, 1\], got 1.5"),
     ("merge_baselines", "critic.gamma=1.5", r"critic.gamma must be a finite number in \(0, 1\], got 1.5"),
     ("merge_dsmop", "critic.lmbda=2", r"critic.lmbda must be a finite number in \[0, 1\], got 2"),
+    ("merge_dsmop", "critic.cost_lmbda=1.5", r"critic.cost_lmbda must be a finite number in \[0, 1\] \(or null\), got 1.5"),
     ("merge_dsmop", "critic.max_grad_norm=-1", r"critic.max_grad_norm must be a finite number > 0, got -1"),
     ("merge_baselines", "ppo.max_grad_norm=-1", "ppo.max_grad_norm must be a finite number > 0"),
     ("merge_baselines", "algo=sac sac.max_grad_norm=0", "sac.max_grad_norm must be a finite number > 0"),

@@ -416,3 +416,77 @@ def test_absorbing_mean_heads_pay_neither_for_haste_nor_for_dawdling():
     with pytest.raises(ValueError, match="success_rate"):
         absorbing_terminal_rewards(step[None], torch.tensor([True]), torch.tensor([True]), torch.tensor([1]),
                                    low=[0.0] * 3, high=[1.0] * 3, horizon=5, gamma=1.0, success_rate=step)
+
+
+PER_HEAD_LMBDA = (0.8, 0.95, 0.5, 0.3)
+
+
+def expected_gae_per_head(module, td, lmbdas):
+    """The one-lambda reference run once per head, each head's column taken from its own run."""
+    columns = []
+    for head, lmbda in enumerate(lmbdas):
+        batch = td if td.ndim == 2 else td.unsqueeze(0)
+        rewards = torch.cat([batch["next", "objectives"], batch["next", "cost"]], -1).double().numpy()
+        adv, _ = reference_gae(values_of(module, batch["observation"]), values_of(module, batch["next", "observation"]),
+                               rewards, batch["next", "done"][..., 0].double().numpy(),
+                               batch["next", "terminated"][..., 0].double().numpy(), GAMMA, lmbda)
+        columns.append(adv[..., head])
+    adv = np.stack(columns, -1)
+    return adv.reshape(*td.shape, len(lmbdas))
+
+
+@pytest.mark.parametrize("one_trajectory", [False, True])
+def test_gae_with_one_lambda_per_head_matches_the_loop_per_head(one_trajectory):
+    """lmbda=[...] gives head h the advantage of the one-lambda GAE at lambda_h, with the target params."""
+    value = make_value()
+    loss = MultiHeadValueLoss(value).make_value_estimator(gamma=GAMMA, lmbda=list(PER_HEAD_LMBDA))
+    HardUpdate(loss, value_network_update_interval=1000)
+    target_snapshot = copy.deepcopy(value)
+    perturb_(value)
+    td = make_trajectories()
+    if one_trajectory:
+        td = td[2].clone()
+    loss.compute_advantage(td)
+    adv = expected_gae_per_head(target_snapshot, td, PER_HEAD_LMBDA)
+    np.testing.assert_allclose(td["advantage"].double().numpy(), adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose((td["value_target"] - td["advantage"]).double().numpy(),
+                               values_of(target_snapshot, td["observation"]), atol=1e-5)
+    # the heads differ where their lambdas do: a shared lambda would not give these columns
+    one = expected_gae_per_head(target_snapshot, td, (PER_HEAD_LMBDA[0],) * 4)
+    assert not np.allclose(one[..., 1:], adv[..., 1:], atol=1e-3)
+
+
+def test_equal_lambdas_per_head_are_the_one_lambda_estimator():
+    """[l, l, l, l] is lmbda=l bit for bit, with the same state (no per-head buffer), so checkpoints
+    of one-lambda runs load into it and vice versa."""
+    td = make_trajectories()
+    scalar = MultiHeadValueLoss(make_value()).make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
+    listed = MultiHeadValueLoss(make_value()).make_value_estimator(gamma=GAMMA, lmbda=[LMBDA] * 4)
+    a, b = scalar.compute_advantage(td.clone()), listed.compute_advantage(td.clone())
+    assert torch.equal(a["advantage"], b["advantage"]) and torch.equal(a["value_target"], b["value_target"])
+    assert set(scalar.state_dict()) == set(listed.state_dict())
+    assert "head_lmbda" not in listed.state_dict()
+    # back to one lambda after a per-head one: the per-head buffer goes
+    listed.make_value_estimator(gamma=GAMMA, lmbda=list(PER_HEAD_LMBDA))
+    assert torch.equal(listed.state_dict()["head_lmbda"], torch.tensor(PER_HEAD_LMBDA))
+    listed.make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
+    assert "head_lmbda" not in listed.state_dict()
+
+
+def test_per_head_lambda_is_state_and_loads_back():
+    """The per-head lambda is a buffer: a checkpoint carries it, and loading it sets it."""
+    source = MultiHeadValueLoss(make_value()).make_value_estimator(gamma=GAMMA, lmbda=list(PER_HEAD_LMBDA))
+    target = MultiHeadValueLoss(make_value()).make_value_estimator(gamma=GAMMA, lmbda=[0.1, 0.2, 0.3, 0.4])
+    target.load_state_dict(source.state_dict())
+    td = make_trajectories()
+    assert torch.equal(source.compute_advantage(td.clone())["advantage"], target.compute_advantage(td.clone())["advantage"])
+
+
+@pytest.mark.parametrize("lmbda, message", [
+    ([0.9, 0.9, 0.9], r"lmbda must be one number or one per head \('eff', 'flow', 'comf', 'cost'\) \(shape \[4\]\), got shape \(3,\)"),
+    ([0.9, 0.9, 0.9, 1.5], r"lmbda must lie in \[0, 1\] for every head"),
+    ([[0.9, 0.9], [0.9, 0.9]], r"got shape \(2, 2\)"),
+])
+def test_bad_per_head_lambdas_are_refused_naming_the_heads(lmbda, message):
+    with pytest.raises(ValueError, match=message):
+        MultiHeadValueLoss(make_value()).make_value_estimator(gamma=GAMMA, lmbda=lmbda)

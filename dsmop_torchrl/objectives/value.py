@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from numbers import Real
 from dataclasses import dataclass
 
 import torch
@@ -10,6 +11,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
+from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from dsmop_torchrl.keys import check_key_names as _check_key_names
 from dsmop_torchrl.keys import next_key as _next
@@ -80,6 +82,9 @@ class MultiHeadValueLoss(LossModule):
     ``("next","observation")`` still holds the true next state and is bootstrapped). Both are broadcast to
     the H heads here. The batch must be time-ordered ``[*B, T]`` (time = dim named ``"time"``, else the last).
     Advantages are not standardised (TorchRL's ``average_gae`` would mix the heads, so it is refused).
+    ``make_value_estimator(lmbda=[...])`` takes one λ per head (e.g. a shorter λ for a sparse cost
+    whose critic is good): TorchRL's GAE takes one λ, so the recursion then runs once more with the
+    per-head λ on the values the GAE computed (the values, the TD errors and the flags are the same).
 
     Keys follow TorchRL: relative, with ``"next"`` implied for what the step produced. ``objectives``,
     ``cost``, ``done`` and ``terminated`` are read at ``("next", key)``; ``state_value`` (the value
@@ -215,13 +220,40 @@ class MultiHeadValueLoss(LossModule):
         pass
 
     def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
-        """Builds the advantage estimator (GAE only; ``gamma``, ``lmbda`` and other GAE kwargs) and returns ``self``."""
+        """Builds the advantage estimator (GAE only; ``gamma``, ``lmbda`` and other GAE kwargs) and returns ``self``.
+
+        ``lmbda`` is one number, or one per head (``[H]``, in the order of ``head_names``). Equal
+        per-head values are the one-number estimator.
+        """
         if hyperparams.get("average_gae"):
             raise ValueError("average_gae=True would standardise all heads together; standardise per head downstream")
+        head_lmbda = None
+        lmbda = hyperparams.get("lmbda")
+        if lmbda is not None and not isinstance(lmbda, Real) and not (isinstance(lmbda, torch.Tensor) and lmbda.ndim == 0):
+            head_lmbda = self._per_head_lmbda(hyperparams["lmbda"])
+            hyperparams["lmbda"] = float(head_lmbda[0])
+            if bool((head_lmbda == head_lmbda[0]).all()):
+                head_lmbda = None
+        # a buffer, so a checkpoint carries it as it carries the GAE's own lmbda; absent for one λ,
+        # so the state of such a loss is what it was before per-head λ existed
+        self._buffers.pop("head_lmbda", None)
+        if head_lmbda is not None:
+            self.register_buffer("head_lmbda", head_lmbda)
         value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
         if value_type is not None:
             dispatch_value_estimator(self, value_type, supported=self.SUPPORTED_VALUE_ESTIMATORS, **hp)
         return self
+
+    def _per_head_lmbda(self, lmbda) -> torch.Tensor:
+        values = torch.as_tensor(lmbda, dtype=torch.float32)
+        if values.shape != (self.num_heads,):
+            raise ValueError(
+                f"lmbda must be one number or one per head {self.head_names} (shape [{self.num_heads}]), "
+                f"got shape {tuple(values.shape)}"
+            )
+        if not bool(((values >= 0) & (values <= 1)).all()):
+            raise ValueError(f"lmbda must lie in [0, 1] for every head {self.head_names}, got {values.tolist()}")
+        return values
 
     def head_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The scaled per-head reward ``cat([objectives, cost], -1) * reward_scale`` ``[*, H]`` fed to GAE."""
@@ -303,8 +335,18 @@ class MultiHeadValueLoss(LossModule):
             if value is not None and value.shape[-1:] != (self.num_heads,):
                 raise ValueError(self._heads_message(value)) from None
             raise
-        tensordict.set(self.tensor_keys.advantage, work.get(keys.advantage))
-        tensordict.set(self.tensor_keys.value_target, work.get(keys.value_target))
+        advantage, value_target = work.get(keys.advantage), work.get(keys.value_target)
+        head_lmbda = self._buffers.get("head_lmbda")
+        if head_lmbda is not None:
+            names = list(work.names)
+            time_dim = names.index("time") if "time" in names else work.ndim - 1
+            value = work.get(keys.value)
+            advantage, value_target = generalized_advantage_estimate(
+                estimator.gamma, head_lmbda.to(value).expand(reward.shape), value, work.get(_next(keys.value)),
+                reward, flags["done"], flags["terminated"], time_dim=time_dim,
+            )
+        tensordict.set(self.tensor_keys.advantage, advantage)
+        tensordict.set(self.tensor_keys.value_target, value_target)
         return tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

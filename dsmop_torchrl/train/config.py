@@ -146,6 +146,7 @@ RANGES: dict[str, Range] = {
     "critic.minibatch": _COUNT,
     "critic.gamma": _DISCOUNT,
     "critic.lmbda": _float(0, 1),
+    "critic.cost_lmbda": _float(0, 1, none_ok=True),  # merge_dsmop: the cost head's GAE lambda (null: lmbda)
     "critic.target_keep": _FRACTION_BELOW_ONE,
     "critic.reward_scale": Range("float_list", 0, length=4),
     # what the objective heads learn (recipes/merge_dsmop.py::head_objectives; docs/method_map.md)

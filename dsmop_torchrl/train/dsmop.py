@@ -175,7 +175,10 @@ class DSMOPAgent:
         value_loss = MultiHeadValueLoss(value_module, reward_scale=cr["reward_scale"])
         heads = HeadRewards(cr["head_rewards"], v_max=r["v_max"], flow_scale=r["flow_scale"], w_steer=r["w_steer"],
                             horizon=episode_horizon(c) if horizon is None else horizon, gamma=cr["gamma"])
-        value_loss.make_value_estimator(gamma=cr["gamma"], lmbda=cr["lmbda"])
+        lmbda = cr["lmbda"]
+        if cr.get("cost_lmbda") is not None:  # the objective heads keep lmbda, the cost head(s) get their own
+            lmbda = [lmbda] * 3 + [cr["cost_lmbda"]] * (value_loss.num_heads - 3)
+        value_loss.make_value_estimator(gamma=cr["gamma"], lmbda=lmbda)
         jepa_loss = JEPALoss(value_module, ActionEncoder(action_spec.shape[-1], m["action_embed"]),
                              LatentPredictor(m["latent_dim"], m["action_embed"], hidden=tuple(m["predictor_hidden"])),
                              jepa_coeff=jepa_coef)
