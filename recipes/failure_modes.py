@@ -9,6 +9,10 @@ ramp / acceleration lane; crash with a vehicle on the main road; other (off-road
 It also splits the cost of Eq. 14 per episode into its crash part (ego + other vehicles' crash
 indicators) and its prohibited-action part (steps with a prohibited action in a restricted zone,
 times lambda_c).  A crash into the obstacle costs 1; a crash with a vehicle costs 2 or more.
+
+``--crashes`` adds, for the crashes with a vehicle, where the other vehicle was (alongside: its
+centre within one vehicle length of the ego's, else ahead or behind), how many decisions before
+the crash the ego's lane last changed, and the two speeds and the ego's target speed at the crash.
 """
 from __future__ import annotations
 
@@ -40,23 +44,82 @@ def classify(env, record: dict) -> str:
     return "vehicle_main_road" if on_main else "vehicle_ramp"
 
 
+def lateral_lane(lane_index) -> str:
+    """Which lane across the road: ``main0`` / ``main1``, or ``ramp`` for the on-ramp and the
+    acceleration lane it flows into (moving from one edge to the next is not a lane change)."""
+    if lane_index[:2] in MAIN_ROAD_EDGES and lane_index != ACCEL_LANE:
+        return f"main{lane_index[2]}"
+    return "ramp"
+
+
+def crash_detail(env, lanes: list) -> dict | None:
+    """For an episode that just ended in a crash with a vehicle: the crashed vehicle nearest the ego
+    (``dx`` its x minus the ego's, ``where`` alongside / ahead / behind), the decisions since the ego
+    last changed lanes (:func:`lateral_lane`; ``lanes``: the lane index at each decision, this episode), and the ego's
+    and the other's speeds and the ego's target speed. ``None`` for any other ending."""
+    u = env.unwrapped
+    ego = u.vehicle
+    others = [v for v in u.road.vehicles if v is not ego and v.crashed]
+    if not ego.crashed or not others:
+        return None
+    other = min(others, key=lambda v: abs(v.position[0] - ego.position[0]))
+    dx = float(other.position[0] - ego.position[0])
+    since, final = 0, lateral_lane(ego.lane_index)
+    for lane in reversed([*lanes, ego.lane_index]):
+        if lateral_lane(lane) != final:
+            break
+        since += 1
+    where = "alongside" if abs(dx) < ego.LENGTH else ("ahead" if dx > 0 else "behind")
+    return {"dx": dx, "where": where, "decisions_since_lane_change": since - 1, "ego_speed": float(ego.speed),
+            "other_speed": float(other.speed), "ego_target_speed": float(getattr(ego, "target_speed", ego.speed))}
+
+
 def failure_modes(checkpoint: str | Path, level: str = "medium", episodes: int = 100) -> dict:
-    """``{"episodes", "rates": {kind: fraction}, "crash_cost", "action_cost"}`` (costs per episode)."""
+    """``{"episodes", "rates": {kind: fraction}, "crash_cost", "action_cost", "crashes"}`` (costs per
+    episode; ``crashes``: the :func:`crash_detail` of every crash with a vehicle)."""
     policy = CheckpointPolicy(checkpoint)()
     ckpt = load_checkpoint(checkpoint)
     env = make_eval_env(env_config_from_checkpoint(ckpt), level, env_id_from_checkpoint(ckpt))
     counts: Counter = Counter()
     crash_cost = action_cost = 0.0
+    crashes: list[dict] = []
+    lanes: list = []
+
+    def recording(obs):  # the ego's lane at each decision, read before the policy acts
+        lanes.append(env.unwrapped.vehicle.lane_index)
+        return policy(obs)
+
     try:
         for seed in eval_seeds(level, episodes):
-            record = run_episode(env, policy, seed)  # the evaluation protocol's own episode loop
+            lanes.clear()
+            record = run_episode(env, recording, seed)  # the evaluation protocol's own episode loop
             counts[classify(env, record)] += 1
             crash_cost += record["crash_cost"]
             action_cost += record["cost"] - record["crash_cost"]
+            detail = crash_detail(env, lanes) if record["crashed"] else None
+            if detail is not None:
+                crashes.append(detail)
     finally:
         env.close()
     return {"episodes": episodes, "rates": {k: counts[k] / episodes for k in KINDS},
-            "crash_cost": crash_cost / episodes, "action_cost": action_cost / episodes}
+            "crash_cost": crash_cost / episodes, "action_cost": action_cost / episodes, "crashes": crashes}
+
+
+def format_crashes(rows: list[tuple[str, dict]]) -> str:
+    head = ["run", "crashes with a vehicle", "other alongside / ahead / behind",
+            "within 5 decisions (1 s) of a lane change", "ego speed [m/s]", "other's speed [m/s]", "ego target speed [m/s]"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for name, r in rows:
+        c = r["crashes"]
+        if not c:
+            lines.append(f"| {name} | 0 |" + " - |" * (len(head) - 2))
+            continue
+        share = lambda pred: sum(1 for x in c if pred(x)) / len(c)  # noqa: E731
+        mean = lambda key: sum(x[key] for x in c) / len(c)  # noqa: E731
+        where = " / ".join(f"{100 * share(lambda x, w=w: x['where'] == w):.0f}%" for w in ("alongside", "ahead", "behind"))
+        lines.append(f"| {name} | {len(c)} | {where} | {100 * share(lambda x: x['decisions_since_lane_change'] < 5):.0f}% "
+                     f"| {mean('ego_speed'):.1f} | {mean('other_speed'):.1f} | {mean('ego_target_speed'):.1f} |")
+    return "\n".join(lines) + "\n"
 
 
 def format_table(rows: list[tuple[str, dict]]) -> str:
@@ -74,6 +137,7 @@ def main(argv: list[str] | None = None) -> list[tuple[str, dict]]:
     parser.add_argument("runs", nargs="+", help="run directories (checkpoint.pt, else actor.pt) or checkpoint files")
     parser.add_argument("--level", default="medium", choices=("low", "medium", "high"))
     parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--crashes", action="store_true", help="also the table of the crashes with a vehicle")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
@@ -86,6 +150,9 @@ def main(argv: list[str] | None = None) -> list[tuple[str, dict]]:
         rows.append((str(run), failure_modes(ckpt, args.level, args.episodes)))
     print(f"{args.level} density, the first {args.episodes} evaluation seeds, deterministic policy:\n")
     print(format_table(rows))
+    if args.crashes:
+        print(f"\nThe crashes with a vehicle ({args.level} density):\n")
+        print(format_crashes(rows))
     return rows
 
 

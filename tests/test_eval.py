@@ -473,3 +473,30 @@ def test_batched_evaluation_refuses_a_privileged_policy():
     with pytest.raises(ValueError, match="bind_env"):
         run_episodes_batched([env], GapAcceptanceExpert()(), [eval_seed("low", 0)])
     env.close()
+
+
+def test_failure_modes_crash_details_of_a_policy_that_never_changes_speed(capsys):
+    """LANE_LEFT at every decision on v0, high density: it merges at the start of the acceleration lane
+    and keeps its initial target speed (25 m/s), so every crash is with a slower main-road vehicle, and
+    the detail says where that vehicle was relative to the ego."""
+    modes = _load_recipe("failure_modes")
+    kwargs = {"obs_shape": [5, 5], "n_actions": 5, "preferred_action": LANE_LEFT}
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        path = _save_ckpt(Path(tmp) / "checkpoint.pt", make_linear_actor(**kwargs),
+                          "dsmop_torchrl.eval.policies:make_linear_actor", kwargs)
+        (name, row), = modes.main([str(path), "--episodes", "4", "--level", "high", "--crashes"])
+    crashes = row["crashes"]
+    assert row["rates"]["vehicle_main_road"] * 4 == len(crashes) > 0
+    for c in crashes:
+        assert c["ego_target_speed"] == 25.0 and c["other_speed"] < c["ego_speed"]
+        assert c["where"] == ("alongside" if abs(c["dx"]) < 5.0 else "ahead" if c["dx"] > 0 else "behind")
+        assert c["decisions_since_lane_change"] >= 0
+    assert "The crashes with a vehicle (high density)" in capsys.readouterr().out
+
+
+def test_lateral_lane_counts_lane_changes_not_edges():
+    modes = _load_recipe("failure_modes")
+    assert modes.lateral_lane(("a", "b", 1)) == modes.lateral_lane(("b", "c", 1)) == modes.lateral_lane(("c", "d", 1))
+    assert modes.lateral_lane(("k", "b", 0)) == modes.lateral_lane(("b", "c", 2)) == "ramp"
+    assert modes.lateral_lane(("b", "c", 2)) != modes.lateral_lane(("b", "c", 1)) != modes.lateral_lane(("b", "c", 0))
