@@ -2,6 +2,7 @@
 import importlib.util
 import json
 import pickle
+import tempfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -481,7 +482,6 @@ def test_failure_modes_crash_details_of_a_policy_that_never_changes_speed(capsys
     the detail says where that vehicle was relative to the ego."""
     modes = _load_recipe("failure_modes")
     kwargs = {"obs_shape": [5, 5], "n_actions": 5, "preferred_action": LANE_LEFT}
-    import tempfile
     with tempfile.TemporaryDirectory() as tmp:
         path = _save_ckpt(Path(tmp) / "checkpoint.pt", make_linear_actor(**kwargs),
                           "dsmop_torchrl.eval.policies:make_linear_actor", kwargs)
