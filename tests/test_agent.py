@@ -36,7 +36,9 @@ def small_config(algo: str, **overrides) -> dict:
     c["reward"]["crash_penalty"] = 0.0
     c["model"].update(critic_hidden=[32], latent_dim=16, head_hidden=[16], predictor_hidden=[32], action_embed=8,
                       actor_hidden=[16])
-    c["critic"].update(k_v=2, minibatch=48)
+    # one GAE lambda for every head: the recorded references (tests/data/dsmop_fixed_batch.json) predate
+    # critic.cost_lmbda; test_cost_lmbda_gives_the_cost_head_its_own_gae_lambda covers it
+    c["critic"].update(k_v=2, minibatch=48, cost_lmbda=None)
     for key, value in overrides.items():
         section, name = key.split(".")
         c[section][name] = value
@@ -132,7 +134,9 @@ def test_cost_objective_logs_the_cost_share_of_lambda():
 
 def test_cost_lmbda_gives_the_cost_head_its_own_gae_lambda():
     """critic.cost_lmbda: the cost head's advantage is the GAE at that lambda, the objective heads'
-    stay at critic.lmbda; null (the default) builds the one-lambda estimator, without a per-head buffer."""
+    stay at critic.lmbda; null builds the one-lambda estimator, without a per-head buffer. The
+    shipped config sets 0.2."""
+    assert recipe_config("merge_dsmop", "dsmop")["critic"]["cost_lmbda"] == 0.2
     actor, agent = build_agent(small_config("dsmop", **{"critic.cost_lmbda": 0.5}))
     _, default = build_agent(small_config("dsmop"))
     assert torch.equal(agent.value_loss.head_lmbda, torch.tensor([0.95, 0.95, 0.95, 0.5]))

@@ -224,7 +224,7 @@ def test_fork_run_continues_under_other_settings(tiny_run, tmp_path):
     assert fork.main([str(tiny_run), str(tmp_path / "lmbda"), "critic.lmbda=0.5"]) == 2
     assert not (tmp_path / "lmbda").exists()
     # so is the cost head's own lambda, which only the rebuilt loss would carry
-    assert fork.main([str(tiny_run), str(tmp_path / "cost_lmbda"), "critic.cost_lmbda=0.5"]) == 2
+    assert fork.main([str(tiny_run), str(tmp_path / "cost_lmbda"), "critic.cost_lmbda=0.3"]) == 2
     assert not (tmp_path / "cost_lmbda").exists()
 
 

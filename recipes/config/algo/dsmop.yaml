@@ -13,7 +13,8 @@ critic:                      # policy evaluation (Eq. 1-2) + DC-JEPA (Eq. 15-18)
   minibatch: 256
   gamma: 0.99
   lmbda: 0.95
-  cost_lmbda: null           # GAE lambda of the cost head; null: lmbda (one lambda for every head)
+  cost_lmbda: 0.2            # GAE lambda of the cost head (null: lmbda for every head); 0.2 measured best,
+                             # docs/results.md "The cost head's own GAE lambda" (a deviation: the paper has one GAE)
   target_keep: 0.8           # lagged target: phi_targ <- 0.8 phi_targ + 0.2 phi after each pass
   # what the objective heads learn.  absorbing (the default since issue 11's 3-seed study,
   # docs/results.md: +9 / +12 / +6 points of success at lower cost than raw, at every density): the
