@@ -55,8 +55,9 @@ def lateral_lane(lane_index) -> str:
 def crash_detail(env, lanes: list) -> dict | None:
     """For an episode that just ended in a crash with a vehicle: the crashed vehicle nearest the ego
     (``dx`` its x minus the ego's, ``where`` alongside / ahead / behind), the decisions since the ego
-    last changed lanes (:func:`lateral_lane`; ``lanes``: the lane index at each decision, this episode), and the ego's
-    and the other's speeds and the ego's target speed. ``None`` for any other ending."""
+    last changed lanes (:func:`lateral_lane`; ``lanes``: the lane index at each decision of this
+    episode), the ego's and the other's speeds and the ego's target speed. ``None`` for any other
+    ending."""
     u = env.unwrapped
     ego = u.vehicle
     others = [v for v in u.road.vehicles if v is not ego and v.crashed]

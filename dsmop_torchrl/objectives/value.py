@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from numbers import Real
 from dataclasses import dataclass
+from numbers import Real
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
