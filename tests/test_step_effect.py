@@ -223,7 +223,7 @@ def test_fork_run_continues_under_other_settings(tiny_run, tmp_path):
     # GAE's lambda is a buffer of the loss: the resumed run would load the old one back, so it is refused
     assert fork.main([str(tiny_run), str(tmp_path / "lmbda"), "critic.lmbda=0.5"]) == 2
     assert not (tmp_path / "lmbda").exists()
-    # so is the cost head's own lambda, which only the rebuilt loss would carry
+    # so is the cost head's own lambda (the loss's per-head buffer)
     assert fork.main([str(tiny_run), str(tmp_path / "cost_lmbda"), "critic.cost_lmbda=0.3"]) == 2
     assert not (tmp_path / "cost_lmbda").exists()
 
