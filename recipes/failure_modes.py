@@ -30,6 +30,14 @@ from dsmop_torchrl.eval.protocol import (
 KINDS = ("success", "dead_end", "vehicle_ramp", "vehicle_main_road", "other")
 
 
+def lateral_lane(lane_index) -> str:
+    """Which lane across the road: ``main0`` / ``main1``, or ``ramp`` for the on-ramp and the
+    acceleration lane it flows into (moving from one edge to the next is not a lane change)."""
+    if lane_index[:2] in MAIN_ROAD_EDGES and lane_index != ACCEL_LANE:
+        return f"main{lane_index[2]}"
+    return "ramp"
+
+
 def classify(env, record: dict) -> str:
     """The outcome of the episode ``record`` (of :func:`run_episode`) that just ended in ``env``."""
     if record["success"]:
@@ -39,17 +47,7 @@ def classify(env, record: dict) -> str:
     u = env.unwrapped
     if any(obj.crashed for obj in u.road.objects):  # road.objects: the obstacle closing the accel lane
         return "dead_end"
-    lane = u.vehicle.lane_index
-    on_main = lane[:2] in MAIN_ROAD_EDGES and lane != ACCEL_LANE
-    return "vehicle_main_road" if on_main else "vehicle_ramp"
-
-
-def lateral_lane(lane_index) -> str:
-    """Which lane across the road: ``main0`` / ``main1``, or ``ramp`` for the on-ramp and the
-    acceleration lane it flows into (moving from one edge to the next is not a lane change)."""
-    if lane_index[:2] in MAIN_ROAD_EDGES and lane_index != ACCEL_LANE:
-        return f"main{lane_index[2]}"
-    return "ramp"
+    return "vehicle_ramp" if lateral_lane(u.vehicle.lane_index) == "ramp" else "vehicle_main_road"
 
 
 def crash_detail(env, lanes: list) -> dict | None:
