@@ -29,7 +29,9 @@ from dsmop_torchrl.objectives.crpo import CRPOUpdater
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
 from dsmop_torchrl.train import ConfigError
 from dsmop_torchrl.train.baselines import PPOAgent, SACAgent, TrustRegionAgent, ValueCritics, make_qvalue_module
+from dsmop_torchrl.train.baselines.common import absorbing_success_utility
 from dsmop_torchrl.train.config import check_run_config, recipe_reference
+from dsmop_torchrl.train.dsmop import episode_horizon
 from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
 
 ALGOS = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")
@@ -136,10 +138,14 @@ def train(cfg: DictConfig | Mapping) -> dict:
     torch.manual_seed(c["seed"])
     make_env, obs_shape, action_spec = env_factory(c)
     parts = build(c, obs_shape, action_spec)
+    if c["success_end"] == "absorbing":  # the agent's own discount: SAC's, or the on-policy critics'
+        end = dict(horizon=episode_horizon(c), gamma=c["sac"]["gamma"] if "sac" in c else c["critic"]["gamma"])
     run = TrainingRun(c, out, ckpt, make_env, parts["actor"], parts["actor_kwargs"], stateful(parts))
     with run:
         for epoch, batch in run.epochs():  # seeded collection; none after a SIGINT/SIGTERM
             metrics = run.epoch_metrics(batch, crash_penalty=c["reward"]["crash_penalty"])  # epoch, frames, train/*
+            if c["success_end"] == "absorbing":
+                absorbing_success_utility(batch, **end)  # after the metrics: train/* log the utility itself
             metrics.update(parts["agent"].update(batch))
             run.end_epoch(metrics)  # weights to the workers, time/*, log, periodic checkpoint
     return run.finish()  # exit 128 + signal after a signal; else the video, the final evaluation, the result

@@ -178,6 +178,51 @@ def test_logged_utility_adds_the_crash_penalty_back():
     assert episode_metrics(batch)["train/avg_step_reward"] == pytest.approx(m["train/avg_step_reward_penalized"])
 
 
+
+def _end_batch(reward, terminated, success, step_count):
+    col = lambda v, dtype: torch.tensor(v, dtype=dtype).unsqueeze(-1)  # noqa: E731
+    nxt = TensorDict(reward=col(reward, torch.float32), terminated=col(terminated, torch.bool),
+                     is_success=col(success, torch.bool), step_count=col(step_count, torch.int64),
+                     batch_size=[len(reward)])
+    return TensorDict(next=nxt, batch_size=[len(reward)])
+
+
+def test_absorbing_success_continues_a_success_and_leaves_every_other_step():
+    from dsmop_torchrl.train.baselines.common import absorbing_success_utility
+
+    # a success at decision 148 of 150; a crash; a time-out (truncated, not terminated); an ordinary
+    # step; a success at the horizon itself (no decision left)
+    batch = _end_batch([0.4, 0.3, 0.6, 0.7, 0.5], [True, True, False, False, True],
+                       [True, False, False, False, True], [148, 40, 150, 12, 150])
+    absorbing_success_utility(batch, horizon=150, gamma=0.5)
+    # by hand: 0.4 + gamma * (1 + gamma) for the two decisions left, at the utility's best value 1
+    assert batch["next", "reward"].squeeze(-1).tolist() == pytest.approx([0.4 + 0.5 * 1.5, 0.3, 0.6, 0.7, 0.5])
+    with pytest.raises(KeyError, match="is_success"):
+        absorbing_success_utility(TensorDict(next=TensorDict(reward=torch.zeros(2, 1), terminated=torch.ones(2, 1).bool(),
+                                                             batch_size=[2]), batch_size=[2]), horizon=150, gamma=0.5)
+
+
+@pytest.mark.parametrize("success_end, quick_merge_wins", [("terminal", False), ("absorbing", True)])
+def test_absorbing_success_makes_a_quick_merge_worth_more_than_a_time_out(success_end, quick_merge_wins):
+    from dsmop_torchrl.train.baselines.common import absorbing_success_utility
+
+    # the same utility per step, 0.65: a success after 80 decisions against a time-out after 150
+    # (its bootstrap left out); gamma = 0.99, the baselines' discount
+    gamma, horizon, u = 0.99, 150, 0.65
+
+    def episode_return(length, success):
+        batch = _end_batch([u] * length, [False] * (length - 1) + [success], [False] * (length - 1) + [success],
+                           list(range(1, length + 1)))
+        if success_end == "absorbing":
+            absorbing_success_utility(batch, horizon=horizon, gamma=gamma)
+        r = batch["next", "reward"].squeeze(-1).double()
+        return float((r * gamma ** torch.arange(length, dtype=torch.float64)).sum())
+
+    quick, time_out = episode_return(80, True), episode_return(150, False)
+    assert time_out == pytest.approx(u * (1 - gamma ** 150) / (1 - gamma))  # 77.9 u
+    assert (quick > time_out) is quick_merge_wins, (quick, time_out)
+
+
 def test_cost_critic_learns_the_cost_not_the_reward():
     # one-step episodes: V_cost(s) = E[cost], V_reward(s) = E[reward]; reward and cost are independent
     torch.manual_seed(0)
@@ -312,6 +357,17 @@ def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path
 
 
 @pytest.mark.parametrize("algo", ["ppo_lag", "sac_lag"])
+def test_success_end_absorbing_trains_and_logs_the_utility_itself(tmp_path, algo):
+    run([*tiny(algo), "epochs=1", f"output_dir={tmp_path / 'terminal'}"])
+    run([*tiny(algo), "epochs=1", "success_end=absorbing", f"output_dir={tmp_path / 'absorbing'}"])
+    ckpt = torch.load(tmp_path / "absorbing" / "checkpoint.pt", weights_only=True)
+    assert ckpt["config"]["success_end"] == "absorbing"
+    a, b = metrics(tmp_path / "terminal")[0], metrics(tmp_path / "absorbing")[0]
+    for key in ("train/step_reward", "train/avg_step_reward", "train/success_rate"):  # same episodes, logged alike
+        assert a[key] == b[key], key
+
+
+@pytest.mark.parametrize("algo", ["ppo_lag", "sac_lag"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, algo):
     full, split = tmp_path / "full", tmp_path / "split"
     every = "checkpoint.every=2"  # epoch 1 carries epoch 0's episodes on; the resume starts at epoch 2
@@ -329,6 +385,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, algo):
     ("sac", ["sac.tau=0"], "sac.tau"),
     ("ppo_lag", ["lagrangian.method=newton"], "lagrangian: method"),
     ("ppo", ["reward.crash_penalty=-1"], "crash_penalty"),
+    ("sac_lag", ["success_end=halt"], "success_end must be one of ['terminal', 'absorbing']"),
 ])
 def test_invalid_config_fails_before_training(tmp_path, algo, args, message):
     proc = run([*tiny(algo), f"output_dir={tmp_path / 'run'}", *args], timeout=120, check=False)

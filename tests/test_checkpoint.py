@@ -269,6 +269,12 @@ def test_resume_of_a_checkpoint_from_before_a_key_existed():
     changed = {**now_v0, "constraint": {**now_v0["constraint"], "window": 5}}
     assert resume_config_diff(old, changed) == {"constraint.window": (1, 5)}
 
+    # a baseline checkpoint from before success_end: its success ended the return
+    baseline = {**CONFIG, "algo": "sac_lag"}
+    check_resume_compatible(baseline, {**baseline, "success_end": "terminal"})
+    assert resume_config_diff(baseline, {**baseline, "success_end": "absorbing"}) == {
+        "success_end": ("terminal", "absorbing")}
+
 
 def test_resume_of_a_checkpoint_from_before_the_per_algorithm_configs():
     """Before the config groups every baseline config carried every algorithm's sections and

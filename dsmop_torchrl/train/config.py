@@ -126,6 +126,7 @@ RANGES: dict[str, Range] = {
     "reward.v_max": _POSITIVE,
     "reward.flow_scale": _POSITIVE,
     "reward.crash_penalty": _NON_NEGATIVE,
+    "success_end": Range("choice", choices=("terminal", "absorbing")),  # the baselines only
     "collector.frames_per_epoch": _int(2),
     "collector.backend": Range("choice", choices=("local", "ray")),  # ray: TorchRL's RayCollector (loop.py)
     # how each worker's envs_per_worker episodes are simulated (dsmop_torchrl.envs.batched.MergeRampBatchEnv)

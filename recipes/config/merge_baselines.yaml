@@ -18,6 +18,11 @@ defaults:
   - override hydra/job_logging: disabled
   - override hydra/hydra_logging: disabled
 
+# How a success ends the utility's return that the baselines learn. terminal: it ends it (the paper's
+# baselines). absorbing: it continues at the utility's best value (1) to the time limit, so that a
+# quick merge is worth more than staying on the road (dsmop_torchrl.train.baselines.common).
+success_end: terminal        # terminal | absorbing
+
 hydra:
   run:
     dir: .
