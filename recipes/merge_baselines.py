@@ -138,13 +138,14 @@ def train(cfg: DictConfig | Mapping) -> dict:
     torch.manual_seed(c["seed"])
     make_env, obs_shape, action_spec = env_factory(c)
     parts = build(c, obs_shape, action_spec)
-    if c["success_end"] == "absorbing":  # the agent's own discount: SAC's, or the on-policy critics'
-        end = dict(horizon=episode_horizon(c), gamma=c["sac"]["gamma"] if "sac" in c else c["critic"]["gamma"])
+    # success_end=absorbing, at the agent's own discount: SAC's, or the on-policy critics'
+    end = (dict(horizon=episode_horizon(c), gamma=c["sac"]["gamma"] if "sac" in c else c["critic"]["gamma"])
+           if c["success_end"] == "absorbing" else None)
     run = TrainingRun(c, out, ckpt, make_env, parts["actor"], parts["actor_kwargs"], stateful(parts))
     with run:
         for epoch, batch in run.epochs():  # seeded collection; none after a SIGINT/SIGTERM
             metrics = run.epoch_metrics(batch, crash_penalty=c["reward"]["crash_penalty"])  # epoch, frames, train/*
-            if c["success_end"] == "absorbing":
+            if end is not None:
                 absorbing_success_utility(batch, **end)  # after the metrics: train/* log the utility itself
             metrics.update(parts["agent"].update(batch))
             run.end_epoch(metrics)  # weights to the workers, time/*, log, periodic checkpoint
