@@ -48,7 +48,11 @@ The actor is a TensorDict module (TorchRL ``ProbabilisticActor``) reading ``obs_
 env observation, as the gymnasium env returns it (as float32) -- and writing ``"action"``
 (one-hot for ``DiscreteMetaAction``, converted to the integer index with argmax; a real vector for
 ``ContinuousAction``, passed as a float32 numpy array).  :class:`ActorPolicy` runs it under
-``set_exploration_type(ExplorationType.DETERMINISTIC)`` and ``torch.no_grad()``.
+``set_exploration_type(ExplorationType.DETERMINISTIC)`` and ``torch.no_grad()``; with
+``sampled=True`` (discrete actors only) it draws the action from the actor's probabilities instead,
+by :func:`inverse_cdf_action` at :func:`coupled_uniform` of the observation, so the draw is a
+function of the observation and a salt: the same episodes whatever the worker, the batching or the
+run.
 
 torch is imported only when a checkpoint is read or written.
 """
@@ -457,17 +461,59 @@ def checkpoint_is_discrete(ckpt: Mapping[str, Any]) -> bool:
 
 
 # ------------------------------------------------------------------------------------------ policy
-class ActorPolicy:
-    """``policy(obs) -> action`` around a TensorDict actor, deterministic, without gradients."""
+def coupled_uniform(obs: np.ndarray, salt: bytes = b"") -> float:
+    """A uniform in [0, 1) that is a function of the observation's bytes (and ``salt``).
 
-    def __init__(self, actor, discrete: bool, obs_key: str = "observation") -> None:
+    Two policies that see the same observation get the same number, so their inverse-CDF samples
+    coincide unless their probabilities straddle it; different observations (positions are
+    continuous, so an episode never repeats one) get independent-looking numbers.
+    """
+    digest = hashlib.blake2b(np.ascontiguousarray(obs, dtype=np.float32).tobytes(), digest_size=8,
+                             key=bytes(salt)[:64]).digest()
+    return int.from_bytes(digest, "little") / 2.0**64
+
+
+def inverse_cdf_action(probs: np.ndarray, u: float) -> int:
+    """The action ``a`` with ``P(A < a) <= u < P(A <= a)`` (the last action for rounding at u ~ 1)."""
+    cdf = np.cumsum(np.asarray(probs, dtype=np.float64))
+    return int(min(np.searchsorted(cdf, u * cdf[-1], side="right"), len(cdf) - 1))
+
+
+def _check_categorical(actor) -> None:
+    """Refuses an actor whose distribution is not categorical (a sampled policy needs its probabilities)."""
+    from torch.distributions import Categorical, OneHotCategorical
+
+    dist_class = getattr(getattr(actor, "module", [None])[-1], "distribution_class", None)
+    if not (isinstance(dist_class, type) and issubclass(dist_class, (Categorical, OneHotCategorical))):
+        raise ValueError(f"a sampled policy needs a discrete (categorical) actor, got distribution_class={dist_class!r}")
+
+
+class ActorPolicy:
+    """``policy(obs) -> action`` around a TensorDict actor, without gradients.
+
+    ``sampled=False`` (default): the deterministic action (the mode; the evaluation protocol's).
+    ``sampled=True``: a draw from the actor's categorical probabilities, at the uniform
+    :func:`coupled_uniform` ``(obs, salt)`` -- the policy that training collects with, reproducible
+    per observation. Needs a ``Categorical`` / ``OneHotCategorical`` actor (a ValueError otherwise).
+    """
+
+    def __init__(self, actor, discrete: bool, obs_key: str = "observation", *, sampled: bool = False,
+                 salt: bytes = b"") -> None:
         self.actor, self.discrete, self.obs_key = actor, bool(discrete), obs_key
+        self.sampled, self.salt = bool(sampled), bytes(salt)
+        if self.sampled:
+            _check_categorical(actor)
 
     def __call__(self, obs: np.ndarray):
         import torch
         from tensordict import TensorDict
         from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+        if self.sampled:
+            with torch.no_grad():
+                td = TensorDict({self.obs_key: torch.as_tensor(np.asarray(obs), dtype=torch.float32)}, batch_size=[])
+                probs = self.actor.get_dist(td).probs.reshape(-1).double().numpy()
+            return inverse_cdf_action(probs, coupled_uniform(obs, self.salt))
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             td = TensorDict({self.obs_key: torch.as_tensor(np.asarray(obs), dtype=torch.float32)}, batch_size=[])
             action = self.actor(td).get("action")
@@ -481,20 +527,33 @@ class ActorPolicy:
 
 class CheckpointPolicy:
     """Picklable policy factory: ``CheckpointPolicy(path)()`` loads the checkpoint and returns the
-    deterministic :class:`ActorPolicy`.  ``discrete`` overrides :func:`checkpoint_is_discrete`."""
+    deterministic :class:`ActorPolicy` (``sampled=True``: the sampled one, at ``salt``).
+    ``discrete`` overrides :func:`checkpoint_is_discrete`. ``deterministic`` says which it is
+    (:func:`dsmop_torchrl.eval.evaluate` records it in the protocol)."""
 
-    def __init__(self, path: str | os.PathLike, *, trusted: bool = True, discrete: bool | None = None) -> None:
+    def __init__(self, path: str | os.PathLike, *, trusted: bool = True, discrete: bool | None = None,
+                 sampled: bool = False, salt: bytes = b"") -> None:
         self.path = str(path)
         self.trusted = bool(trusted)
         self.discrete = discrete
+        self.sampled, self.salt = bool(sampled), bytes(salt)
+
+    @property
+    def deterministic(self) -> bool:
+        return not self.sampled
 
     def __call__(self) -> ActorPolicy:
         ckpt = load_checkpoint(self.path, trusted=self.trusted)
         actor = build_actor(ckpt, self.path)
         discrete = checkpoint_is_discrete(ckpt) if self.discrete is None else bool(self.discrete)
-        return ActorPolicy(actor, discrete, str(ckpt.get("obs_key", "observation")))
+        if self.sampled and not discrete:
+            raise ValueError(f"{self.path}: sampled=True needs a DiscreteMetaAction actor; this one is continuous")
+        return ActorPolicy(actor, discrete, str(ckpt.get("obs_key", "observation")), sampled=self.sampled,
+                           salt=self.salt)
 
     def __repr__(self) -> str:
+        if self.sampled:
+            return f"CheckpointPolicy({self.path!r}, sampled=True, salt={self.salt!r})"
         return f"CheckpointPolicy({self.path!r})"
 
 
@@ -507,8 +566,8 @@ def policy_from_checkpoint(path: str | os.PathLike, *, trusted: bool = True) -> 
 __all__ = [
     "ACTOR_FORMAT", "ACTOR_NAME", "CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "FORMATS", "LEGACY_ENV_ID", "LEGACY_FORMAT",
     "REQUIRED_CHECKPOINT_KEYS", "REWARD_ENV_KEYS", "ActorPolicy", "CheckpointError", "CheckpointPolicy",
-    "actor_export", "build_actor", "checkpoint_is_discrete", "checkpoint_path", "env_config_from_checkpoint",
-    "env_id_from_checkpoint", "export_actor", "load_checkpoint", "payload_sha256", "plain_actor_kwargs",
+    "actor_export", "build_actor", "checkpoint_is_discrete", "checkpoint_path", "coupled_uniform",
+    "env_config_from_checkpoint", "env_id_from_checkpoint", "inverse_cdf_action", "export_actor", "load_checkpoint", "payload_sha256", "plain_actor_kwargs",
     "policy_from_checkpoint", "resolve_callable", "rng_state", "save_checkpoint", "save_run_checkpoint",
     "set_rng_state", "validate_checkpoint",
 ]

@@ -5,6 +5,14 @@
     python recipes/evaluate.py reference/dsmop/seed0 --weights-only --out outputs/eval/dsmop   # a shipped actor
     python recipes/evaluate.py --aggregate outputs/dsmop/seed*/results.json --name DSMOP --out outputs/dsmop
     python recipes/evaluate.py --expert --env-id dsmop/MergeRamp-v1 --out outputs/expert_v1
+    python recipes/evaluate.py outputs/dsmop/seed0 --sampled --out outputs/eval/dsmop_sampled/seed0
+
+``--sampled`` evaluates the *sampled* policy (the one training collects with) instead of the
+deterministic one: each action is drawn from the actor's probabilities at a uniform that is a hash of
+the observation (``dsmop_torchrl.checkpoint.coupled_uniform``; ``--salt`` varies it), so the same
+seeds give the same episodes on any worker. Discrete actors only. results.json records
+``protocol.deterministic: false``; ``--aggregate`` refuses to mix the two kinds. It is not the
+Table I protocol: it measures how much of a method's gap is its argmax.
 
 ``--expert`` evaluates the privileged gap-acceptance expert (``dsmop_torchrl.eval.expert``, no
 checkpoint) on ``--env-id``: the ceiling row "Expert (privileged)" of Table I.  A checkpoint is
@@ -63,6 +71,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--weights-only", action="store_true",
                         help="refuse files that a weights-only torch.load cannot read (untrusted files; the "
                              "checkpoints and actor exports this package writes all load so)")
+    parser.add_argument("--sampled", action="store_true",
+                        help="evaluate the sampled policy instead of the deterministic one (discrete actors; "
+                             "not the Table I protocol)")
+    parser.add_argument("--salt", default="", help="with --sampled: a string that varies the draws (default empty)")
     parser.add_argument("--aggregate", nargs="+", default=None, metavar="RESULTS_JSON",
                         help="aggregate these results.json files (mean ± std) instead of evaluating")
     parser.add_argument("--expert", action="store_true",
@@ -78,6 +90,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--expert needs --out")
     if args.aggregate is not None and args.out is None:
         parser.error("--aggregate needs --out")
+    if (args.sampled or args.salt) and args.checkpoint is None:
+        parser.error("--sampled and --salt go with a checkpoint")
+    if args.salt and not args.sampled:
+        parser.error("--salt goes with --sampled")
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     return args
@@ -147,13 +163,15 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     env_config.update(_env_override(args))
     config = ckpt["config"]
     env_id = env_id_from_checkpoint(ckpt)
-    name = args.name or str(ckpt["algo"])
+    name = args.name or (str(ckpt["algo"]) + (" (sampled)" if args.sampled else ""))
     out = Path(args.out) if args.out else ckpt_path.parent
     if not args.out and (out / "results.json").exists():
         # e.g. reference/<run>/seed0: a default must never overwrite what ships
         raise ValueError(f"{out / 'results.json'} exists; pass --out (the same directory to replace it)")
     t0 = time.perf_counter()
-    results = evaluate(CheckpointPolicy(str(ckpt_path), trusted=not args.weights_only), env_config,
+    policy = CheckpointPolicy(str(ckpt_path), trusted=not args.weights_only, sampled=args.sampled,
+                              salt=args.salt.encode())
+    results = evaluate(policy, env_config,
                        levels=tuple(args.levels), episodes=args.episodes, workers=args.workers,
                        max_steps=args.max_steps, env_id=env_id, envs_per_worker=args.envs_per_worker)
     wall = time.perf_counter() - t0

@@ -1,5 +1,12 @@
 """The evaluation protocol of Table I / II: fixed seeds, deterministic policy, 400 episodes per level.
 
+The policy is the deterministic one (the mode of the actor's distribution) unless the policy factory
+says otherwise: a factory with ``deterministic = False`` (``CheckpointPolicy(path, sampled=True)``)
+is recorded as ``protocol["deterministic"] = False``, and :func:`~dsmop_torchrl.eval.aggregate_runs`
+refuses to mix the two. The sampled policy's draws are a function of the observation
+(:func:`~dsmop_torchrl.checkpoint.coupled_uniform`), so its records, too, do not depend on the
+worker or the batching.
+
 Seeds
     Evaluation episode ``i`` of density level ``L`` is reset with the gymnasium seed
     ``EVAL_SEED_BASE + LEVEL_SEED_STRIDE * level_index(L) + i`` where ``level_index`` is the
@@ -342,7 +349,8 @@ def evaluate(
     env_id: str = ENV_ID_V0,
     envs_per_worker: int = DEFAULT_ENVS_PER_WORKER,
 ) -> dict:
-    """Evaluate a deterministic policy over the density levels with the fixed evaluation seeds.
+    """Evaluate a policy over the density levels with the fixed evaluation seeds (deterministic unless
+    ``policy_factory.deterministic`` is False: the module docstring).
 
     Args:
         policy_factory: picklable zero-argument callable returning ``policy(obs) -> action``;
@@ -432,7 +440,7 @@ def evaluate(
             "episodes": int(episodes),
             "max_steps": max_steps,
             "env_id": env_id,
-            "deterministic": True,
+            "deterministic": bool(getattr(policy_factory, "deterministic", True)),
             "avg_step_reward": "per-episode mean: mean over episodes of the episode's mean step utility",
             "std": "sample std (ddof=1) over episodes; se = std / sqrt(n)",
         },

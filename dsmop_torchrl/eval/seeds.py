@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from dsmop_torchrl.envs import DENSITY_LEVELS
+from dsmop_torchrl.eval.tables import policy_kinds
 
 #: the metrics of Table I
 TABLE_I_METRICS = ("success_rate", "avg_cost", "avg_step_reward")
@@ -40,9 +41,11 @@ def seed_intervals(runs: Sequence[Mapping[str, Any]], metrics: Sequence[str] = T
     from rliable import library as rly
     from rliable import metrics as rly_metrics
 
-    runs = [_levels(r) for r in runs]
+    runs = list(runs)
     if not runs:
         raise ValueError("seed_intervals needs at least one run")
+    policy_kinds(runs)  # refuses to mix deterministic and sampled evaluations
+    runs = [_levels(r) for r in runs]
     levels = [lv for lv in (DENSITY_LEVELS if levels is None else levels) if all(lv in r for r in runs)]
     if not levels:
         raise ValueError("the runs share no density level")

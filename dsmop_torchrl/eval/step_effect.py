@@ -22,47 +22,17 @@ seeds is a paired one, with far less variance than two independent estimates.
 from __future__ import annotations
 
 import copy
-import hashlib
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
+# the sampling lives with the policy wrapper; re-exported here, where the study first used it
+from dsmop_torchrl.checkpoint import ActorPolicy, coupled_uniform, inverse_cdf_action  # noqa: F401
+
 #: per-episode record fields compared before and after a step
 EFFECT_FIELDS = ("cost", "crash_cost", "success", "crashed", "speed", "length", "step_reward")
-
-
-def coupled_uniform(obs: np.ndarray, salt: bytes = b"") -> float:
-    """A uniform in [0, 1) that is a function of the observation's bytes (and ``salt``).
-
-    Two policies that see the same observation get the same number, so their inverse-CDF samples
-    coincide unless their probabilities straddle it; different observations (positions are
-    continuous, so an episode never repeats one) get independent-looking numbers.
-    """
-    digest = hashlib.blake2b(np.ascontiguousarray(obs, dtype=np.float32).tobytes(), digest_size=8,
-                             key=bytes(salt)[:64]).digest()
-    return int.from_bytes(digest, "little") / 2.0**64
-
-
-def inverse_cdf_action(probs: np.ndarray, u: float) -> int:
-    """The action ``a`` with ``P(A < a) <= u < P(A <= a)`` (the last action for rounding at u ~ 1)."""
-    cdf = np.cumsum(np.asarray(probs, dtype=np.float64))
-    return int(min(np.searchsorted(cdf, u * cdf[-1], side="right"), len(cdf) - 1))
-
-
-class _SampledPolicy:
-    def __init__(self, actor, salt: bytes) -> None:
-        self.actor, self.salt = actor, salt
-
-    def __call__(self, obs: np.ndarray) -> int:
-        import torch
-        from tensordict import TensorDict
-
-        with torch.no_grad():
-            td = TensorDict({"observation": torch.as_tensor(np.asarray(obs), dtype=torch.float32)}, batch_size=[])
-            probs = self.actor.get_dist(td).probs.reshape(-1).double().numpy()
-        return inverse_cdf_action(probs, coupled_uniform(obs, self.salt))
 
 
 class SampledActorPolicy:
@@ -82,17 +52,10 @@ class SampledActorPolicy:
         self.ckpt = {k: ckpt[k] for k in ("actor_builder", "actor_kwargs", "actor")}
         self.salt = bytes(salt)
 
-    def __call__(self) -> _SampledPolicy:
-        from torch.distributions import Categorical, OneHotCategorical
-
+    def __call__(self) -> ActorPolicy:
         from dsmop_torchrl.checkpoint import build_actor
 
-        actor = build_actor(self.ckpt)
-        dist_class = getattr(actor, "module", [None, None])[-1]
-        dist_class = getattr(dist_class, "distribution_class", None)
-        if not (isinstance(dist_class, type) and issubclass(dist_class, (Categorical, OneHotCategorical))):
-            raise ValueError(f"SampledActorPolicy needs a discrete (categorical) actor, got {dist_class!r}")
-        return _SampledPolicy(actor, self.salt)
+        return ActorPolicy(build_actor(self.ckpt), discrete=True, sampled=True, salt=self.salt)
 
     def __repr__(self) -> str:
         return f"SampledActorPolicy(salt={self.salt!r})"

@@ -167,14 +167,29 @@ def _mean_std(values: list[float]) -> dict:
     return {"mean": float(arr.mean()), "std": float(arr.std(ddof=1)) if len(arr) > 1 else 0.0, "n": len(arr)}
 
 
+def policy_kinds(results_list: Sequence[Mapping[str, Any]]) -> list[bool]:
+    """Per result, whether it evaluated the deterministic policy (``protocol.deterministic``, or an
+    aggregate's ``deterministic``; a result with neither is a deterministic one). Raises a
+    ValueError if they differ: a sampled policy's numbers are not the protocol's."""
+    kinds = []
+    for r in results_list:
+        protocol = r.get("protocol") if isinstance(r.get("protocol"), Mapping) else {}
+        kinds.append(bool(protocol.get("deterministic", r.get("deterministic", True))))
+    if len(set(kinds)) > 1:
+        raise ValueError(f"runs mix deterministic and sampled policies (protocol.deterministic per run: {kinds})")
+    return kinds
+
+
 def aggregate_runs(results_list: Sequence[Mapping[str, Any]]) -> dict:
     """Mean ± sample std (ddof=1; 0 for one run) of each level metric over runs (training seeds).
 
-    Every run must cover the same levels with the same number of episodes (the same protocol).
+    Every run must cover the same levels with the same number of episodes, and evaluate the same
+    kind of policy (``protocol.deterministic``; a result without it is a deterministic one).
     """
     results_list = list(results_list)
     if not results_list:
         raise ValueError("aggregate_runs needs at least one result")
+    kinds = policy_kinds(results_list)
     per_run = [_levels_of(r) for r in results_list]
     levels = _ordered(per_run[0])
     for i, lv in enumerate(per_run[1:], start=1):
@@ -193,7 +208,8 @@ def aggregate_runs(results_list: Sequence[Mapping[str, Any]]) -> dict:
             names = per_run[0][level]["objectives"]
             agg["objectives"] = {k: _mean_std([lv[level]["objectives"][k] for lv in per_run]) for k in names}
         out[level] = agg
-    return {"aggregate": "mean ± sample std (ddof=1) over runs", "n_runs": len(results_list), "levels": out}
+    return {"aggregate": "mean ± sample std (ddof=1) over runs", "n_runs": len(results_list),
+            "deterministic": kinds[0], "levels": out}
 
 
 def _jsonable(obj: Any) -> Any:
