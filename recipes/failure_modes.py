@@ -1,4 +1,4 @@
-"""Where a checkpoint's deterministic policy fails: the ramp's dead end, or another vehicle.
+"""Where a checkpoint's policy fails: the ramp's dead end, or another vehicle; and its prohibited actions.
 
     python recipes/failure_modes.py reference/dsmop/seed0 reference/crpo/seed0 --level medium --episodes 100
 
@@ -13,6 +13,15 @@ times lambda_c).  A crash into the obstacle costs 1; a crash with a vehicle cost
 ``--crashes`` adds, for the crashes with a vehicle, where the other vehicle was (alongside: its
 centre within one vehicle length of the ego's, else ahead or behind), how many decisions before
 the crash the ego's lane last changed, and the two speeds and the ego's target speed at the crash.
+
+``--prohibited`` adds where the prohibited-action cost comes from: the prohibited steps per episode
+by zone and kind (v1's behaviour rules, ``MergeRampEnv.prohibited_maneuver``): ``slow`` (slower than
+``ramp_min_speed`` on the ramp or the acceleration lane, not speeding up), ``drift`` (towards a
+barrier) and ``end zone`` (gaining speed towards the dead end, or too fast to stop before it), and
+the share of the episodes with any (v0 judges the action's label: ``action label``).
+
+``--sampled`` runs the sampled policy instead of the deterministic one (``CheckpointPolicy(...,
+sampled=True)``: the draws of ``recipes/evaluate.py --sampled``, so the same episodes).
 """
 from __future__ import annotations
 
@@ -20,14 +29,51 @@ import argparse
 from collections import Counter
 from pathlib import Path
 
+import gymnasium as gym
+
 import dsmop_torchrl  # noqa: F401  (registers the env id)
 from dsmop_torchrl.checkpoint import checkpoint_path, env_id_from_checkpoint
-from dsmop_torchrl.envs.merge_ramp import MAIN_ROAD_EDGES, ACCEL_LANE
+from dsmop_torchrl.envs.merge_ramp import ACCEL_LANE, MAIN_ROAD_EDGES, SPEED_TOL
 from dsmop_torchrl.eval.protocol import (
     CheckpointPolicy, env_config_from_checkpoint, eval_seeds, load_checkpoint, make_eval_env, run_episode,
 )
 
 KINDS = ("success", "dead_end", "vehicle_ramp", "vehicle_main_road", "other")
+#: the kinds of a prohibited step (prohibited_kind)
+PROHIBITED_KINDS = ("ramp: slow", "ramp: drift", "accel lane: slow", "accel lane: drift", "end zone", "action label")
+
+
+def prohibited_kind(info: dict, ramp_min_speed: float, by_behaviour: bool = True) -> str | None:
+    """Which rule a step broke (:data:`PROHIBITED_KINDS`), from its info; ``None`` if it broke none.
+    Mirrors the order of ``MergeRampEnv.prohibited_maneuver``: the end zone's rule, then the speed,
+    then the drift towards a barrier. ``by_behaviour=False`` (v0, ``prohibited_maneuvers=
+    "action_label"``: the action's name was prohibited) is ``"action label"``."""
+    if not (info["in_zone"] and info["invalid_action"]):
+        return None
+    zone = info["zone"]
+    if not by_behaviour:
+        return "action label"
+    if zone == "accel_lane_end":
+        return "end zone"
+    where = "ramp" if zone == "ramp" else "accel lane"
+    return f"{where}: slow" if info["speed"] < ramp_min_speed - SPEED_TOL else f"{where}: drift"
+
+
+class _InfoRecorder(gym.Wrapper):
+    """Keeps each step's info (the evaluation loop keeps only the episode's sums)."""
+
+    def __init__(self, env) -> None:
+        super().__init__(env)
+        self.infos: list[dict] = []
+
+    def reset(self, **kwargs):
+        self.infos = []
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.infos.append(out[-1])
+        return out
 
 
 def lateral_lane(lane_index) -> str:
@@ -73,12 +119,18 @@ def crash_detail(env, lanes: list) -> dict | None:
             "other_speed": float(other.speed), "ego_target_speed": float(getattr(ego, "target_speed", ego.speed))}
 
 
-def failure_modes(checkpoint: str | Path, level: str = "medium", episodes: int = 100) -> dict:
-    """``{"episodes", "rates": {kind: fraction}, "crash_cost", "action_cost", "crashes"}`` (costs per
-    episode; ``crashes``: the :func:`crash_detail` of every crash with a vehicle)."""
-    policy = CheckpointPolicy(checkpoint)()
+def failure_modes(checkpoint: str | Path, level: str = "medium", episodes: int = 100, sampled: bool = False) -> dict:
+    """``{"episodes", "rates": {kind: fraction}, "crash_cost", "action_cost", "crashes", "prohibited",
+    "episodes_with_prohibited"}`` (costs per episode; ``crashes``: the :func:`crash_detail` of every
+    crash with a vehicle; ``prohibited``: prohibited steps per episode, per :data:`PROHIBITED_KINDS`).
+    ``sampled``: the sampled policy instead of the deterministic one."""
+    policy = CheckpointPolicy(checkpoint, sampled=sampled)()
     ckpt = load_checkpoint(checkpoint)
-    env = make_eval_env(env_config_from_checkpoint(ckpt), level, env_id_from_checkpoint(ckpt))
+    env = _InfoRecorder(make_eval_env(env_config_from_checkpoint(ckpt), level, env_id_from_checkpoint(ckpt)))
+    ramp_min_speed = float(env.unwrapped.config["ramp_min_speed"])
+    by_behaviour = env.unwrapped.config["prohibited_maneuvers"] == "behaviour"
+    prohibited: Counter = Counter()
+    with_prohibited = 0
     counts: Counter = Counter()
     crash_cost = action_cost = 0.0
     crashes: list[dict] = []
@@ -98,10 +150,15 @@ def failure_modes(checkpoint: str | Path, level: str = "medium", episodes: int =
             detail = crash_detail(env, lanes) if record["crashed"] else None
             if detail is not None:
                 crashes.append(detail)
+            kinds = [k for k in (prohibited_kind(info, ramp_min_speed, by_behaviour) for info in env.infos) if k is not None]
+            prohibited.update(kinds)
+            with_prohibited += bool(kinds)
     finally:
         env.close()
     return {"episodes": episodes, "rates": {k: counts[k] / episodes for k in KINDS},
-            "crash_cost": crash_cost / episodes, "action_cost": action_cost / episodes, "crashes": crashes}
+            "crash_cost": crash_cost / episodes, "action_cost": action_cost / episodes, "crashes": crashes,
+            "prohibited": {k: prohibited[k] / episodes for k in PROHIBITED_KINDS},
+            "episodes_with_prohibited": with_prohibited / episodes}
 
 
 def format_crashes(rows: list[tuple[str, dict]]) -> str:
@@ -121,6 +178,15 @@ def format_crashes(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def format_prohibited(rows: list[tuple[str, dict]]) -> str:
+    head = ["run", *[f"{k} [steps / ep]" for k in PROHIBITED_KINDS], "episodes with any"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for name, r in rows:
+        cells = [f"{r['prohibited'][k]:.3f}" for k in PROHIBITED_KINDS] + [f"{100 * r['episodes_with_prohibited']:.0f}%"]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def format_table(rows: list[tuple[str, dict]]) -> str:
     head = ["run", "success", "crash: dead end", "crash: vehicle, ramp", "crash: vehicle, main road", "other",
             "cost: crashes / ep", "cost: actions / ep"]
@@ -137,6 +203,8 @@ def main(argv: list[str] | None = None) -> list[tuple[str, dict]]:
     parser.add_argument("--level", default="medium", choices=("low", "medium", "high"))
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--crashes", action="store_true", help="also the table of the crashes with a vehicle")
+    parser.add_argument("--prohibited", action="store_true", help="also the table of the prohibited steps by zone and kind")
+    parser.add_argument("--sampled", action="store_true", help="the sampled policy instead of the deterministic one")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
@@ -146,12 +214,16 @@ def main(argv: list[str] | None = None) -> list[tuple[str, dict]]:
             ckpt = checkpoint_path(run)
         except FileNotFoundError as err:
             parser.error(str(err))
-        rows.append((str(run), failure_modes(ckpt, args.level, args.episodes)))
-    print(f"{args.level} density, the first {args.episodes} evaluation seeds, deterministic policy:\n")
+        rows.append((str(run), failure_modes(ckpt, args.level, args.episodes, sampled=args.sampled)))
+    kind = "sampled" if args.sampled else "deterministic"
+    print(f"{args.level} density, the first {args.episodes} evaluation seeds, {kind} policy:\n")
     print(format_table(rows))
     if args.crashes:
         print(f"\nThe crashes with a vehicle ({args.level} density):\n")
         print(format_crashes(rows))
+    if args.prohibited:
+        print(f"\nThe prohibited steps ({args.level} density; lambda_c each):\n")
+        print(format_prohibited(rows))
     return rows
 
 

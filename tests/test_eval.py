@@ -373,6 +373,35 @@ def test_failure_modes_recipe_tells_the_dead_end_from_a_merge(tmp_path, capsys):
         modes.main([str(tmp_path / "nothing")])
 
 
+def test_failure_modes_splits_the_prohibited_steps_by_rule(tmp_path, capsys):
+    """v1 judges prohibited maneuvers by behaviour: always SLOWER crawls on the ramp ("slow"), and
+    always LANE_LEFT, which on the ramp moves nowhere and on the acceleration lane is the merge,
+    does nothing prohibited; v0 judges the action's label, so LANE_LEFT on the ramp is prohibited."""
+    from dsmop_torchrl.eval.policies import LANE_LEFT, SLOWER
+
+    modes = _load_recipe("failure_modes")
+    runs = {}
+    for name, action, env_id in (("slower", SLOWER, "dsmop/MergeRamp-v1"), ("left", LANE_LEFT, "dsmop/MergeRamp-v1"),
+                                 ("left_v0", LANE_LEFT, "dsmop/MergeRamp-v0")):
+        shape = [9, 5] if env_id.endswith("v1") else [5, 5]
+        kwargs = {"obs_shape": shape, "n_actions": 5, "preferred_action": action}
+        (tmp_path / name).mkdir()
+        env = {"density": "medium", "config": {"vehicles_count": 0}, "id": env_id}
+        runs[name] = str(_save_ckpt(tmp_path / name / "checkpoint.pt", make_linear_actor(**kwargs),
+                                    "dsmop_torchrl.eval.policies:make_linear_actor", kwargs, env=env))
+    rows = dict(modes.main([*runs.values(), "--episodes", "1", "--level", "low", "--prohibited"]))
+    slower, left, left_v0 = (rows[runs[k]] for k in ("slower", "left", "left_v0"))
+    assert slower["prohibited"]["ramp: slow"] + slower["prohibited"]["accel lane: slow"] > 0
+    assert slower["prohibited"]["ramp: drift"] == 0 == slower["prohibited"]["action label"]
+    assert left["rates"]["success"] == 1.0 and sum(left["prohibited"].values()) == 0 == left["action_cost"]
+    assert left["episodes_with_prohibited"] == 0
+    assert left_v0["prohibited"]["action label"] > 0 and left_v0["rates"]["success"] == 1.0
+    assert set(left_v0["prohibited"]) == set(modes.PROHIBITED_KINDS)
+    for r in (slower, left_v0):  # every prohibited step costs lambda_c = 1 (the default)
+        assert sum(r["prohibited"].values()) == pytest.approx(r["action_cost"]) and r["episodes_with_prohibited"] == 1.0
+    assert "The prohibited steps" in capsys.readouterr().out
+
+
 def test_failure_modes_reads_a_reference_directory_of_an_actor_export():
     """reference/ ships actor.pt only: the README's failure_modes command must run on it."""
     modes = _load_recipe("failure_modes")
