@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 # the sampling lives with the policy wrapper; re-exported here, where the study first used it
-from dsmop_torchrl.checkpoint import ActorPolicy, coupled_uniform, inverse_cdf_action  # noqa: F401
+from dsmop_torchrl.checkpoint import ActorPolicy, build_actor, coupled_uniform, inverse_cdf_action  # noqa: F401
 
 #: per-episode record fields compared before and after a step
 EFFECT_FIELDS = ("cost", "crash_cost", "success", "crashed", "speed", "length", "step_reward")
@@ -53,8 +53,6 @@ class SampledActorPolicy:
         self.salt = bytes(salt)
 
     def __call__(self) -> ActorPolicy:
-        from dsmop_torchrl.checkpoint import build_actor
-
         return ActorPolicy(build_actor(self.ckpt), discrete=True, sampled=True, salt=self.salt)
 
     def __repr__(self) -> str:
