@@ -567,7 +567,8 @@ __all__ = [
     "ACTOR_FORMAT", "ACTOR_NAME", "CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "FORMATS", "LEGACY_ENV_ID", "LEGACY_FORMAT",
     "REQUIRED_CHECKPOINT_KEYS", "REWARD_ENV_KEYS", "ActorPolicy", "CheckpointError", "CheckpointPolicy",
     "actor_export", "build_actor", "checkpoint_is_discrete", "checkpoint_path", "coupled_uniform",
-    "env_config_from_checkpoint", "env_id_from_checkpoint", "inverse_cdf_action", "export_actor", "load_checkpoint", "payload_sha256", "plain_actor_kwargs",
+    "env_config_from_checkpoint", "env_id_from_checkpoint", "export_actor", "inverse_cdf_action", "load_checkpoint",
+    "payload_sha256", "plain_actor_kwargs",
     "policy_from_checkpoint", "resolve_callable", "rng_state", "save_checkpoint", "save_run_checkpoint",
     "set_rng_state", "validate_checkpoint",
 ]

@@ -11,7 +11,7 @@
 deterministic one: each action is drawn from the actor's probabilities at a uniform that is a hash of
 the observation (``dsmop_torchrl.checkpoint.coupled_uniform``; ``--salt`` varies it), so the same
 seeds give the same episodes on any worker. Discrete actors only. results.json records
-``protocol.deterministic: false``; ``--aggregate`` refuses to mix the two kinds. It is not the
+``protocol.deterministic: false`` (so ``--out`` is required); ``--aggregate`` refuses to mix the two kinds. It is not the
 Table I protocol: it measures how much of a method's gap is its argmax.
 
 ``--expert`` evaluates the privileged gap-acceptance expert (``dsmop_torchrl.eval.expert``, no
@@ -94,6 +94,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--sampled and --salt go with a checkpoint")
     if args.salt and not args.sampled:
         parser.error("--salt goes with --sampled")
+    if args.sampled and args.out is None:
+        parser.error("--sampled needs --out (a run directory's results.json is the deterministic protocol's)")
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     return args

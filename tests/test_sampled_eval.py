@@ -125,6 +125,9 @@ def test_evaluate_recipe_sampled(tmp_path, capsys):
         recipe.main(["--aggregate", str(tmp_path / "s" / "results.json"), str(tmp_path / "d" / "results.json"),
                      "--out", str(tmp_path / "agg")])
     assert "mix deterministic and sampled" in capsys.readouterr().err
-    for bad in (["--salt", "x"], ["--aggregate", str(tmp_path / "s" / "results.json"), "--sampled"]):
+    for bad in ([str(path), "--salt", "x", "--out", str(tmp_path / "x")],  # --salt without --sampled
+                ["--aggregate", str(tmp_path / "s" / "results.json"), "--sampled", "--out", str(tmp_path / "x")],
+                [str(path), "--sampled"]):  # no --out: a run directory's results.json is the protocol's
         with pytest.raises(SystemExit):
-            recipe.main(([str(path)] if bad[0] == "--salt" else []) + bad + ["--out", str(tmp_path / "x")])
+            recipe.main(bad)
+    assert not (tmp_path / "x").exists() and not (tmp_path / "results.json").exists()
