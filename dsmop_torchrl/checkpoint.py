@@ -509,13 +509,12 @@ class ActorPolicy:
         from tensordict import TensorDict
         from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+        td = TensorDict({self.obs_key: torch.as_tensor(np.asarray(obs), dtype=torch.float32)}, batch_size=[])
         if self.sampled:
             with torch.no_grad():
-                td = TensorDict({self.obs_key: torch.as_tensor(np.asarray(obs), dtype=torch.float32)}, batch_size=[])
                 probs = self.actor.get_dist(td).probs.reshape(-1).double().numpy()
             return inverse_cdf_action(probs, coupled_uniform(obs, self.salt))
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            td = TensorDict({self.obs_key: torch.as_tensor(np.asarray(obs), dtype=torch.float32)}, batch_size=[])
             action = self.actor(td).get("action")
         if self.discrete:
             flat = action.reshape(-1)
