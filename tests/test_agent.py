@@ -112,6 +112,8 @@ def test_update_on_a_fixed_batch_reproduces_the_pre_agent_recipe(case):
         # sample space (cg_space="auto"): the same step within the tolerance, but its Fisher-product
         # counts are that path's (one product, the step's scale), not the recorded parameter space's.
         sample_space = bool(row.pop("policy/cg_sample_space"))
+        # logged since 2026-12-18: the accepted steps of the batch (updater.policy_steps, default 1)
+        assert row.pop("policy/policy_steps") == float(row["policy/accepted"]), (case, epoch)
         assert set(row) == set(ref), (epoch, set(row) ^ set(ref))
         for key, value in ref.items():
             if sample_space and key in ("policy/num_fvp", "policy/num_fvp_calls"):

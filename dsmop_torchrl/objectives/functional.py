@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import Callable, NamedTuple
+import numbers
+from typing import Callable, NamedTuple, Sequence
 
 import torch
 from torch import Tensor
@@ -775,9 +776,9 @@ class LineSearchResult(NamedTuple):
 
 
 def backtracking_line_search(
-    evaluate: Callable[[Tensor], tuple[Tensor | float, Tensor | float]],
+    evaluate: Callable[[Tensor], tuple[Tensor | float, Tensor | float | Sequence[Tensor | float]]],
     full_step: Tensor,
-    max_kl: float,
+    max_kl: float | Sequence[float],
     *,
     expected_improvement: float | None = None,
     accept_ratio: float = 0.0,
@@ -792,18 +793,30 @@ def backtracking_line_search(
     ``expected_improvement`` (the linear model at the full step) is given,
     ``improvement >= accept_ratio * fraction * expected_improvement``. The search stops at the first
     accepted fraction, so the last ``evaluate`` call is the accepted point.
+
+    Several KL bounds (e.g. the step's and one against an older policy): ``max_kl`` a sequence and
+    ``evaluate`` returning as many KLs, each within its bound to accept; ``LineSearchResult.kl`` is
+    the first.
     """
     if not 0 < decay < 1:
         raise ValueError(f"decay must be in (0, 1), got {decay}")
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    bounds = (float(max_kl),) if isinstance(max_kl, numbers.Real) else tuple(float(b) for b in max_kl)
     improvement = kl = float("nan")
     fraction = 1.0
     for k in range(max_steps):
-        improvement, kl = (float(x) for x in evaluate(fraction * full_step))
-        finite = math.isfinite(improvement) and math.isfinite(kl)
+        improvement, kls = evaluate(fraction * full_step)
+        improvement = float(improvement)
+        several = isinstance(kls, (tuple, list)) or (isinstance(kls, Tensor) and kls.ndim == 1)
+        kls = tuple(float(x) for x in kls) if several else (float(kls),)
+        if len(kls) != len(bounds):
+            raise ValueError(f"evaluate returned {len(kls)} KLs for {len(bounds)} bounds max_kl={max_kl}")
+        kl = kls[0]
+        finite = math.isfinite(improvement) and all(math.isfinite(x) for x in kls)
+        within = all(x <= b for x, b in zip(kls, bounds))
         enough = expected_improvement is None or improvement >= accept_ratio * fraction * expected_improvement
-        if finite and kl <= max_kl and improvement > 0 and enough:
+        if finite and within and improvement > 0 and enough:
             return LineSearchResult(True, fraction, improvement, kl, k + 1)
         fraction *= decay
     return LineSearchResult(False, 0.0, improvement, kl, max_steps)

@@ -84,6 +84,10 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         entropy_coef: ``beta >= 0``, the weight of the mean policy entropy added to every objective
             of both branches (above); 0 (the paper) by default. Needs a distribution with
             ``entropy()`` (Categorical, OneHotCategorical, Normal, IndependentNormal; not TanhNormal).
+        policy_steps, max_total_kl: up to ``policy_steps`` steps of the same branch per batch, the mean
+            KL from the batch's policy bounded by ``max_total_kl`` (``None``: ``policy_steps`` times the
+            branch's step bound); see :class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`.
+            1 (the paper: one step per batch) by default.
 
     The ``m`` solves of ``M`` run together (:func:`~dsmop_torchrl.objectives.functional.batched_conjugate_gradient`):
     one Fisher product on the ``[m, n]`` block of the rows still running per CG iteration, each row
@@ -103,7 +107,9 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
     ``grad_cosine`` ``[m, m]``, ``grad_cosine_cost`` ``[k, m]``, ``cg_residual`` (largest),
     ``cg_iterations`` (total over the solves), ``num_fvp`` (vectors multiplied by the Fisher: ``m x
     cg_iters + 1`` here), ``num_fvp_calls`` (product evaluations: ``cg_iters + 1``),
-    ``fisher_closed_form``, ``cg_sample_space``, ``line_search_steps``, ``accepted``, ``skip_reason``, ``entropy`` (mean
+    ``fisher_closed_form``, ``cg_sample_space``, ``line_search_steps``, ``accepted``, ``skip_reason``,
+    ``policy_steps`` (accepted steps; with ``policy_steps > 1`` the base class says which entries are
+    the first step's and which add up), ``entropy`` (mean
     policy entropy on the batch before the step, nats; nan where the distribution has no
     ``entropy()``) and ``entropy_improvement`` (its change at the applied step; measured only when
     ``entropy_coef > 0``, else 0).
@@ -186,10 +192,15 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         return {**super().state_dict(), "num_rectified": self.num_rectified}
 
     def update(self, batch: TensorDictBase, rectify: int | None = None) -> TensorDict:
-        """One DSR-MOPO policy step: NCR-PG if ``rectify is None``, else rectify ``cost_heads[rectify]``."""
-        m, k = len(self.objective_heads), len(self.cost_heads)
+        """One DSR-MOPO policy update (``policy_steps`` steps of one branch): NCR-PG if ``rectify is None``,
+        else rectify ``cost_heads[rectify]``."""
+        k = len(self.cost_heads)
         if rectify is not None and not 0 <= int(rectify) < k:
             raise ValueError(f"rectify must be None or an index into cost_heads {self.cost_heads}, got {rectify}")
+        return self._repeated(lambda: self._update_once(batch, rectify))
+
+    def _update_once(self, batch: TensorDictBase, rectify: int | None) -> TensorDict:
+        m, k = len(self.objective_heads), len(self.cost_heads)
         out = self._base_diagnostics(m + k)
         out.update(
             {
@@ -282,7 +293,7 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
             entropy = _per_sample(dist.entropy(), ctx.num_samples).mean().reshape(1).to(ratio.dtype)
             surrogate = torch.cat([(ratio * ctx.advantage).mean(0), entropy])
             raw = torch.cat([(ratio * ctx.raw_advantage).mean(0), entropy])
-            return surrogate, raw, self._mean_kl(ctx, dist)
+            return surrogate, raw, self._bounded_kls(ctx, dist)
 
     def _ncr_step(self, ctx, objective_grads: torch.Tensor, head_weights: torch.Tensor, out: dict,
                   cost_grads: torch.Tensor) -> None:

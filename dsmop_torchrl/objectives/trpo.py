@@ -187,6 +187,20 @@ class TrustRegionUpdaterBase:
     actors and several solves (NCR-PG's ``m``), not the recipes' 64-64 actor. ``"parameter"`` and
     ``"sample"`` force one (``"sample"`` still needs the closed form). The diagnostic
     ``cg_sample_space`` says which ran.
+
+    Several steps per batch (``policy_steps = P > 1``; a deviation from Eq. 3-10, which take one):
+    ``update`` takes up to ``P`` steps on the same batch, each computed afresh at the last accepted
+    parameters (surrogates, gradients and Fisher there; the ratios stay against the batch's behaviour
+    log-probabilities, so the surrogate is the importance-weighted one) and each with its own line
+    search under its own bound. From the second step on the line search also bounds the mean KL from
+    the batch's policy (the distribution before the first step) by ``max_total_kl`` (``None``: ``P``
+    times the step's bound), and the first step is bounded by the smaller of the two. The update stops
+    at the first step the line search refuses. Its diagnostics are the first step's, except the sums
+    over the steps (``policy_steps`` the accepted ones, the improvements, which add up to the change
+    from the batch's policy, the step sizes, CG and Fisher counts, line-search evaluations), the
+    largest ``cg_residual``, ``accepted`` (any step) and ``kl``, the mean KL from the batch's policy to
+    the final one. ``num_calls`` and ``num_accepted`` count steps. ``P = 1`` is the one-step update,
+    bit for bit.
     """
 
     _KL_SAMPLES = 16  # actions per state for the Monte Carlo KL of distributions without closed form
@@ -225,6 +239,8 @@ class TrustRegionUpdaterBase:
         normalize_advantage: bool = True,
         closed_form: bool = True,
         cg_space: str = "auto",
+        policy_steps: int = 1,
+        max_total_kl: float | None = None,
     ):
         if not hasattr(actor, "get_dist"):
             raise TypeError(
@@ -244,6 +260,10 @@ class TrustRegionUpdaterBase:
             raise ValueError(f"fisher must be 'score' (Eq. 5) or 'kl' (KL Hessian), got {fisher!r}")
         if cg_space not in self._CG_SPACES:
             raise ValueError(f"cg_space must be one of {self._CG_SPACES}, got {cg_space!r}")
+        if not (isinstance(policy_steps, numbers.Integral) and not isinstance(policy_steps, bool) and policy_steps >= 1):
+            raise ValueError(f"policy_steps must be an integer >= 1, got {policy_steps!r}")
+        if max_total_kl is not None and not (_is_real(max_total_kl) and 0 < max_total_kl < math.inf):
+            raise ValueError(f"max_total_kl must be None or a finite number > 0, got {max_total_kl!r}")
         if line_search_steps < 1 or not 0 < line_search_decay < 1:
             raise ValueError(
                 f"need line_search_steps >= 1 and 0 < line_search_decay < 1, "
@@ -259,6 +279,9 @@ class TrustRegionUpdaterBase:
         self.line_search_decay = float(line_search_decay)
         self.accept_ratio = float(accept_ratio)
         self.normalize_advantage = bool(normalize_advantage)
+        self.policy_steps = int(policy_steps)
+        self.max_total_kl = None if max_total_kl is None else float(max_total_kl)
+        self._anchor = self._last_ctx = None  # the batch's first step's context, while policy_steps > 1 run
         self._dist_of = _DistributionOf(actor)
         named = [(name, p) for name, p in self._dist_of.named_parameters() if p.requires_grad]
         if not named:
@@ -355,6 +378,7 @@ class TrustRegionUpdaterBase:
             raise KeyError(f"batch lacks the actor's in_keys {missing}")
         ctx = _BatchContext()
         ctx.num_samples = num_samples
+        ctx.anchor = self._anchor  # after a batch's first step: its context (the batch's policy), for the KL bound
         ctx.td_in = batch.select(*self.actor.in_keys).detach()  # the graph starts at the actor's parameters
         ctx.action = self._read(batch, self.tensor_keys.action, "action")
         stored_log_prob = self._read(batch, self.tensor_keys.sample_log_prob, "sample_log_prob").detach()
@@ -507,30 +531,40 @@ class TrustRegionUpdaterBase:
         log_ratio = _per_sample(dist.log_prob(ctx.kl_actions), ctx.num_samples, 1) - ctx.kl_old_log_prob
         return (torch.expm1(log_ratio) - log_ratio).mean()
 
+    def _bounded_kls(self, ctx: _BatchContext, dist: torch.distributions.Distribution) -> Tensor:
+        """What the line search bounds at ``dist``: the step's mean KL ``[]``; after a batch's first step,
+        ``[2]``: that and the mean KL from the batch's policy (``policy_steps > 1``)."""
+        kl = self._mean_kl(ctx, dist)
+        if ctx.anchor is None:
+            return kl
+        return torch.stack([kl, self._mean_kl(ctx.anchor, dist)])
+
     def _evaluate(self, ctx: _BatchContext, step: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(scaled surrogates [h], raw surrogates [h], mean KL)`` at ``w + step``."""
+        """``(scaled surrogates [h], raw surrogates [h], KLs)`` at ``w + step`` (:meth:`_bounded_kls`)."""
         with torch.no_grad():
             dist = self._distribution(ctx.flat0 + step, ctx.td_in)
             log_prob = _per_sample(dist.log_prob(ctx.action), ctx.num_samples)
             ratio = torch.exp(log_prob - ctx.behaviour_log_prob)[:, None]
-            return (ratio * ctx.advantage).mean(0), (ratio * ctx.raw_advantage).mean(0), self._mean_kl(ctx, dist)
+            return (ratio * ctx.advantage).mean(0), (ratio * ctx.raw_advantage).mean(0), self._bounded_kls(ctx, dist)
 
     def _search_and_apply(
         self, ctx: _BatchContext, full_step: Tensor, head_weights: Tensor, expected: float, out: dict,
         max_kl: float | None = None,
     ) -> None:
         """Line search on ``head_weights . (f(w + s) - f(w))`` under ``KL <= max_kl`` (default
-        ``eps0``); writes ``w + s`` if accepted."""
+        ``eps0``) and the bound from the batch's policy (:meth:`_total_kl_bound`); writes ``w + s`` if accepted."""
 
         def evaluate(step: Tensor) -> tuple[Tensor, Tensor]:
-            surrogate, raw, kl = self._evaluate(ctx, step)
+            surrogate, raw, kls = self._evaluate(ctx, step)
             ctx.last_surrogate = (surrogate, raw)
-            return head_weights @ (surrogate - ctx.surrogate0), kl
+            return head_weights @ (surrogate - ctx.surrogate0), kls
 
+        step_bound = self.max_kl if max_kl is None else max_kl
+        total_bound = self._total_kl_bound(step_bound)
         result = backtracking_line_search(
             evaluate,
             full_step,
-            self.max_kl if max_kl is None else max_kl,
+            min(step_bound, total_bound) if ctx.anchor is None else (step_bound, total_bound),
             expected_improvement=expected,
             accept_ratio=self.accept_ratio,
             decay=self.line_search_decay,
@@ -546,6 +580,57 @@ class TrustRegionUpdaterBase:
         out["step_size"] = out["step_size"] * result.step_fraction
         out["target_improvement"] = result.improvement
         out["head_improvement"] = ctx.last_surrogate[1] - ctx.raw_surrogate0
+
+    def _total_kl_bound(self, step_bound: float) -> float:
+        """The bound on the mean KL from the batch's policy: ``max_total_kl``, else ``policy_steps`` step bounds."""
+        return self.policy_steps * step_bound if self.max_total_kl is None else self.max_total_kl
+
+    # ------------------------------------------------------------------ several steps per batch
+    def _repeated(self, one_step) -> TensorDict:
+        """Runs ``one_step()`` (one update on the batch at the current parameters) ``policy_steps`` times,
+        stopping at the first step not accepted, and combines their diagnostics (:meth:`_combine`).
+
+        Every step after the first re-linearises at the last accepted point: the surrogates keep their
+        importance ratios against the batch's behaviour log-probabilities, and the line search bounds
+        the KL from the batch's policy too (the first step's distribution, :meth:`_total_kl_bound`).
+        """
+        if self.policy_steps == 1:
+            return one_step()
+        steps = []
+        try:
+            for _ in range(self.policy_steps):
+                steps.append(one_step())
+                if self._anchor is None:
+                    self._anchor = self._last_ctx
+                if not bool(steps[-1]["accepted"]) or self._anchor is None:
+                    break
+            anchor = self._anchor
+            total_kl = 0.0
+            if anchor is not None and bool(steps[0]["accepted"]):
+                with torch.no_grad():
+                    total_kl = float(self._mean_kl(anchor, self._distribution(self._flat_params(), anchor.td_in)))
+        finally:
+            self._anchor = self._last_ctx = None
+        return self._combine(steps, total_kl)
+
+    #: diagnostics that add up over a batch's steps (the improvements telescope: each step starts where
+    #: the last one ended, on the same ratio-weighted surrogates)
+    _SUMMED = ("step_size", "expected_improvement", "target_improvement", "head_improvement", "objective_improvement",
+               "cost_improvement", "entropy_improvement", "cg_iterations", "num_fvp", "num_fvp_calls",
+               "line_search_steps", "policy_steps")
+
+    def _combine(self, steps: list[TensorDict], total_kl: float) -> TensorDict:
+        """One batch's diagnostics from its steps: the first step's (lambda, gradients, entropy before the
+        update, skip_reason), the sums of :attr:`_SUMMED`, the largest ``cg_residual``, ``accepted`` if
+        any step was, and ``kl`` the mean KL from the batch's policy to the final one."""
+        out = steps[0].clone()
+        for key in self._SUMMED:
+            if key in out.keys():
+                out[key] = torch.stack([s[key] for s in steps]).sum(0)
+        out["cg_residual"] = torch.stack([s["cg_residual"] for s in steps]).max()
+        out["accepted"] = torch.tensor(any(bool(s["accepted"]) for s in steps))
+        out["kl"] = torch.as_tensor(total_kl, dtype=steps[0]["kl"].dtype)
+        return out
 
     def _sample_space_solver(self, ctx: _BatchContext, num_rhs: int, psi1: float = 1.0, psi2: float = 0.0, out=None):
         """``rhs -> BatchedCGResult`` for ``(psi1 F + psi2 I) X = rhs`` in sample space, or ``None``
@@ -610,6 +695,7 @@ class TrustRegionUpdaterBase:
             "line_search_steps": 0,
             "accepted": False,
             "skip_reason": int(SkipReason.OK),
+            "policy_steps": 0,
         }
 
     def _finish(self, out: dict, ctx: _BatchContext | None, skip: _Skip | None) -> TensorDict:
@@ -621,6 +707,8 @@ class TrustRegionUpdaterBase:
             out["head_improvement"] = torch.zeros_like(torch.as_tensor(out["head_improvement"]))
         else:
             self.num_accepted += 1
+            out["policy_steps"] = 1
+        self._last_ctx = ctx
         if ctx is not None:
             out["num_fvp"] = ctx.num_fvp
             out["num_fvp_calls"] = ctx.num_fvp_calls
@@ -652,13 +740,15 @@ class NaturalGradientUpdater(TrustRegionUpdaterBase):
             (see :class:`TrustRegionUpdaterBase`); ``False`` forces autograd products.
         cg_space: ``"auto"`` (default), ``"parameter"`` or ``"sample"``: where CG runs with the closed
             form (see :class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`); the same iterates.
+        policy_steps, max_total_kl: steps per batch and their KL bound from the batch's policy (see
+            :class:`TrustRegionUpdaterBase`); 1 and ``None`` by default.
 
     ``update(batch)`` returns a TensorDict of diagnostics: ``kl``, ``step_size`` (``beta`` times the
     accepted fraction), ``expected_improvement``, ``target_improvement`` (sign-adjusted, scaled-advantage
     units), ``head_improvement`` ``[1]`` (raw change of ``E[ratio * A]``), ``grad_norm``,
     ``cg_residual``, ``cg_iterations``, ``num_fvp`` (vectors multiplied by the Fisher),
     ``num_fvp_calls`` (product evaluations), ``fisher_closed_form``, ``cg_sample_space``,
-    ``line_search_steps``, ``accepted``, ``skip_reason`` (:class:`SkipReason`).
+    ``line_search_steps``, ``accepted``, ``skip_reason`` (:class:`SkipReason`), ``policy_steps`` (accepted steps).
 
     Example:
         >>> import torch
@@ -692,7 +782,10 @@ class NaturalGradientUpdater(TrustRegionUpdaterBase):
         self.maximize = bool(maximize)
 
     def update(self, batch: TensorDictBase) -> TensorDict:
-        """One NPG/TRPO step on ``batch``; the actor changes only if the step is accepted."""
+        """One NPG/TRPO update on ``batch`` (``policy_steps`` steps); the actor changes only if a step is accepted."""
+        return self._repeated(lambda: self._update_once(batch))
+
+    def _update_once(self, batch: TensorDictBase) -> TensorDict:
         out = self._base_diagnostics(1)
         out["grad_norm"] = 0.0
         ctx = skip = None

@@ -167,6 +167,8 @@ RANGES: dict[str, Range] = {
     "updater.entropy_coef": _NON_NEGATIVE,
     "updater.rectify_max_kl": _float(0, open_low=True, none_ok=True),
     "updater.cost_objective_xi": _NON_NEGATIVE,
+    "updater.policy_steps": _COUNT,
+    "updater.max_total_kl": _float(0, open_low=True, none_ok=True),
     "trpo.max_kl": _POSITIVE,
     "trpo.cg_iters": _COUNT,
     "trpo.cg_damping": _NON_NEGATIVE,

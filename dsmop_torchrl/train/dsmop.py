@@ -183,7 +183,8 @@ class DSMOPAgent:
                              LatentPredictor(m["latent_dim"], m["action_embed"], hidden=tuple(m["predictor_hidden"])),
                              jepa_coeff=jepa_coef)
         common = dict(max_kl=u["max_kl"], cg_iters=u["cg_iters"], cg_damping=u["cg_damping"], fisher=u["fisher"],
-                      line_search_steps=u["line_search_steps"])
+                      line_search_steps=u["line_search_steps"], policy_steps=u.get("policy_steps", 1),
+                      max_total_kl=u.get("max_total_kl"))  # .get: configs of runs from before 2026-12-18
         if c["algo"] == "dsmop_no_dsrmopo":
             updater = NaturalGradientUpdater(actor, **common)
         else:

@@ -42,6 +42,14 @@ updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq
   cg_damping: 0.1
   fisher: score              # Eq. 5
   line_search_steps: 10
+  # policy steps per batch: 1 (the paper) is one NCR-PG or rectification step per epoch.  > 1 reuses
+  # the batch: each further step of the same branch re-linearises at the last accepted point, with
+  # importance ratios against the behaviour policy, each within its own KL bound, until one is refused
+  # (a deviation when > 1; docs/method_map.md).  Also the ablation w/o DSR-MOPO's natural-gradient step.
+  policy_steps: 1
+  # the bound on the mean KL from the batch's policy to the one after all its steps; null:
+  # policy_steps x the step's bound (max_kl, or rectify_max_kl for a rectification)
+  max_total_kl: null
   # beta: + beta * grad H (mean policy entropy on the batch) in every objective of both branches,
   # NCR-PG (Eq. 6-9) and rectification (Eq. 10).  0: the paper, no entropy term (a deviation when
   # > 0, docs/method_map.md); the shipped run ended at 0.17-0.30 nats of max 1.61.  NCR-PG only:
