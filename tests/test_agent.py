@@ -134,6 +134,19 @@ def test_cost_objective_logs_the_cost_share_of_lambda():
         assert share == pytest.approx(1.0, abs=1e-5)
 
 
+@pytest.mark.parametrize("case", ["dsmop", "dsmop_rectify", "dsmop_no_dsrmopo"])
+def test_policy_steps_reach_the_updater_and_move_the_actor_further(case):
+    """updater.policy_steps: both updaters (NCR-PG with its rectification, and the ablation's natural
+    gradient) take several steps per batch, log how many, and the actor moves further from the batch's
+    policy than with one step (policy/kl: the KL from the batch's policy), within the total bound."""
+    algo, overrides = CASES[case]
+    one = fixed_batch_run(small_config(algo, **overrides), epochs=1)[0]
+    three = fixed_batch_run(small_config(algo, **overrides, **{"updater.policy_steps": 3}), epochs=1)[0]
+    assert one.get("policy/branch") == three.get("policy/branch") and one["policy/policy_steps"] == 1
+    assert three["policy/policy_steps"] >= 2
+    assert one["policy/kl"] < three["policy/kl"] <= 3 * small_config(algo)["updater"]["max_kl"] * (1 + 1e-6)
+
+
 def test_cost_lmbda_gives_the_cost_head_its_own_gae_lambda():
     """critic.cost_lmbda: the cost head's advantage is the GAE at that lambda, the objective heads'
     stay at critic.lmbda; null builds the one-lambda estimator, without a per-head buffer. The
