@@ -32,7 +32,7 @@ from dsmop_torchrl.train.baselines import PPOAgent, SACAgent, TrustRegionAgent, 
 from dsmop_torchrl.train.baselines.common import absorbing_success_utility
 from dsmop_torchrl.train.config import check_run_config, recipe_reference
 from dsmop_torchrl.train.dsmop import episode_horizon
-from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
+from dsmop_torchrl.train.loop import TrainingRun, check_command_line, env_factory, prepare
 
 ALGOS = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")
 UNCONSTRAINED = ("ppo", "sac", "npg")  # crash_penalty=auto -> 1.0 for these, 0.0 for the others
@@ -158,4 +158,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    check_command_line(CONFIG_DIR, "merge_baselines")  # an unknown key: the closest names, before Hydra's own message
     main()

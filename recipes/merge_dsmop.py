@@ -26,7 +26,7 @@ from dsmop_torchrl.modules import make_actor
 from dsmop_torchrl.train import ConfigError
 from dsmop_torchrl.train.config import check_run_config, recipe_reference
 from dsmop_torchrl.train.dsmop import ALGOS, DSMOPAgent
-from dsmop_torchrl.train.loop import TrainingRun, env_factory, prepare
+from dsmop_torchrl.train.loop import TrainingRun, check_command_line, env_factory, prepare
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 BASELINES = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")  # recipes/merge_baselines.py's
@@ -97,4 +97,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    check_command_line(CONFIG_DIR, "merge_dsmop")  # an unknown key: the closest names, before Hydra's own message
     main()

@@ -221,3 +221,40 @@ def test_rectify_max_kl_is_refused_where_nothing_rectifies():
         validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.rectify_max_kl=0.03"])
     validate("merge_dsmop", ["algo=dsmop_no_dsrmopo"])
     validate("merge_dsmop", ["updater.rectify_max_kl=0.03"])
+
+
+@pytest.mark.parametrize("name, overrides, message", [
+    ("merge_dsmop", ["updater.polcy_steps=3"],
+     r"unknown config key 'updater.polcy_steps' \(did you mean 'updater.policy_steps'\?\); valid keys here: .*max_kl"),
+    ("merge_dsmop", ["algo=dsmop_no_jepa", "jepa.cooef=1"], r"'jepa.cooef' \(did you mean 'jepa.coef'\?\)"),
+    ("merge_dsmop", ["updatr.max_kl=0.1"], r"'updatr.max_kl' \(did you mean 'updater'\?\); valid keys at the top"),
+    ("merge_dsmop", ["seed.x=1"], r"'seed.x': 'seed' is a value, not a section"),
+    ("merge_dsmop", ["eval=3"], r"eval=3: Config group override must be a string or a list"),
+    ("merge_baselines", ["algo=ppo", "ppo.lrr=3"], r"'ppo.lrr' \(did you mean 'ppo.lr'\?\)"),
+    ("merge_baselines", ["algo=ppo", "sac.lr=3"], r"unknown config key 'sac.lr'; valid keys at the top"),  # ppo has no sac
+])
+def test_an_unknown_command_line_key_is_named_with_the_closest_valid_ones(name, overrides, message):
+    """check_overrides (the recipes' first step): before Hydra's 'Key ... is not in struct'."""
+    from dsmop_torchrl.train.config import check_overrides
+
+    with pytest.raises(ConfigError, match=message):
+        check_overrides(CONFIG_DIR, name, overrides)
+    check_overrides(CONFIG_DIR, name, ["updater.policy_steps=2" if name == "merge_dsmop" else "ppo.lr=3", "-m", "--cfg"])
+    check_overrides(CONFIG_DIR, name, ["+foo=1"])  # added on purpose: the run's unknown-key check decides
+
+
+def test_a_section_set_to_a_value_is_refused_naming_its_keys():
+    """updater=x replaced the section by a string and crashed with a TypeError in the range checks."""
+    with pytest.raises(ConfigError, match=r"updater is a section of settings \(cg_damping, .*\), got 'x'"):
+        validate("merge_dsmop", ["updater=x"])
+
+
+def test_the_recipe_exits_2_with_the_suggestion(tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "merge_dsmop.py"), "updater.polcy_steps=3",
+                           f"output_dir={tmp_path}/run"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert "error: unknown config key 'updater.polcy_steps' (did you mean 'updater.policy_steps'?)" in proc.stderr
+    assert not (tmp_path / "run").exists()

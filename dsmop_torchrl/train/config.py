@@ -8,8 +8,10 @@ algorithm has its own sections, recipes/config/algo/); a numeric YAML setting mi
 """
 from __future__ import annotations
 
+import difflib
 import math
 import os
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from numbers import Real
@@ -246,11 +248,69 @@ def check_unknown_keys(cfg: Mapping, reference: Mapping, prefix: str = "", open_
         if path in open_keys:
             continue
         if key not in reference:
-            valid = ", ".join(sorted(str(k) for k in reference))
-            raise ConfigError(f"unknown config key {path!r}; valid keys here: {valid}")
+            raise ConfigError(f"unknown config key {path!r}{_did_you_mean(key, reference, prefix)}; "
+                              f"valid keys here: {', '.join(sorted(str(k) for k in reference))}")
         ref = reference[key]
+        if isinstance(ref, Mapping) and ref and not isinstance(value, Mapping):
+            raise ConfigError(f"{path} is a section of settings ({', '.join(sorted(str(k) for k in ref))}), got "
+                              f"{value!r}: set one of them, e.g. {path}.{sorted(str(k) for k in ref)[0]}=...")
         if isinstance(value, Mapping) and isinstance(ref, Mapping):
             check_unknown_keys(value, ref, prefix=f"{path}.", open_keys=open_keys)
+
+
+def _did_you_mean(key, siblings, prefix: str = "") -> str:
+    """`` (did you mean 'x.y'?)`` for the closest sibling key names, or ``""``."""
+    close = difflib.get_close_matches(str(key), [str(k) for k in siblings], n=2, cutoff=0.6)
+    return f" (did you mean {' or '.join(repr(prefix + k) for k in close)}?)" if close else ""
+
+
+def check_overrides(config_dir: str | os.PathLike, config_name: str, overrides: Sequence[str]) -> None:
+    """Refuses a command-line setting the recipe's config does not have, before Hydra does, with the key
+    and the closest valid names (Hydra's own message: ``Key 'x' is not in struct``). A recipe calls it
+    on ``sys.argv[1:]``; it does nothing when the overrides compose (``+key=`` adds a key on purpose, and
+    the run's unknown-key check then decides). Raises ``ConfigError``."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+
+    settings = [o for o in overrides if "=" in o and not o.startswith(("-", "hydra.", "hydra/"))]
+    with initialize_config_dir(config_dir=str(Path(config_dir).resolve()), version_base=None):
+        try:
+            compose(config_name=config_name, overrides=settings)
+            return
+        except (HydraException, ValueError) as err:  # ValueError: e.g. a group set to a number
+            found = re.search(r"full_key: (\S+)|Could not override '([^']+)'", f"{err}\n{err.__cause__}")
+            if found is None:
+                raise ConfigError(f"{_failing_override(compose, config_name, settings)}{str(err).splitlines()[0]}") from None
+            bad = found.group(1) or found.group(2)
+        keep = [o for o in settings if o.split("=", 1)[0].lstrip("+~") != bad]
+        try:
+            base = OmegaConf.to_container(compose(config_name=config_name, overrides=keep), resolve=False)
+        except HydraException:
+            base = None
+    node, prefix = base, ""
+    for part in bad.split("."):  # down to the first name the config lacks
+        if not isinstance(node, Mapping):
+            raise ConfigError(f"unknown config key {bad!r}: {prefix.rstrip('.')!r} is a value, not a section")
+        if part not in node:
+            valid = ", ".join(sorted(str(k) for k in node if k not in ("hydra", "defaults")))
+            raise ConfigError(f"unknown config key {bad!r}{_did_you_mean(part, node, prefix)}; valid keys "
+                              f"{'here' if prefix else 'at the top'}: {valid}")
+        node, prefix = node[part], f"{prefix}{part}."
+    raise ConfigError(f"Hydra cannot apply the setting of {bad!r}")
+
+
+def _failing_override(compose, config_name: str, settings: Sequence[str]) -> str:
+    """``"<override>: "`` for the first setting that fails to compose alone, else ``""`` (the message then
+    names it, or the settings fail only together)."""
+    from hydra.errors import HydraException
+
+    for setting in settings:
+        try:
+            compose(config_name=config_name, overrides=[setting])
+        except (HydraException, ValueError):
+            return f"{setting}: "
+    return ""
 
 
 def check_env_config(env_config: Mapping) -> None:

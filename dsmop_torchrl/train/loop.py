@@ -39,6 +39,7 @@ from dsmop_torchrl.train.config import (
     ConfigError,
     auto_slot_steps,
     carries_episodes,
+    check_overrides,
     resolve_envs_per_worker,
     resolve_threads,
     resolve_workers,
@@ -49,6 +50,20 @@ from dsmop_torchrl.train.run_logger import RunLogger
 
 ACTOR_BUILDER = "dsmop_torchrl.modules:make_actor"
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def check_command_line(config_dir: str | os.PathLike, config_name: str, argv: list[str] | None = None) -> None:
+    """A recipe's first step: an unknown setting on the command line (``argv``, default ``sys.argv[1:]``)
+    exits with status 2 and the key, the closest valid names and the valid keys beside it, before Hydra
+    starts (:func:`~dsmop_torchrl.train.config.check_overrides`). A multirun (``-m``) is left to Hydra."""
+    argv = sys.argv[1:] if argv is None else argv
+    if "-m" in argv or "--multirun" in argv:
+        return
+    try:
+        check_overrides(config_dir, config_name, argv)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
 
 
 def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tuple[dict, Path, dict | None]:
