@@ -230,6 +230,7 @@ def test_rectify_max_kl_is_refused_where_nothing_rectifies():
     ("merge_dsmop", ["updatr.max_kl=0.1"], r"'updatr.max_kl' \(did you mean 'updater'\?\); valid keys at the top"),
     ("merge_dsmop", ["seed.x=1"], r"'seed.x': 'seed' is a value, not a section"),
     ("merge_dsmop", ["eval=3"], r"eval=3: Config group override must be a string or a list"),
+    ("merge_dsmop", ["updatr.max_kl=0.1", "eval=3"], r"^eval=3: Config group override"),  # not the other bad one
     ("merge_baselines", ["algo=ppo", "ppo.lrr=3"], r"'ppo.lrr' \(did you mean 'ppo.lr'\?\)"),
     ("merge_baselines", ["algo=ppo", "sac.lr=3"], r"unknown config key 'sac.lr'; valid keys at the top"),  # ppo has no sac
 ])

@@ -708,7 +708,8 @@ class TrustRegionUpdaterBase:
         else:
             self.num_accepted += 1
             out["policy_steps"] = 1
-        self._last_ctx = ctx
+        if self.policy_steps > 1:  # _repeated keeps the first step's context as the KL anchor, then drops it
+            self._last_ctx = ctx
         if ctx is not None:
             out["num_fvp"] = ctx.num_fvp
             out["num_fvp_calls"] = ctx.num_fvp_calls

@@ -281,13 +281,14 @@ def check_overrides(config_dir: str | os.PathLike, config_name: str, overrides: 
         except (HydraException, ValueError) as err:  # ValueError: e.g. a group set to a number
             found = re.search(r"full_key: (\S+)|Could not override '([^']+)'", f"{err}\n{err.__cause__}")
             if found is None:
-                raise ConfigError(f"{_failing_override(compose, config_name, settings)}{str(err).splitlines()[0]}") from None
+                message = str(err).splitlines()[0]
+                raise ConfigError(f"{_failing_override(compose, config_name, settings, message)}{message}") from None
             bad = found.group(1) or found.group(2)
         keep = [o for o in settings if o.split("=", 1)[0].lstrip("+~") != bad]
         try:
             base = OmegaConf.to_container(compose(config_name=config_name, overrides=keep), resolve=False)
-        except HydraException:
-            base = None
+        except (HydraException, ValueError):  # another setting fails too: name this one alone
+            raise ConfigError(f"unknown config key {bad!r}") from None
     node, prefix = base, ""
     for part in bad.split("."):  # down to the first name the config lacks
         if not isinstance(node, Mapping):
@@ -300,16 +301,17 @@ def check_overrides(config_dir: str | os.PathLike, config_name: str, overrides: 
     raise ConfigError(f"Hydra cannot apply the setting of {bad!r}")
 
 
-def _failing_override(compose, config_name: str, settings: Sequence[str]) -> str:
-    """``"<override>: "`` for the first setting that fails to compose alone, else ``""`` (the message then
-    names it, or the settings fail only together)."""
+def _failing_override(compose, config_name: str, settings: Sequence[str], message: str) -> str:
+    """``"<override>: "`` for the first setting that fails alone with ``message``, else ``""`` (the
+    message then names it, or the settings fail only together)."""
     from hydra.errors import HydraException
 
     for setting in settings:
         try:
             compose(config_name=config_name, overrides=[setting])
-        except (HydraException, ValueError):
-            return f"{setting}: "
+        except (HydraException, ValueError) as err:
+            if str(err).splitlines()[0] == message:
+                return f"{setting}: "
     return ""
 
 
