@@ -602,11 +602,11 @@ class TrustRegionUpdaterBase:
                 steps.append(one_step())
                 if self._anchor is None:
                     self._anchor = self._last_ctx
-                if not bool(steps[-1]["accepted"]) or self._anchor is None:
+                if not bool(steps[-1]["accepted"]):
                     break
             anchor = self._anchor
             total_kl = 0.0
-            if anchor is not None and bool(steps[0]["accepted"]):
+            if bool(steps[0]["accepted"]):
                 with torch.no_grad():
                     total_kl = float(self._mean_kl(anchor, self._distribution(self._flat_params(), anchor.td_in)))
         finally:
