@@ -23,7 +23,7 @@ from dsmop_torchrl.checkpoint import (
 )
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
-from dsmop_torchrl.train.checkpoint import check_resume_compatible, resume_config_diff
+from dsmop_torchrl.train.checkpoint import KEYS_ADDED_LATER, check_resume_compatible, resume_config_diff
 
 CONFIG = {"algo": "dsmop", "seed": 0, "epochs": 3, "output_dir": "x",
           "env": {"id": "dsmop/MergeRamp-v1", "density": "medium", "config": {"vehicles_count": 3}},
@@ -263,8 +263,13 @@ def test_resume_of_a_checkpoint_from_before_a_key_existed():
     naming env.id, with the v1 default."""
     old = {**CONFIG, "env": {"density": "medium", "config": {"vehicles_count": 3}}}
     now_v0 = {**CONFIG, "env": {**CONFIG["env"], "id": "dsmop/MergeRamp-v0"},
-              "constraint": {**CONFIG["constraint"], "window": 1, "z": 0.0}, "updater": {"entropy_coef": 0.0}}
+              "constraint": {**CONFIG["constraint"], "window": 1, "z": 0.0},
+              "updater": {"entropy_coef": 0.0, "policy_steps": 1, "max_total_kl": None, "reuse_batches": 1}}
     check_resume_compatible(old, now_v0)
+    # a checkpoint from before policy_steps / reuse_batches: one step on this epoch's batch
+    for key, value in (("policy_steps", 3), ("max_total_kl", 0.01), ("reuse_batches", 4)):
+        assert resume_config_diff(old, {**now_v0, "updater": {**now_v0["updater"], key: value}}) == {
+            f"updater.{key}": (KEYS_ADDED_LATER[f"updater.{key}"], value)}
     assert resume_config_diff(old, CONFIG) == {"env.id": ("dsmop/MergeRamp-v0", "dsmop/MergeRamp-v1")}
     changed = {**now_v0, "constraint": {**now_v0["constraint"], "window": 5}}
     assert resume_config_diff(old, changed) == {"constraint.window": (1, 5)}

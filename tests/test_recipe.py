@@ -83,8 +83,8 @@ ISSUE_11_OPTIONS = ["constraint.window=3", "constraint.z=0.5", "updater.entropy_
                     "critic.head_rewards=absorbing", "critic.reward_scale=[1,1,1,1]"]
 
 
-@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS, ["collector.frames_per_epoch=512"]],
-                         ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots"])
+@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS, ["collector.frames_per_epoch=512"], ["updater.reuse_batches=2"]],
+                         ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots", "reuse_batches"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, options):
     """With a constraint window the check's episode buffer is learned state: resume must restore it.
     512 frames on one worker: envs_per_worker=auto steps 4 episodes together, and resume keeps them.
@@ -100,6 +100,8 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, options):
     if options == ISSUE_11_OPTIONS:
         assert metrics(full)[-1]["constraint/n_episodes"] > metrics(full)[-1]["constraint/n_batch_episodes"]
     assert metrics(split)[-1]["collector/envs_per_worker"] == (4 if "collector.frames_per_epoch=512" in options else 1)
+    if options == ["updater.reuse_batches=2"]:  # the resumed epoch's step used the batch the checkpoint kept
+        assert metrics(split)[-1]["policy/reused_batches"] == 1.0
 
 
 def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):

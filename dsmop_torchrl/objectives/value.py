@@ -289,13 +289,18 @@ class MultiHeadValueLoss(LossModule):
         )
 
     @torch.no_grad()
-    def compute_advantage(self, tensordict: TensorDictBase, *, use_target: bool = True) -> TensorDictBase:
+    def compute_advantage(self, tensordict: TensorDictBase, *, use_target: bool = True,
+                          log_ratio: torch.Tensor | None = None) -> TensorDictBase:
         """Writes per-head ``"advantage"`` and ``"value_target"`` ``[*, H]`` into ``tensordict`` in place; returns it.
 
         Args:
             tensordict: time-ordered batch ``[*B, T]`` (e.g. a collector batch).
             use_target: ``True`` (default) evaluates V with the lagged target params φ_targ (the
                 regression target of Eq. 2); ``False`` uses the current online params (refined V̄).
+            log_ratio: ``[*B, T]`` (or ``[*B, T, 1]``) ``log pi(a|s) - log mu(a|s)`` of a batch another
+                policy ``mu`` collected: the advantages are then :func:`truncated_trace_gae`'s (GAE with
+                each trace cut by ``min(1, rho)``, the same gamma and per-head lambda), the targets
+                ``advantage + V``. ``None`` (default): TorchRL's GAE of an on-policy batch.
         """
         estimator = self.value_estimator
         if getattr(estimator, "value_network", None) is None:
@@ -325,6 +330,8 @@ class MultiHeadValueLoss(LossModule):
         work.set(_next(keys.done), flags["done"])
         work.set(_next(keys.terminated), flags["terminated"])
         params = (self.target_value_network_params if use_target else self.value_network_params).detach()
+        if log_ratio is not None:
+            return self._off_policy_advantage(tensordict, work, params, reward, flags, log_ratio)
         if keys.value != self.tensor_keys.state_value:  # set_keys(state_value=...) reaches the GAE
             estimator.set_keys(value=self.tensor_keys.state_value)
             keys = estimator.tensor_keys
@@ -347,6 +354,35 @@ class MultiHeadValueLoss(LossModule):
             )
         tensordict.set(self.tensor_keys.advantage, advantage)
         tensordict.set(self.tensor_keys.value_target, value_target)
+        return tensordict
+
+    def _off_policy_advantage(self, tensordict, work, params, reward, flags, log_ratio) -> TensorDictBase:
+        """``compute_advantage(log_ratio=...)``: V on both observations, then :func:`truncated_trace_gae`."""
+        if log_ratio.shape == reward.shape[:-1] + (1,):
+            log_ratio = log_ratio.squeeze(-1)
+        if log_ratio.shape != reward.shape[:-1]:
+            raise ValueError(f"log_ratio has shape {tuple(log_ratio.shape)}, expected the batch's "
+                             f"{tuple(reward.shape[:-1])} [+ 1]")
+        names = list(work.names)
+        time_dim = (names.index("time") if "time" in names else work.ndim - 1) - work.ndim - 1  # as a [*, T, H] dim
+        obs_keys = list(self.value_network.in_keys)
+        values = []
+        with params.to_module(self.value_network):
+            for keys in (obs_keys, [_next(k) for k in obs_keys]):
+                td = work.select(*keys)
+                if keys is not obs_keys:  # the next observations under the network's own in-keys
+                    td = td.get("next")
+                value = _get_entry(self, self.value_network(td.copy()), self.tensor_keys.state_value)
+                if value.shape != reward.shape:
+                    raise ValueError(self._heads_message(value))
+                values.append(value)
+        lmbda = self._buffers.get("head_lmbda")
+        lmbda = self.value_estimator.lmbda if lmbda is None else lmbda
+        advantage = truncated_trace_gae(
+            float(self.value_estimator.gamma), lmbda, values[0], values[1], reward, flags["done"],
+            flags["terminated"], log_ratio, time_dim=time_dim)
+        tensordict.set(self.tensor_keys.advantage, advantage)
+        tensordict.set(self.tensor_keys.value_target, advantage + values[0])
         return tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -510,3 +546,82 @@ def episode_mean_rewards(reward: torch.Tensor, step_count: torch.Tensor) -> torc
     before = torch.cat([torch.zeros_like(total[..., :1, :]), total[..., :-1, :]], -2)  # sum of the steps before t
     total = total - before.gather(-2, first[..., None].expand(total.shape))
     return (total / (index - first + 1)[..., None]).to(reward.dtype)
+
+
+def truncated_trace_gae(
+    gamma: float,
+    lmbda: float | torch.Tensor,
+    value: torch.Tensor,
+    next_value: torch.Tensor,
+    reward: torch.Tensor,
+    done: torch.Tensor,
+    terminated: torch.Tensor,
+    log_ratio: torch.Tensor,
+    *,
+    time_dim: int = -2,
+) -> torch.Tensor:
+    r"""GAE of a batch another policy collected: each step's trace cut by the next action's ``min(1, rho)``.
+
+    .. math::  \hat A_t = \delta_t + \gamma \lambda\, (1 - \text{done}_t)\, \min(1, \rho_{t+1})\, \hat A_{t+1},
+       \qquad \delta_t = r_t + \gamma (1 - \text{terminated}_t) V(s_{t+1}) - V(s_t),
+       \qquad \rho = \pi(a|s) / \mu(a|s) = e^{\text{log\_ratio}}
+
+    with ``A_T = delta_T`` at the last step of the batch. These are Retrace's traces (Munos et al.,
+    2016: ``c = lambda min(1, rho)``), V-trace's with ``c-bar = 1`` (Espeholt et al., 2018) on GAE's
+    lambda-weighted TD errors: the correction stops where the current policy ``pi`` would not have
+    taken the behaviour policy ``mu``'s action, so the variance stays that of GAE. On ``mu = pi``
+    (``log_ratio = 0``) it is GAE(lambda). The action of step ``t`` itself is not corrected: its
+    weight (``min(1, rho_t)`` for V-trace's policy gradient) is the caller's.
+
+    Args:
+        gamma: the discount.
+        lmbda: one number, or one per head ``[H]``.
+        value, next_value, reward: ``[*B, T, H]``.
+        done, terminated: ``[*B, T, H]`` or ``[*B, T, 1]`` bools (``done``: the trajectory ends at the
+            step, by termination or truncation; ``terminated``: no bootstrap).
+        log_ratio: ``[*B, T]`` ``log pi - log mu`` of each step's action, shared by the heads.
+        time_dim: the time dimension of ``value`` (``-2``: ``[*B, T, H]``).
+
+    Example:
+        >>> v, r = torch.zeros(1, 3, 1), torch.ones(1, 3, 1)
+        >>> flag = torch.zeros(1, 3, 1, dtype=torch.bool)
+        >>> truncated_trace_gae(1.0, 1.0, v, v, r, flag, flag, torch.zeros(1, 3))[0, :, 0].tolist()  # GAE
+        [3.0, 2.0, 1.0]
+        >>> log_ratio = torch.tensor([[1.0, 0.5, 2.0]]).log()  # pi / mu of each action; the 2 is cut to 1
+        >>> [round(a, 4) for a in truncated_trace_gae(1.0, 1.0, v, v, r, flag, flag, log_ratio)[0, :, 0].tolist()]
+        [2.0, 2.0, 1.0]
+    """
+    if not (value.shape == next_value.shape == reward.shape) or value.ndim < 2:
+        raise ValueError(f"value, next_value and reward must share one shape [*B, T, H], got {tuple(value.shape)}, "
+                         f"{tuple(next_value.shape)} and {tuple(reward.shape)}")
+    time_dim = time_dim % value.ndim
+    if time_dim == value.ndim - 1:
+        raise ValueError("time_dim is the heads' dimension; the time dimension comes before it")
+    flags = []
+    for name, flag in (("done", done), ("terminated", terminated)):
+        if flag.shape != value.shape:
+            if flag.shape != value.shape[:-1] + (1,):
+                raise ValueError(f"{name} has shape {tuple(flag.shape)}, expected {tuple(value.shape)} or "
+                                 f"{tuple(value.shape[:-1]) + (1,)}")
+            flag = flag.expand(value.shape)
+        flags.append(flag.to(torch.bool))
+    done, terminated = flags
+    if log_ratio.shape != value.shape[:-1]:
+        raise ValueError(f"log_ratio has shape {tuple(log_ratio.shape)}, expected {tuple(value.shape[:-1])}")
+    lmbda = torch.as_tensor(lmbda, dtype=value.dtype, device=value.device)
+    if lmbda.ndim and lmbda.shape != value.shape[-1:]:
+        raise ValueError(f"lmbda must be one number or one per head ({value.shape[-1]}), got {tuple(lmbda.shape)}")
+    # the truncated ratio of each step's action, per head
+    trace = log_ratio.clamp(max=0.0).exp()[..., None].to(value.dtype).expand(value.shape)
+    delta = reward + gamma * next_value.masked_fill(terminated, 0.0) - value  # in the values' dtype
+    # along dim 0: time first
+    delta, done, trace = (x.movedim(time_dim, 0) for x in (delta, done, trace))
+    advantage = torch.empty_like(delta)
+    running = torch.zeros_like(delta[0])
+    for t in range(delta.shape[0] - 1, -1, -1):
+        if t == delta.shape[0] - 1:
+            running = delta[t]
+        else:
+            running = delta[t] + gamma * lmbda * (trace[t + 1] * running).masked_fill(done[t], 0.0)
+        advantage[t] = running
+    return advantage.movedim(0, time_dim)

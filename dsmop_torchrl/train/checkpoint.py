@@ -49,6 +49,9 @@ KEYS_ADDED_LATER: dict[str, Any] = {
     "updater.rectify_max_kl": None,  # issue 11: rectification under max_kl
     "updater.cost_objective_xi": 0.0,  # issue 11: NCR-PG over the objective heads only
     "critic.cost_lmbda": None,  # issue 11: one GAE lambda for every head
+    "updater.policy_steps": 1,  # issue 11: one policy step per batch
+    "updater.max_total_kl": None,
+    "updater.reuse_batches": 1,  # issue 11: the policy step on this epoch's batch only
     "success_end": "terminal",  # issue 11: a baseline's success ended its return
     "overwrite": False,
     "collector.envs_per_worker": 1,  # issue 12: one episode per worker (a batched env of one is the same data)

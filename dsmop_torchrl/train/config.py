@@ -171,6 +171,7 @@ RANGES: dict[str, Range] = {
     "updater.cost_objective_xi": _NON_NEGATIVE,
     "updater.policy_steps": _COUNT,
     "updater.max_total_kl": _float(0, open_low=True, none_ok=True),
+    "updater.reuse_batches": _COUNT,
     "trpo.max_kl": _POSITIVE,
     "trpo.cg_iters": _COUNT,
     "trpo.cg_damping": _NON_NEGATIVE,

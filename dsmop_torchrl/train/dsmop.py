@@ -23,7 +23,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from dsmop_torchrl import rewards
 from dsmop_torchrl.hooks import ConstraintCheck
@@ -118,11 +118,16 @@ class DSMOPAgent:
         target_keep: the lagged critic's ``phi_targ <- target_keep phi_targ + (1 - target_keep) phi``, per pass.
         jepa_tau: Eq. 16's EMA of the target encoder, per minibatch step.
         xi, scalarized_cost_weight: the ablation w/o DSR-MOPO's scalarization ``sum_i xi_i A_i - w A_cost``.
+        reuse_batches: how many batches the policy step learns from: this epoch's and up to
+            ``reuse_batches - 1`` earlier ones (:meth:`policy_batch`; a deviation when > 1). 1 (default):
+            the paper, this epoch's batch only. Stage A and the constraint check use this epoch's batch only.
 
     ``update(batch)`` returns ``critic/*`` (stage A), ``constraint/*`` (the check's report) and
     ``policy/*`` (the updater's diagnostics; ``policy/entropy``; for DSR-MOPO ``policy/ncr_share`` and
-    ``policy/lambda_<head>``). ``state_dict()`` holds the losses (with their target parameters), the
-    optimizer, the updater and the check; the actor's weights are checkpointed apart.
+    ``policy/lambda_<head>``; with ``reuse_batches > 1`` ``policy/reused_batches`` and
+    ``policy/reuse_weight``, the mean truncated ratio of the earlier batches' actions). ``state_dict()``
+    holds the losses (with their target parameters), the optimizer, the updater, the check and the
+    kept batches; the actor's weights are checkpointed apart.
 
     Example:
         >>> from dsmop_torchrl.train.dsmop import DSMOPAgent
@@ -134,8 +139,12 @@ class DSMOPAgent:
                  updater: NCRPGUpdater | NaturalGradientUpdater, check: ConstraintCheck, *,
                  head_rewards: HeadRewards | None = None, lr: float = 1e-3, k_v: int = 10, minibatch: int = 256,
                  max_grad_norm: float = 1.0, target_keep: float = 0.8, jepa_tau: float = 0.99,
-                 xi: Sequence[float] = (1.0, 1.0, 1.0), scalarized_cost_weight: float = 1.0) -> None:
+                 xi: Sequence[float] = (1.0, 1.0, 1.0), scalarized_cost_weight: float = 1.0,
+                 reuse_batches: int = 1) -> None:
         from torchrl.objectives import SoftUpdate
+
+        if isinstance(reuse_batches, bool) or not isinstance(reuse_batches, int) or reuse_batches < 1:
+            raise ValueError(f"reuse_batches must be an integer >= 1, got {reuse_batches!r}")
 
         if value_loss.num_heads != 4:
             raise ValueError(f"DSMOPAgent needs 4 value heads (3 objectives, the cost), got {value_loss.num_heads}")
@@ -153,6 +162,8 @@ class DSMOPAgent:
         self.jepa_target = SoftUpdate(jepa_loss, eps=jepa_tau)
         self.k_v, self.minibatch, self.max_grad_norm = int(k_v), int(minibatch), max_grad_norm
         self.xi, self.scalarized_cost_weight = tuple(float(x) for x in xi), float(scalarized_cost_weight)
+        self.reuse_batches = reuse_batches
+        self.kept: list[TensorDictBase] = []  # the last reuse_batches - 1 batches, oldest first
 
     @classmethod
     def from_config(cls, c: Mapping, actor, obs_shape, action_spec, horizon: int | None = None) -> "DSMOPAgent":
@@ -194,7 +205,8 @@ class DSMOPAgent:
         check = ConstraintCheck.from_config(k)
         return cls(actor, value_loss, jepa_loss, updater, check, head_rewards=heads, lr=cr["lr"], k_v=cr["k_v"],
                    minibatch=cr["minibatch"], max_grad_norm=cr["max_grad_norm"], target_keep=cr["target_keep"],
-                   jepa_tau=c["jepa"]["tau"], xi=r["xi"], scalarized_cost_weight=u["scalarized_cost_weight"])
+                   jepa_tau=c["jepa"]["tau"], xi=r["xi"], scalarized_cost_weight=u["scalarized_cost_weight"],
+                   reuse_batches=u.get("reuse_batches", 1))
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """Stages A, then the check and B or C, on a batch ``[*B, T]`` the current actor collected."""
@@ -252,6 +264,11 @@ class DSMOPAgent:
         metrics = report.to_dict()
         if rectify != "check" and not self.ncrpg:
             raise ValueError("only DSR-MOPO (NCRPGUpdater) has branches to force; this agent takes one plain step")
+        if self.reuse_batches > 1:
+            step_batch, reuse = self.policy_batch(batch)
+            metrics.update(reuse)
+            self.keep(batch)
+            batch = step_batch
         if not self.ncrpg:
             adv = standardize(batch["advantage"], correction=1, eps=1e-8)
             xi = torch.tensor(self.xi, dtype=adv.dtype)
@@ -265,10 +282,55 @@ class DSMOPAgent:
             metrics.update(ncrpg_metrics(diag, self.check.history))
         return metrics
 
+    def kept_keys(self) -> list:
+        """What :meth:`keep` keeps of a batch: the value loss's inputs (observations, the heads' rewards,
+        the cost, done flags), the actor's inputs, the action and its behaviour log-probability."""
+        keys = self.updater.tensor_keys
+        value_keys = [k for k in self.value_loss.in_keys if k != self.value_loss.tensor_keys.value_target]
+        return list(dict.fromkeys([*value_keys, *self.actor.in_keys, keys.action, keys.sample_log_prob]))
+
+    def keep(self, batch: TensorDictBase) -> None:
+        """Keeps this epoch's batch (:meth:`kept_keys`, as collected) for the next ``reuse_batches - 1`` policy steps."""
+        self.kept = [*self.kept, batch.select(*self.kept_keys()).detach().clone()][-(self.reuse_batches - 1):]
+
+    @torch.no_grad()
+    def policy_batch(self, batch: TensorDictBase) -> tuple[TensorDictBase, dict[str, float]]:
+        """The policy step's batch: this epoch's (its advantages as they are) and the kept earlier ones, flat.
+
+        A kept batch was collected by an earlier policy ``mu``. Its advantages come from the current
+        critic with :func:`~dsmop_torchrl.objectives.value.truncated_trace_gae` (each trace cut by the
+        next action's ``min(1, pi / mu)``), each weighted by its own action's ``min(1, pi / mu)``
+        (V-trace's policy-gradient weight), and its behaviour log-probability is replaced by the
+        current policy's. So every row's ratio is 1 at the step's start, the surrogate's gradient there
+        is V-trace's, ``E_mu[min(1, rho) grad log pi A]``, and the trust region and line search bound
+        the KL from the current policy on every kept state (as GePPO does, Queeney et al., 2021).
+        """
+        keys = self.updater.tensor_keys
+        step_keys = list(dict.fromkeys([*self.actor.in_keys, keys.action, keys.sample_log_prob, keys.advantage]))
+        parts, weights = [batch.select(*step_keys).reshape(-1)], []
+        for old in self.kept:
+            old = old.clone(False)  # new entries stay off the kept batch
+            log_prob = self.actor.get_dist(old.select(*self.actor.in_keys).copy()).log_prob(old[keys.action])
+            behaviour = old[keys.sample_log_prob]
+            log_ratio = log_prob - behaviour.reshape(log_prob.shape)
+            self.value_loss.compute_advantage(old, use_target=False, log_ratio=log_ratio)
+            weight = log_ratio.clamp(max=0.0).exp()
+            old.set(keys.advantage, old[keys.advantage] * weight[..., None])
+            old.set(keys.sample_log_prob, log_prob.reshape(behaviour.shape))
+            parts.append(old.select(*step_keys).reshape(-1))
+            weights.append(weight.reshape(-1))
+        metrics = {"policy/reused_batches": float(len(self.kept))}
+        if weights:
+            metrics["policy/reuse_weight"] = float(torch.cat(weights).mean())
+        return torch.cat(parts), metrics
+
     def state_dict(self) -> dict:
-        return {"value_loss": self.value_loss.state_dict(), "jepa_loss": self.jepa_loss.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "updater": self.updater.state_dict(),
-                "check": self.check.state_dict()}
+        state = {"value_loss": self.value_loss.state_dict(), "jepa_loss": self.jepa_loss.state_dict(),
+                 "optimizer": self.optimizer.state_dict(), "updater": self.updater.state_dict(),
+                 "check": self.check.state_dict()}
+        if self.reuse_batches > 1:  # absent otherwise: the state of every run before reuse_batches existed
+            state["kept"] = [{"batch_size": list(b.batch_size), "data": b.to_dict()} for b in self.kept]
+        return state
 
     def load_state_dict(self, state: Mapping) -> None:
         self.value_loss.load_state_dict(state["value_loss"])
@@ -276,3 +338,4 @@ class DSMOPAgent:
         self.optimizer.load_state_dict(state["optimizer"])
         self.updater.load_state_dict(state["updater"])
         self.check.load_state_dict(state["check"])
+        self.kept = [TensorDict.from_dict(b["data"], batch_size=b["batch_size"]) for b in state.get("kept", [])]

@@ -50,6 +50,11 @@ updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq
   # the bound on the mean KL from the batch's policy to the one after all its steps; null:
   # policy_steps x the step's bound (max_kl, or rectify_max_kl for a rectification)
   max_total_kl: null
+  # batches the policy step learns from: this epoch's and up to reuse_batches - 1 earlier ones, their
+  # advantages from the current critic with traces cut by min(1, pi / mu) and each row weighted by its
+  # action's min(1, pi / mu) (V-trace's, docs/method_map.md).  1: the paper, this epoch's batch only (a
+  # deviation when > 1).  The critic and the constraint check use this epoch's batch only.
+  reuse_batches: 1
   # beta: + beta * grad H (mean policy entropy on the batch) in every objective of both branches,
   # NCR-PG (Eq. 6-9) and rectification (Eq. 10).  0: the paper, no entropy term (a deviation when
   # > 0, docs/method_map.md); the shipped run ended at 0.17-0.30 nats of max 1.61.  NCR-PG only:
