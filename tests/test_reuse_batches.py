@@ -184,6 +184,30 @@ def test_kept_batches_travel_in_a_weights_only_checkpoint_and_the_next_update_is
     assert all(torch.equal(p, q) for p, q in zip(actor.parameters(), actor2.parameters()))
 
 
+def test_the_ablation_without_dsr_mopo_scalarizes_the_kept_rows_too():
+    """w/o DSR-MOPO: the natural-gradient step's scalarized advantage is built after the kept rows join,
+    from their reweighted per-head advantages, standardised over all the rows."""
+    c = small_config("dsmop_no_dsrmopo", **{"updater.reuse_batches": 2})
+    actor, agent = build_agent(c)
+    torch.manual_seed(0)
+    agent.update(fixed_batch(actor))
+    batch = fixed_batch(actor, B=5)
+    seen, update = {}, agent.updater.update
+
+    def recording_update(step_batch, **kwargs):  # what the natural-gradient step is given
+        seen["batch"] = step_batch.clone()
+        return update(step_batch, **kwargs)
+
+    agent.updater.update = recording_update
+    torch.manual_seed(1)
+    metrics = agent.update(batch)
+    step = seen["batch"]
+    assert metrics["policy/reused_batches"] == 1.0 and step.shape == (9 * 30,)  # 5 rows now + 4 kept, T = 30
+    adv = step["advantage"]
+    adv = (adv - adv.mean(0)) / (adv.std(0) + 1e-8)
+    torch.testing.assert_close(step["advantage_scalarized"], adv[:, :3].sum(-1) - adv[:, 3])  # xi = 1, w = 1
+
+
 def test_reuse_batches_must_be_a_count():
     with pytest.raises(ValueError, match="reuse_batches must be an integer >= 1, got 0"):
         build_agent(reuse_config(0))

@@ -306,7 +306,9 @@ class DSMOPAgent:
         the KL from the current policy on every kept state (as GePPO does, Queeney et al., 2021).
         """
         keys = self.updater.tensor_keys
-        step_keys = list(dict.fromkeys([*self.actor.in_keys, keys.action, keys.sample_log_prob, keys.advantage]))
+        # the heads' advantages: the ablation w/o DSR-MOPO scalarizes them after this, over all the rows
+        advantage = self.value_loss.tensor_keys.advantage
+        step_keys = list(dict.fromkeys([*self.actor.in_keys, keys.action, keys.sample_log_prob, advantage]))
         parts, weights = [batch.select(*step_keys).reshape(-1)], []
         for old in self.kept:
             old = old.clone(False)  # new entries stay off the kept batch
@@ -315,7 +317,7 @@ class DSMOPAgent:
             log_ratio = log_prob - behaviour.reshape(log_prob.shape)
             self.value_loss.compute_advantage(old, use_target=False, log_ratio=log_ratio)
             weight = log_ratio.clamp(max=0.0).exp()
-            old.set(keys.advantage, old[keys.advantage] * weight[..., None])
+            old.set(advantage, old[advantage] * weight[..., None])
             old.set(keys.sample_log_prob, log_prob.reshape(behaviour.shape))
             parts.append(old.select(*step_keys).reshape(-1))
             weights.append(weight.reshape(-1))
