@@ -39,6 +39,9 @@ def small_config(algo: str, **overrides) -> dict:
     # one GAE lambda for every head: the recorded references (tests/data/dsmop_fixed_batch.json) predate
     # critic.cost_lmbda; test_cost_lmbda_gives_the_cost_head_its_own_gae_lambda covers it
     c["critic"].update(k_v=2, minibatch=48, cost_lmbda=None)
+    # the policy step on this epoch's batch only: the references predate updater.reuse_batches;
+    # tests/test_reuse_batches.py covers it
+    c["updater"]["reuse_batches"] = 1
     for key, value in overrides.items():
         section, name = key.split(".")
         c[section][name] = value

@@ -52,7 +52,9 @@ def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
     assert ckpt["format"] == "dsmop-torchrl/2" and ckpt["epoch"] == 1 and ckpt["frames"] == 256
     assert torch.load(out / "actor.pt", weights_only=True)["format"] == "dsmop-torchrl/actor-1"
     assert set(ckpt["state"]) == {"actor", "agent"}  # the agent protocol: the actor, and DSMOPAgent.state_dict()
-    assert set(ckpt["state"]["agent"]) == {"value_loss", "jepa_loss", "optimizer", "updater", "check"}
+    # "kept": the batches updater.reuse_batches=4 (the default) keeps, epochs 0 and 1's here
+    assert set(ckpt["state"]["agent"]) == {"value_loss", "jepa_loss", "optimizer", "updater", "check", "kept"}
+    assert len(ckpt["state"]["agent"]["kept"]) == 2
     assert (out / "eval_episode.gif").stat().st_size > 1000
     assert any((out / "csv").rglob("*.csv"))
     results = json.loads((out / "results.json").read_text())
@@ -83,8 +85,8 @@ ISSUE_11_OPTIONS = ["constraint.window=3", "constraint.z=0.5", "updater.entropy_
                     "critic.head_rewards=absorbing", "critic.reward_scale=[1,1,1,1]"]
 
 
-@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS, ["collector.frames_per_epoch=512"], ["updater.reuse_batches=2"]],
-                         ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots", "reuse_batches"])
+@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS, ["collector.frames_per_epoch=512"], ["updater.reuse_batches=1"]],
+                         ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots", "one_batch"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, options):
     """With a constraint window the check's episode buffer is learned state: resume must restore it.
     512 frames on one worker: envs_per_worker=auto steps 4 episodes together, and resume keeps them.
@@ -100,8 +102,10 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, options):
     if options == ISSUE_11_OPTIONS:
         assert metrics(full)[-1]["constraint/n_episodes"] > metrics(full)[-1]["constraint/n_batch_episodes"]
     assert metrics(split)[-1]["collector/envs_per_worker"] == (4 if "collector.frames_per_epoch=512" in options else 1)
-    if options == ["updater.reuse_batches=2"]:  # the resumed epoch's step used the batch the checkpoint kept
-        assert metrics(split)[-1]["policy/reused_batches"] == 1.0
+    if options == []:  # reuse_batches=4: the resumed epoch's step used the two batches the checkpoint kept
+        assert metrics(split)[-1]["policy/reused_batches"] == 2.0
+    if options == ["updater.reuse_batches=1"]:  # the paper's step: this epoch's batch only
+        assert "policy/reused_batches" not in metrics(split)[-1]
 
 
 def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):

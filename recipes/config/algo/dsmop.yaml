@@ -53,8 +53,10 @@ updater:                     # NCR-PG (Eq. 3-9) and constraint rectification (Eq
   # batches the policy step learns from: this epoch's and up to reuse_batches - 1 earlier ones, their
   # advantages from the current critic with traces cut by min(1, pi / mu) and each row weighted by its
   # action's min(1, pi / mu) (V-trace's, docs/method_map.md).  1: the paper, this epoch's batch only (a
-  # deviation when > 1).  The critic and the constraint check use this epoch's batch only.
-  reuse_batches: 1
+  # deviation when > 1).  The critic and the constraint check use this epoch's batch only.  4: measured
+  # over 3 seeds against 1 by a rule fixed before the runs (docs/results.md, "The policy step on
+  # earlier batches too"): higher mean success at every density.
+  reuse_batches: 4
   # beta: + beta * grad H (mean policy entropy on the batch) in every objective of both branches,
   # NCR-PG (Eq. 6-9) and rectification (Eq. 10).  0: the paper, no entropy term (a deviation when
   # > 0, docs/method_map.md); the shipped run ended at 0.17-0.30 nats of max 1.61.  NCR-PG only:
