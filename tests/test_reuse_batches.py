@@ -10,6 +10,8 @@ import torch
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from dsmop_torchrl.checkpoint import save_checkpoint
+from dsmop_torchrl.objectives import MultiHeadValueLoss
+from dsmop_torchrl.train import dsmop as dsmop_module
 from dsmop_torchrl.objectives.value import truncated_trace_gae
 from test_agent import build_agent, fixed_batch, same, small_config
 
@@ -211,3 +213,44 @@ def test_the_ablation_without_dsr_mopo_scalarizes_the_kept_rows_too():
 def test_reuse_batches_must_be_a_count():
     with pytest.raises(ValueError, match="reuse_batches must be an integer >= 1, got 0"):
         build_agent(reuse_config(0))
+
+
+class RenamedAdvantageValueLoss(MultiHeadValueLoss):
+    """The value loss with its advantage written under another key (a user's ``set_keys``)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.set_keys(advantage="heads_advantage")
+
+
+@pytest.mark.parametrize("algo", ["dsmop", "dsmop_no_dsrmopo"])
+def test_the_policy_step_reads_the_advantage_where_the_value_loss_writes_it(algo, monkeypatch):
+    """Renaming the value loss's advantage key changes no metric and no weight, and the policy step's
+    batch then holds the heads' advantages under that key only (NCR-PG reads it; w/o DSR-MOPO
+    scalarizes it), on this epoch's rows and the kept ones."""
+    c = small_config(algo, **{"updater.reuse_batches": 2})
+
+    def two_updates():
+        actor, agent = build_agent(c)
+        seen, update = {}, agent.updater.update
+
+        def recording_update(step_batch, **kwargs):
+            seen["keys"] = set(step_batch.keys())
+            return update(step_batch, **kwargs)
+
+        agent.updater.update = recording_update
+        rows = []
+        for epoch in range(2):
+            torch.manual_seed(epoch)
+            rows.append(agent.update(fixed_batch(actor)))
+        return rows, [p.detach().clone() for p in actor.parameters()], seen["keys"]
+
+    rows, weights, keys = two_updates()
+    assert "advantage" in keys and "heads_advantage" not in keys
+    monkeypatch.setattr(dsmop_module, "MultiHeadValueLoss", RenamedAdvantageValueLoss)
+    renamed_rows, renamed_weights, renamed_keys = two_updates()
+    assert "heads_advantage" in renamed_keys and "advantage" not in renamed_keys
+    assert renamed_rows[1]["policy/reused_batches"] == 1.0
+    assert all(same(renamed[k], row[k], exact=True) for row, renamed in zip(rows, renamed_rows) for k in row)
+    for a, b in zip(weights, renamed_weights):
+        assert torch.equal(a, b)

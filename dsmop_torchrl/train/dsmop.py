@@ -153,6 +153,10 @@ class DSMOPAgent:
         if value_loss.tensor_keys.objectives != self.head_rewards.key:
             value_loss.set_keys(objectives=self.head_rewards.key)
         self.ncrpg = isinstance(updater, NCRPGUpdater)
+        # the updater reads what the value loss writes: the heads' advantages (NCR-PG), or their
+        # scalarization (w/o DSR-MOPO), built from them in policy_improvement
+        if self.ncrpg and updater.tensor_keys.advantage != value_loss.tensor_keys.advantage:
+            updater.set_keys(advantage=value_loss.tensor_keys.advantage)
         if not self.ncrpg:
             updater.set_keys(advantage=SCALARIZED_ADVANTAGE)
         # the encoder is shared by both losses: one optimizer over the deduplicated parameters (Eq. 18)
@@ -270,7 +274,7 @@ class DSMOPAgent:
             self.keep(batch)
             batch = step_batch
         if not self.ncrpg:
-            adv = standardize(batch["advantage"], correction=1, eps=1e-8)
+            adv = standardize(batch[self.value_loss.tensor_keys.advantage], correction=1, eps=1e-8)
             xi = torch.tensor(self.xi, dtype=adv.dtype)
             batch[SCALARIZED_ADVANTAGE] = (adv[..., :3] * xi).sum(-1) - self.scalarized_cost_weight * adv[..., 3]
             metrics["policy/entropy"] = policy_entropy(self.actor, batch)
