@@ -11,8 +11,8 @@ from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from dsmop_torchrl.checkpoint import save_checkpoint
 from dsmop_torchrl.objectives import MultiHeadValueLoss
-from dsmop_torchrl.train import dsmop as dsmop_module
 from dsmop_torchrl.objectives.value import truncated_trace_gae
+from dsmop_torchrl.train import dsmop as dsmop_module
 from test_agent import build_agent, fixed_batch, same, small_config
 
 GAMMA, LMBDA = 0.9, torch.tensor([0.95, 0.95, 0.95, 0.2])

@@ -155,10 +155,7 @@ class DSMOPAgent:
         self.ncrpg = isinstance(updater, NCRPGUpdater)
         # the updater reads what the value loss writes: the heads' advantages (NCR-PG), or their
         # scalarization (w/o DSR-MOPO), built from them in policy_improvement
-        if self.ncrpg and updater.tensor_keys.advantage != value_loss.tensor_keys.advantage:
-            updater.set_keys(advantage=value_loss.tensor_keys.advantage)
-        if not self.ncrpg:
-            updater.set_keys(advantage=SCALARIZED_ADVANTAGE)
+        updater.set_keys(advantage=value_loss.tensor_keys.advantage if self.ncrpg else SCALARIZED_ADVANTAGE)
         # the encoder is shared by both losses: one optimizer over the deduplicated parameters (Eq. 18)
         self.params = list(dict.fromkeys([*value_loss.parameters(), *jepa_loss.parameters()]))
         self.optimizer = make_adam(self.params, lr)
