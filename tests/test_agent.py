@@ -176,7 +176,7 @@ def test_agent_in_a_custom_loop_matches_the_recipe_epoch(tmp_path):
     out = tmp_path / "run"
     tiny = ["epochs=1", "collector.frames_per_epoch=128", "collector.workers=1", "logger.backend=none",
             "logger.video=false", "progress=false", "model.critic_hidden=[64]", "model.latent_dim=32",
-            "critic.k_v=2", "eval.run=false", f"output_dir={out}"]
+            "critic.k_v=2", "eval.run=false", "threads=1", f"output_dir={out}"]
     run_recipe(ROOT / "recipes" / "merge_dsmop.py", tiny)
     (logged,) = metrics(out)
 
@@ -195,7 +195,14 @@ def test_agent_in_a_custom_loop_matches_the_recipe_epoch(tmp_path):
         batch = next(iter(collector))
     finally:
         collector.shutdown()
-    row = agent.update(batch)
+    # the update's floats depend on its thread count: both sides run it on one thread (threads=1 above;
+    # this process's own count is the machine's, whatever OMP_NUM_THREADS run_recipe gives the recipe)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        row = agent.update(batch)
+    finally:
+        torch.set_num_threads(threads)
     assert row, "no metrics"
     for key, value in row.items():
         assert same(logged[key], value, exact=True), key
