@@ -141,6 +141,7 @@ def test_the_shipped_configs_pass(name):
     ("merge_dsmop", "updater.max_total_kl=-0.1", "updater.max_total_kl must be a finite number > 0"),
     ("merge_dsmop", "updater.reuse_batches=0", "updater.reuse_batches must be an integer >= 1"),
     ("merge_dsmop", "updater.reuse_batches=1.5", "updater.reuse_batches must be an integer >= 1"),
+    ("merge_dsmop", "critic.reuse_batches=0", "critic.reuse_batches must be an integer >= 1"),
     ("merge_dsmop", "constraint.window=0", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.window=2.5", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.z=-1", "constraint.z must be a finite number >= 0"),

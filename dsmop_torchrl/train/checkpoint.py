@@ -52,6 +52,7 @@ KEYS_ADDED_LATER: dict[str, Any] = {
     "updater.policy_steps": 1,  # issue 11: one policy step per batch
     "updater.max_total_kl": None,
     "updater.reuse_batches": 1,  # issue 11: the policy step on this epoch's batch only
+    "critic.reuse_batches": 1,  # issue 11: stage A on this epoch's batch only
     "success_end": "terminal",  # issue 11: a baseline's success ended its return
     "overwrite": False,
     "collector.envs_per_worker": 1,  # issue 12: one episode per worker (a batched env of one is the same data)

@@ -155,6 +155,7 @@ RANGES: dict[str, Range] = {
     # what the objective heads learn (recipes/merge_dsmop.py::head_objectives; docs/method_map.md)
     "critic.head_rewards": Range("choice", choices=("raw", "normalized", "absorbing", "absorbing_mean")),
     "critic.max_grad_norm": _POSITIVE,
+    "critic.reuse_batches": _COUNT,  # merge_dsmop: stage A on earlier batches too (V-trace targets)
     "jepa.coef": _NON_NEGATIVE,
     "jepa.tau": _FRACTION_BELOW_ONE,
     # updater (NCR-PG) and trpo (npg, crpo): the trust-region settings

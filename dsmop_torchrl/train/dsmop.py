@@ -120,12 +120,16 @@ class DSMOPAgent:
         xi, scalarized_cost_weight: the ablation w/o DSR-MOPO's scalarization ``sum_i xi_i A_i - w A_cost``.
         reuse_batches: how many batches the policy step learns from: this epoch's and up to
             ``reuse_batches - 1`` earlier ones (:meth:`policy_batch`; a deviation when > 1). 1 (default):
-            the paper, this epoch's batch only. Stage A and the constraint check use this epoch's batch only.
+            the paper, this epoch's batch only. The constraint check uses this epoch's batch only.
+        critic_reuse_batches: how many batches stage A learns from: this epoch's and up to
+            ``critic_reuse_batches - 1`` earlier ones (:meth:`critic_rows`: V-trace targets from the
+            lagged critic; a deviation when > 1). 1 (default): the paper, this epoch's batch only.
 
     ``update(batch)`` returns ``critic/*`` (stage A), ``constraint/*`` (the check's report) and
     ``policy/*`` (the updater's diagnostics; ``policy/entropy``; for DSR-MOPO ``policy/ncr_share`` and
     ``policy/lambda_<head>``; with ``reuse_batches > 1`` ``policy/reused_batches`` and
-    ``policy/reuse_weight``, the mean truncated ratio of the earlier batches' actions). ``state_dict()``
+    ``policy/reuse_weight``, the mean truncated ratio of the earlier batches' actions; with
+    ``critic_reuse_batches > 1`` ``critic/reused_batches``). ``state_dict()``
     holds the losses (with their target parameters), the optimizer, the updater, the check and the
     kept batches; the actor's weights are checkpointed apart.
 
@@ -140,11 +144,12 @@ class DSMOPAgent:
                  head_rewards: HeadRewards | None = None, lr: float = 1e-3, k_v: int = 10, minibatch: int = 256,
                  max_grad_norm: float = 1.0, target_keep: float = 0.8, jepa_tau: float = 0.99,
                  xi: Sequence[float] = (1.0, 1.0, 1.0), scalarized_cost_weight: float = 1.0,
-                 reuse_batches: int = 1) -> None:
+                 reuse_batches: int = 1, critic_reuse_batches: int = 1) -> None:
         from torchrl.objectives import SoftUpdate
 
-        if isinstance(reuse_batches, bool) or not isinstance(reuse_batches, int) or reuse_batches < 1:
-            raise ValueError(f"reuse_batches must be an integer >= 1, got {reuse_batches!r}")
+        for name, count in (("reuse_batches", reuse_batches), ("critic_reuse_batches", critic_reuse_batches)):
+            if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {count!r}")
 
         if value_loss.num_heads != 4:
             raise ValueError(f"DSMOPAgent needs 4 value heads (3 objectives, the cost), got {value_loss.num_heads}")
@@ -163,8 +168,10 @@ class DSMOPAgent:
         self.jepa_target = SoftUpdate(jepa_loss, eps=jepa_tau)
         self.k_v, self.minibatch, self.max_grad_norm = int(k_v), int(minibatch), max_grad_norm
         self.xi, self.scalarized_cost_weight = tuple(float(x) for x in xi), float(scalarized_cost_weight)
-        self.reuse_batches = reuse_batches
-        self.kept: list[TensorDictBase] = []  # the last reuse_batches - 1 batches, oldest first
+        self.reuse_batches, self.critic_reuse_batches = reuse_batches, critic_reuse_batches
+        # the last max(reuse_batches, critic_reuse_batches) - 1 batches, oldest first
+        self.kept: list[TensorDictBase] = []
+        self.keep_count = max(reuse_batches, critic_reuse_batches) - 1
 
     @classmethod
     def from_config(cls, c: Mapping, actor, obs_shape, action_spec, horizon: int | None = None) -> "DSMOPAgent":
@@ -207,7 +214,7 @@ class DSMOPAgent:
         return cls(actor, value_loss, jepa_loss, updater, check, head_rewards=heads, lr=cr["lr"], k_v=cr["k_v"],
                    minibatch=cr["minibatch"], max_grad_norm=cr["max_grad_norm"], target_keep=cr["target_keep"],
                    jepa_tau=c["jepa"]["tau"], xi=r["xi"], scalarized_cost_weight=u["scalarized_cost_weight"],
-                   reuse_batches=u.get("reuse_batches", 1))
+                   reuse_batches=u.get("reuse_batches", 1), critic_reuse_batches=cr.get("reuse_batches", 1))
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """Stages A, then the check and B or C, on a batch ``[*B, T]`` the current actor collected."""
@@ -226,6 +233,9 @@ class DSMOPAgent:
         steps = 0
         inputs = loss_inputs(flat, [*value_loss.in_keys, *(jepa_loss.in_keys if use_jepa else ())],
                              [value_loss, jepa_loss] if use_jepa else [value_loss])
+        reused = self.critic_rows(inputs.keys(include_nested=True, leaves_only=True))
+        if reused:
+            inputs = torch.cat([inputs, *reused])
         for one_pass in shuffled_passes(inputs, self.minibatch, self.k_v, equal=False):
             for sub in one_pass:
                 out = value_loss(sub)
@@ -246,6 +256,8 @@ class DSMOPAgent:
         with torch.no_grad():
             diag = value_loss(flat)
         out = {f"critic/{k}": v / steps for k, v in sums.items()}
+        if self.critic_reuse_batches > 1:
+            out["critic/reused_batches"] = float(len(reused))
         out.update({f"critic/{k}": float(v) for k, v in diag.items() if k.startswith("explained_variance")})
         return out
 
@@ -265,11 +277,13 @@ class DSMOPAgent:
         metrics = report.to_dict()
         if rectify != "check" and not self.ncrpg:
             raise ValueError("only DSR-MOPO (NCRPGUpdater) has branches to force; this agent takes one plain step")
+        step_batch = batch
         if self.reuse_batches > 1:
             step_batch, reuse = self.policy_batch(batch)
             metrics.update(reuse)
+        if self.keep_count > 0:
             self.keep(batch)
-            batch = step_batch
+        batch = step_batch
         if not self.ncrpg:
             adv = standardize(batch[self.value_loss.tensor_keys.advantage], correction=1, eps=1e-8)
             xi = torch.tensor(self.xi, dtype=adv.dtype)
@@ -285,14 +299,45 @@ class DSMOPAgent:
 
     def kept_keys(self) -> list:
         """What :meth:`keep` keeps of a batch: the value loss's inputs (observations, the heads' rewards,
-        the cost, done flags), the actor's inputs, the action and its behaviour log-probability."""
+        the cost, done flags), the actor's inputs, the action and its behaviour log-probability, and
+        with ``critic_reuse_batches > 1`` the JEPA loss's inputs (where it is used)."""
         keys = self.updater.tensor_keys
         value_keys = [k for k in self.value_loss.in_keys if k != self.value_loss.tensor_keys.value_target]
-        return list(dict.fromkeys([*value_keys, *self.actor.in_keys, keys.action, keys.sample_log_prob]))
+        jepa_keys = self.jepa_loss.in_keys if self.critic_reuse_batches > 1 and float(self.jepa_loss.jepa_coeff) > 0 else []
+        return list(dict.fromkeys([*value_keys, *jepa_keys, *self.actor.in_keys, keys.action, keys.sample_log_prob]))
 
     def keep(self, batch: TensorDictBase) -> None:
-        """Keeps this epoch's batch (:meth:`kept_keys`, as collected) for the next ``reuse_batches - 1`` policy steps."""
-        self.kept = [*self.kept, batch.select(*self.kept_keys()).detach().clone()][-(self.reuse_batches - 1):]
+        """Keeps this epoch's batch (:meth:`kept_keys`, as collected) for the next
+        ``max(reuse_batches, critic_reuse_batches) - 1`` updates."""
+        self.kept = [*self.kept, batch.select(*self.kept_keys()).detach().clone()][-self.keep_count:]
+
+    def last_kept(self, count: int) -> list[TensorDictBase]:
+        """The last ``count`` kept batches, oldest first (none for ``count = 0``)."""
+        return self.kept[max(0, len(self.kept) - count):]
+
+    def behaviour_log_ratio(self, old: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``log pi(a|s)`` of a kept batch's actions under the current actor, and ``log pi - log mu``."""
+        keys = self.updater.tensor_keys
+        log_prob = self.actor.get_dist(old.select(*self.actor.in_keys).copy()).log_prob(old[keys.action])
+        return log_prob, log_prob - old[keys.sample_log_prob].reshape(log_prob.shape)
+
+    @torch.no_grad()
+    def critic_rows(self, keys) -> list[TensorDictBase]:
+        """Stage A's rows from the last ``critic_reuse_batches - 1`` kept batches, oldest first, flat.
+
+        Each kept batch's value targets are :func:`~dsmop_torchrl.objectives.value.truncated_trace_gae`'s
+        advantages plus ``V``, from the lagged target critic like this epoch's (Eq. 2) and with each
+        trace cut by ``min(1, pi / mu)`` of the current actor: V-trace's targets for the current
+        policy's values (Espeholt et al., 2018). ``keys``: the entries stage A reads (the rows of this
+        epoch's batch); a kept batch lacking one fails here.
+        """
+        rows = []
+        for old in self.last_kept(self.critic_reuse_batches - 1):
+            old = old.clone(False)  # new entries stay off the kept batch
+            _, log_ratio = self.behaviour_log_ratio(old)
+            self.value_loss.compute_advantage(old, use_target=True, log_ratio=log_ratio)
+            rows.append(old.reshape(-1).select(*keys))
+        return rows
 
     @torch.no_grad()
     def policy_batch(self, batch: TensorDictBase) -> tuple[TensorDictBase, dict[str, float]]:
@@ -311,18 +356,16 @@ class DSMOPAgent:
         advantage = self.value_loss.tensor_keys.advantage
         step_keys = list(dict.fromkeys([*self.actor.in_keys, keys.action, keys.sample_log_prob, advantage]))
         parts, weights = [batch.select(*step_keys).reshape(-1)], []
-        for old in self.kept:
+        for old in self.last_kept(self.reuse_batches - 1):
             old = old.clone(False)  # new entries stay off the kept batch
-            log_prob = self.actor.get_dist(old.select(*self.actor.in_keys).copy()).log_prob(old[keys.action])
-            behaviour = old[keys.sample_log_prob]
-            log_ratio = log_prob - behaviour.reshape(log_prob.shape)
+            log_prob, log_ratio = self.behaviour_log_ratio(old)
             self.value_loss.compute_advantage(old, use_target=False, log_ratio=log_ratio)
             weight = log_ratio.clamp(max=0.0).exp()
             old.set(advantage, old[advantage] * weight[..., None])
-            old.set(keys.sample_log_prob, log_prob.reshape(behaviour.shape))
+            old.set(keys.sample_log_prob, log_prob.reshape(old[keys.sample_log_prob].shape))
             parts.append(old.select(*step_keys).reshape(-1))
             weights.append(weight.reshape(-1))
-        metrics = {"policy/reused_batches": float(len(self.kept))}
+        metrics = {"policy/reused_batches": float(len(weights))}
         if weights:
             metrics["policy/reuse_weight"] = float(torch.cat(weights).mean())
         return torch.cat(parts), metrics
@@ -331,7 +374,7 @@ class DSMOPAgent:
         state = {"value_loss": self.value_loss.state_dict(), "jepa_loss": self.jepa_loss.state_dict(),
                  "optimizer": self.optimizer.state_dict(), "updater": self.updater.state_dict(),
                  "check": self.check.state_dict()}
-        if self.reuse_batches > 1:  # absent otherwise: the state of every run before reuse_batches existed
+        if self.keep_count > 0:  # absent otherwise: the state of every run before reuse_batches existed
             state["kept"] = [{"batch_size": list(b.batch_size), "data": b.to_dict()} for b in self.kept]
         return state
 

@@ -27,6 +27,11 @@ critic:                      # policy evaluation (Eq. 1-2) + DC-JEPA (Eq. 15-18)
   reward_scale: [1.0, 1.0, 1.0, 1.0]   # per head (eff, flow, comf, cost); raw heads: [0.0333, 0.1, 1.0, 1.0]
   head_rewards: absorbing
   max_grad_norm: 1.0
+  # batches stage A (the critic, with DC-JEPA) learns from: this epoch's and up to reuse_batches - 1
+  # earlier ones (the updater's kept batches), their value targets from the lagged critic with traces
+  # cut by min(1, pi / mu) (V-trace's).  1: the paper, this epoch's batch only (a deviation when > 1;
+  # docs/method_map.md).  K_v passes over all the rows, so R batches make R x the minibatch steps.
+  reuse_batches: 1
 jepa:
   coef: 1.0                  # lambda_JEPA of Eq. 18
   tau: 0.99                  # Eq. 16 EMA of the target encoder, per minibatch step
