@@ -303,7 +303,11 @@ def test_stage_a_passes_over_the_kept_rows_and_the_policy_step_keeps_its_own_cou
     for e, B in enumerate(sizes):
         seen.clear()
         torch.manual_seed(e)
-        metrics = agent.update(fixed_batch(actor, B=B))
+        batch = fixed_batch(actor, B=B)
+        # as a collector's batch: ("collector", "traj_ids"), next to which the value loss looks for
+        # ("collector", "mask"), absent (the merge job's first run with critic.reuse_batches failed here)
+        batch["collector", "traj_ids"] = torch.arange(B)[:, None].expand(B, 30)
+        metrics = agent.update(batch)
         rows = sum(30 * b for b in sizes[max(0, e - 2):e + 1])  # T = 30; this epoch's and up to 2 kept
         # K_v = 2 passes of minibatches, then one diagnostic pass over this epoch's batch alone
         assert sum(seen[:-1]) == 2 * rows and seen[-1] == 30 * B

@@ -233,9 +233,10 @@ class DSMOPAgent:
         steps = 0
         inputs = loss_inputs(flat, [*value_loss.in_keys, *(jepa_loss.in_keys if use_jepa else ())],
                              [value_loss, jepa_loss] if use_jepa else [value_loss])
-        reused = self.critic_rows(inputs.keys(include_nested=True, leaves_only=True))
-        if reused:
-            inputs = torch.cat([inputs, *reused])
+        keys = list(inputs.keys(include_nested=True, leaves_only=True))
+        reused = self.critic_rows(keys)
+        if reused:  # leaves only: a loss-mask lookup leaves an empty ("collector",) the kept rows lack
+            inputs = torch.cat([inputs.select(*keys), *reused])
         for one_pass in shuffled_passes(inputs, self.minibatch, self.k_v, equal=False):
             for sub in one_pass:
                 out = value_loss(sub)
