@@ -31,6 +31,7 @@ critic:                      # policy evaluation (Eq. 1-2) + DC-JEPA (Eq. 15-18)
   # earlier ones (the updater's kept batches), their value targets from the lagged critic with traces
   # cut by min(1, pi / mu) (V-trace's).  1: the paper, this epoch's batch only (a deviation when > 1;
   # docs/method_map.md).  K_v passes over all the rows, so R batches make R x the minibatch steps.
+  # Measured (docs/results.md, "The critic on earlier batches too"): 2 and 4 below 1 on success.
   reuse_batches: 1
 jepa:
   coef: 1.0                  # lambda_JEPA of Eq. 18
