@@ -85,8 +85,12 @@ ISSUE_11_OPTIONS = ["constraint.window=3", "constraint.z=0.5", "updater.entropy_
                     "critic.head_rewards=absorbing", "critic.reward_scale=[1,1,1,1]"]
 
 
-@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS, ["collector.frames_per_epoch=512"], ["updater.reuse_batches=1"]],
-                         ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots", "one_batch"])
+CRITIC_REUSE = ["updater.reuse_batches=1", "critic.reuse_batches=3"]
+
+
+@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS, ["collector.frames_per_epoch=512"], ["updater.reuse_batches=1"],
+                                     CRITIC_REUSE],
+                         ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots", "one_batch", "critic_reuse"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, options):
     """With a constraint window the check's episode buffer is learned state: resume must restore it.
     512 frames on one worker: envs_per_worker=auto steps 4 episodes together, and resume keeps them.
@@ -106,6 +110,8 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, options):
         assert metrics(split)[-1]["policy/reused_batches"] == 2.0
     if options == ["updater.reuse_batches=1"]:  # the paper's step: this epoch's batch only
         assert "policy/reused_batches" not in metrics(split)[-1]
+    if options == CRITIC_REUSE:  # stage A of the resumed epoch on the two batches (with JEPA's inputs) the checkpoint kept
+        assert metrics(split)[-1]["critic/reused_batches"] == 2.0 and "policy/reused_batches" not in metrics(split)[-1]
 
 
 def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
