@@ -81,10 +81,12 @@ def loss_inputs(batch: TensorDictBase, keys: Iterable[NestedKey], losses: Iterab
     Indexing a TensorDict costs per entry, and a collected batch holds some 60 (observations, infos,
     objectives, ``"next"``, ...) where a loss reads 4-8; selecting them once before the minibatch
     loop makes each minibatch's indexing that much cheaper. The values the losses see are the same
-    (a missing key fails in the loss as before: the selection is not strict).
+    (a missing key fails in the loss as before: the selection is not strict). Mask keys are taken only
+    where present: selecting an absent ``("collector", "mask")`` would leave an empty ``("collector",)``.
     """
-    wanted = list(dict.fromkeys([*keys, *(k for loss in losses for k in loss._loss_mask_keys())]))
-    return batch.select(*wanted, strict=False)
+    present = batch.keys(include_nested=True)
+    masks = [k for loss in losses for k in loss._loss_mask_keys() if k in present]
+    return batch.select(*dict.fromkeys([*keys, *masks]), strict=False)
 
 
 def minibatches(flat: TensorDictBase, size: int, epochs: int) -> Iterator[TensorDictBase]:

@@ -228,15 +228,14 @@ class DSMOPAgent:
         self.head_rewards(batch)
         value_loss.compute_advantage(batch)  # targets R = A + V(s; phi_targ), the lagged critic
         flat = batch.reshape(-1)
-        use_jepa = float(jepa_loss.jepa_coeff) > 0
+        use_jepa = self.uses_jepa
         sums = {"loss_value": 0.0, "loss_jepa": 0.0}
         steps = 0
         inputs = loss_inputs(flat, [*value_loss.in_keys, *(jepa_loss.in_keys if use_jepa else ())],
                              [value_loss, jepa_loss] if use_jepa else [value_loss])
-        keys = list(inputs.keys(include_nested=True, leaves_only=True))
-        reused = self.critic_rows(keys)
-        if reused:  # leaves only: a loss-mask lookup leaves an empty ("collector",) the kept rows lack
-            inputs = torch.cat([inputs.select(*keys), *reused])
+        reused = self.critic_rows(inputs.keys(include_nested=True, leaves_only=True))
+        if reused:
+            inputs = torch.cat([inputs, *reused])
         for one_pass in shuffled_passes(inputs, self.minibatch, self.k_v, equal=False):
             for sub in one_pass:
                 out = value_loss(sub)
@@ -298,13 +297,18 @@ class DSMOPAgent:
             metrics.update(ncrpg_metrics(diag, self.check.history))
         return metrics
 
+    @property
+    def uses_jepa(self) -> bool:
+        """Whether stage A trains DC-JEPA (lambda_JEPA > 0; 0 is the ablation w/o DC-JEPA)."""
+        return float(self.jepa_loss.jepa_coeff) > 0
+
     def kept_keys(self) -> list:
         """What :meth:`keep` keeps of a batch: the value loss's inputs (observations, the heads' rewards,
         the cost, done flags), the actor's inputs, the action and its behaviour log-probability, and
         with ``critic_reuse_batches > 1`` the JEPA loss's inputs (where it is used)."""
         keys = self.updater.tensor_keys
         value_keys = [k for k in self.value_loss.in_keys if k != self.value_loss.tensor_keys.value_target]
-        jepa_keys = self.jepa_loss.in_keys if self.critic_reuse_batches > 1 and float(self.jepa_loss.jepa_coeff) > 0 else []
+        jepa_keys = self.jepa_loss.in_keys if self.critic_reuse_batches > 1 and self.uses_jepa else []
         return list(dict.fromkeys([*value_keys, *jepa_keys, *self.actor.in_keys, keys.action, keys.sample_log_prob]))
 
     def keep(self, batch: TensorDictBase) -> None:
