@@ -133,6 +133,33 @@ def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
     assert [r["epoch"] for r in metrics(out)] == list(range(done + 1))
 
 
+def test_sigterm_to_the_process_group_checkpoints_without_waiting_for_the_workers(tmp_path):
+    """A stop that signals the whole process group (Ctrl-C in a shell, Slurm, Kubernetes) kills the
+    collector's workers with the main process. Signalled in its update (a long one: K_v = 150), the
+    main process finishes the epoch and checkpoints it at once: it sends no weights to the dead
+    workers, whose acknowledgment TorchRL would await 60 s each (WEIGHT_SYNC_TIMEOUT)."""
+    out = tmp_path / "run"
+    args = ["epochs=500", "collector.workers=2", "collector.frames_per_epoch=512", "critic.k_v=150", "critic.minibatch=64",
+            "logger.backend=none", "logger.video=false", "progress=false", "eval.run=false", "threads=1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, str(RECIPE), *args, f"output_dir={out}"], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 180
+    while time.time() < deadline and not ((out / "metrics.jsonl").exists() and len(metrics(out)) >= 1):
+        time.sleep(0.1)
+    first = metrics(out)[0]
+    # into the next epoch's update: past its collection (about as long as epoch 0's), well before its end
+    time.sleep(first["time/collect_s"] + 0.25 * first["time/update_s"])
+    os.killpg(proc.pid, signal.SIGTERM)
+    signalled = time.time()
+    _, err = proc.communicate(timeout=300)
+    assert time.time() - signalled < 30, f"{time.time() - signalled:.0f} s from the signal to the exit"
+    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
+    done = len(metrics(out))
+    assert done >= 2  # the epoch in its update completed and was logged
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["epoch"] == done - 1
+
+
 def test_resume_re_exports_a_stale_actor(tmp_path):
     """A kill between the checkpoint's write and actor.pt's leaves the previous epoch's actor beside the
     new checkpoint: resume re-exports it from the checkpoint (and leaves a current one alone)."""

@@ -407,7 +407,7 @@ class TrainingRun:
     logger; ``with run:`` installs the signal handlers and starts the collector. ``run.epochs()``
     yields ``(epoch, batch)``: episodes restarted where :func:`restarts_episodes` says, none after the epoch in which
     SIGINT/SIGTERM arrived (or when it arrived during the collection). ``run.end_epoch(metrics)``
-    sends the new weights to the workers, adds ``time/*``, logs, checkpoints every
+    sends the new weights to the workers (none after a signal), adds ``time/*``, logs, checkpoints every
     ``checkpoint.every`` epochs and moves the progress bar. Leaving the ``with`` block normally
     checkpoints the last completed epoch; an exception leaves the last checkpoint as it was (the
     state may be half updated). ``run.finish()`` exits with ``128 + signal`` after a signal, else
@@ -492,7 +492,11 @@ class TrainingRun:
                 **episode_metrics(batch, crash_penalty=crash_penalty)}
 
     def end_epoch(self, metrics: dict[str, Any]) -> None:
-        self.collector.update_policy_weights_()
+        # after a signal no batch follows, so the workers need no weights; and a stop that signals the
+        # process group (Ctrl-C, Slurm, Kubernetes) has killed them: TorchRL would wait for each dead
+        # worker's acknowledgment for WEIGHT_SYNC_TIMEOUT (60 s) before this epoch's checkpoint
+        if not self.stop.requested:
+            self.collector.update_policy_weights_()
         t0, t1 = self._times
         t2 = time.perf_counter()
         metrics.update({"time/collect_s": t1 - t0, "time/update_s": t2 - t1,
