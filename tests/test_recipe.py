@@ -129,8 +129,10 @@ def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
     done = len(metrics(out))
     ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
     assert ckpt["epoch"] == done - 1
-    run([*TINY, f"epochs={done + 1}", f"output_dir={out}", f"resume={out}"])
+    proc = run([*TINY, f"epochs={done + 1}", f"output_dir={out}", f"resume={out}"])
     assert [r["epoch"] for r in metrics(out)] == list(range(done + 1))
+    # resumed between the epochs that restart the carried episodes (checkpoint.every=10), it says so
+    assert (f"note: resuming at epoch {done}, between the epochs that restart the episodes" in proc.stderr) == bool(done % 10)
 
 
 def test_sigterm_to_the_process_group_checkpoints_without_waiting_for_the_workers(tmp_path):
@@ -174,8 +176,8 @@ def test_resume_re_exports_a_stale_actor(tmp_path):
     save_checkpoint(out / "actor.pt", stale, fmt=ACTOR_FORMAT)
     proc = run([*TINY, "epochs=1", f"output_dir={out}", f"resume={out}"])
     assert "re-exported" in proc.stderr
-    # a resume at epoch 1 with checkpoint.every=10: the carried episodes restart there, and it says so
-    assert "note: resuming at epoch 1, between the epochs that restart the episodes" in proc.stderr
+    # a resume with no epoch left to train collects nothing, so no note on restarted episodes
+    assert "note: resuming" not in proc.stderr
     actor = load_checkpoint(out / "actor.pt")
     assert actor["source_sha256"] == ckpt["sha256"] and actor["epoch"] == ckpt["epoch"] == 0
     (out / "actor.pt").unlink()

@@ -442,7 +442,7 @@ class TrainingRun:
                   f"envs_per_worker)), under {shortest}: the finished episodes{where}, and so J, lean "
                   f"towards short ones (docs/performance.md)", file=sys.stderr)
         every = c["checkpoint"]["every"]
-        if ckpt is not None and carries_episodes(c) and self.start_epoch % every:
+        if ckpt is not None and carries_episodes(c) and self.start_epoch % every and self.start_epoch < c["epochs"]:
             print(f"note: resuming at epoch {self.start_epoch}, between the epochs that restart the episodes "
                   f"(multiples of checkpoint.every={every}): its episodes restart here, so from this epoch on "
                   f"the run collects other data than an uninterrupted one would (collector.carry_episodes)",
