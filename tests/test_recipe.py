@@ -146,15 +146,20 @@ def test_sigterm_to_the_process_group_checkpoints_without_waiting_for_the_worker
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, str(RECIPE), *args, f"output_dir={out}"], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.time() + 180
-    while time.time() < deadline and not ((out / "metrics.jsonl").exists() and len(metrics(out)) >= 1):
-        time.sleep(0.1)
-    first = metrics(out)[0]
-    # into the next epoch's update: past its collection (about as long as epoch 0's), well before its end
-    time.sleep(first["time/collect_s"] + 0.25 * first["time/update_s"])
-    os.killpg(proc.pid, signal.SIGTERM)
-    signalled = time.time()
-    _, err = proc.communicate(timeout=300)
+    try:
+        deadline = time.time() + 180
+        while time.time() < deadline and not ((out / "metrics.jsonl").exists() and len(metrics(out)) >= 1):
+            time.sleep(0.1)
+        first = metrics(out)[0]
+        # into the next epoch's update: past its collection (about as long as epoch 0's), well before its end
+        time.sleep(first["time/collect_s"] + 0.25 * first["time/update_s"])
+        os.killpg(proc.pid, signal.SIGTERM)
+        signalled = time.time()
+        _, err = proc.communicate(timeout=300)
+    finally:  # a failure above leaves no run behind
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
     assert time.time() - signalled < 30, f"{time.time() - signalled:.0f} s from the signal to the exit"
     assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
     done = len(metrics(out))
