@@ -114,14 +114,22 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, options):
         assert metrics(split)[-1]["critic/reused_batches"] == 2.0 and "policy/reused_batches" not in metrics(split)[-1]
 
 
+def start_recipe(args, **popen) -> subprocess.Popen:
+    """The recipe in the background (one thread per process), its stderr piped."""
+    return subprocess.Popen([sys.executable, str(RECIPE), *args], cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, **popen)
+
+
+def wait_for_first_epoch(out, timeout: float, poll: float) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline and not ((out / "metrics.jsonl").exists() and len(metrics(out)) >= 1):
+        time.sleep(poll)
+
+
 def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
     out = tmp_path / "run"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, str(RECIPE), *TINY, "epochs=500", f"output_dir={out}"],
-                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and not ((out / "metrics.jsonl").exists() and len(metrics(out)) >= 1):
-        time.sleep(0.5)
+    proc = start_recipe([*TINY, "epochs=500", f"output_dir={out}"])
+    wait_for_first_epoch(out, timeout=120, poll=0.5)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
@@ -143,13 +151,9 @@ def test_sigterm_to_the_process_group_checkpoints_without_waiting_for_the_worker
     out = tmp_path / "run"
     args = ["epochs=500", "collector.workers=2", "collector.frames_per_epoch=512", "critic.k_v=150", "critic.minibatch=64",
             "logger.backend=none", "logger.video=false", "progress=false", "eval.run=false", "threads=1"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, str(RECIPE), *args, f"output_dir={out}"], cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = start_recipe([*args, f"output_dir={out}"], start_new_session=True)
     try:
-        deadline = time.time() + 180
-        while time.time() < deadline and not ((out / "metrics.jsonl").exists() and len(metrics(out)) >= 1):
-            time.sleep(0.1)
+        wait_for_first_epoch(out, timeout=180, poll=0.1)
         first = metrics(out)[0]
         # into the next epoch's update: past its collection (about as long as epoch 0's), well before its end
         time.sleep(first["time/collect_s"] + 0.25 * first["time/update_s"])
