@@ -6,6 +6,7 @@
     python recipes/merge_baselines.py algo=sac_lag      # SAC-Lagrangian
     python recipes/merge_baselines.py algo=crpo         # CRPO
     python recipes/merge_baselines.py algo=npg          # NPG (TRPO), Table II's "Baseline (NPG)"
+    python recipes/merge_baselines.py algo=ncr_sac      # NCR-SAC: DSMOP-Drive's policy step on SAC's critic (a deviation)
     python recipes/merge_baselines.py algo=ppo_lag resume=outputs/ppo_lag/seed0   # continue a killed run, in its directory
 
 Same env, transform, frames per epoch, epochs, collectors, per-epoch seeding, metric names,
@@ -21,26 +22,30 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torchrl.data import OneHot
 
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.modules import make_actor, make_value_module
 from dsmop_torchrl.objectives import NaturalGradientUpdater
 from dsmop_torchrl.objectives.crpo import CRPOUpdater
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
+from dsmop_torchrl.objectives.multihead_sac import make_multihead_qvalue_network
 from dsmop_torchrl.train import ConfigError
 from dsmop_torchrl.train.baselines import PPOAgent, SACAgent, TrustRegionAgent, ValueCritics, make_qvalue_module
 from dsmop_torchrl.train.baselines.common import absorbing_success_utility
 from dsmop_torchrl.train.config import check_run_config, recipe_reference
-from dsmop_torchrl.train.dsmop import episode_horizon
+from dsmop_torchrl.train.baselines.ncr_sac import NCRSACAgent
+from dsmop_torchrl.train.dsmop import HeadRewards, episode_horizon
 from dsmop_torchrl.train.loop import TrainingRun, check_command_line, env_factory, prepare
 
-ALGOS = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")
+ALGOS = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg", "ncr_sac")
 UNCONSTRAINED = ("ppo", "sac", "npg")  # crash_penalty=auto -> 1.0 for these, 0.0 for the others
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 #: the sections build() reads for each algorithm, beyond the shared ones (run, env, reward, collector,
 #: model, constraint, logger, eval)
 SECTIONS = {"ppo": ("critic", "ppo"), "ppo_lag": ("critic", "ppo", "lagrangian"), "sac": ("sac",),
-            "sac_lag": ("sac", "lagrangian"), "npg": ("critic", "trpo"), "crpo": ("critic", "trpo")}
+            "sac_lag": ("sac", "lagrangian"), "npg": ("critic", "trpo"), "crpo": ("critic", "trpo"),
+            "ncr_sac": ("sac", "ncr")}
 #: (section, keys that must be > 0)
 POSITIVE = {
     "critic": ("lr", "gamma", "lmbda", "epochs", "minibatch"),
@@ -82,6 +87,8 @@ def validate(cfg: DictConfig) -> dict:
             raise ConfigError("sac.buffer_size must be >= sac.batch_size")
         if c["sac"]["target_entropy_weight"] < 0:
             raise ConfigError("sac.target_entropy_weight must be >= 0")
+    if c["algo"] == "ncr_sac" and not all(x > 0 for x in c["reward"]["xi"]):
+        raise ConfigError(f"reward.xi must be positive for algo=ncr_sac (NCR-PG's weights), got {c['reward']['xi']!r}")
     if "ppo" in c and c["ppo"]["entropy_coeff"] < 0:
         raise ConfigError("ppo.entropy_coeff must be >= 0")
     if "trpo" in c and c["trpo"]["fisher"] not in ("score", "kl"):
@@ -103,6 +110,18 @@ def build(c: dict, obs_shape, action_spec) -> dict:
     check = ConstraintCheck.from_config(c["constraint"])
     k = check.num_constraints
     lagrange = LagrangeMultiplier(c["constraint"]["cost_limit"], **c["lagrangian"]) if algo.endswith("_lag") else None
+    if algo == "ncr_sac":
+        if not isinstance(action_spec, OneHot):
+            raise ConfigError("algo=ncr_sac needs the discrete meta-actions (env.action_type=discrete)")
+        r, s, n = c["reward"], c["sac"], action_spec.shape[-1]
+        heads = HeadRewards(c["ncr"]["head_rewards"], v_max=r["v_max"], flow_scale=r["flow_scale"], w_steer=r["w_steer"],
+                            horizon=episode_horizon(c), gamma=s["gamma"])
+        qnets = [make_multihead_qvalue_network(obs_shape, n, 3, tuple(m["critic_hidden"]))
+                 for _ in range(s["num_qvalue_nets"])]
+        agent = NCRSACAgent(actor, qnets, make_qvalue_module(obs_shape, action_spec, tuple(m["critic_hidden"]), cost=True),
+                            n, check, heads, xi=r["xi"], psi2=c["ncr"]["psi2"],
+                            **{k: v for k, v in s.items() if k != "num_qvalue_nets"})
+        return dict(actor=actor, actor_kwargs=actor_kwargs, agent=agent)
     if algo in ("sac", "sac_lag"):
         hidden = tuple(m["critic_hidden"])
         cost_qvalues = [make_qvalue_module(obs_shape, action_spec, hidden, cost=True) for _ in range(k)]

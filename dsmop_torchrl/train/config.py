@@ -198,6 +198,9 @@ RANGES: dict[str, Range] = {
     "sac.target_entropy_weight": _NON_NEGATIVE,
     "sac.max_grad_norm": _POSITIVE,
     "sac.warmup_frames": _int(0),
+    # ncr_sac: the heads' rewards and NCR-PG's consensus pull (psi1 = 0: Adam scales the step)
+    "ncr.head_rewards": Range("choice", choices=("normalized", "absorbing", "absorbing_mean")),
+    "ncr.psi2": _POSITIVE,
     # lagrangian (LagrangeMultiplier checks its choices and repeats these)
     "lagrangian.init": _NON_NEGATIVE,
     "lagrangian.lr": _POSITIVE,

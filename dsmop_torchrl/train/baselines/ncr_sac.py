@@ -1,0 +1,152 @@
+"""NCR-SAC (:class:`NCRSACAgent`): DSR-MOPO's policy step (Eq. 6-10) on discrete SAC's off-policy critic.
+
+A deviation from the paper, built to test one reading of issue 11: that DSMOP-Drive trails SAC-Lag
+because its policy takes one trust-region step per batch, where SAC takes 512 gradient steps per
+2048 frames from a replay buffer (docs/method_map.md, "NCR-SAC"). Per epoch:
+
+1. the batch's objective rewards are rewritten as DSMOP-Drive's heads learn them
+   (:class:`~dsmop_torchrl.train.dsmop.HeadRewards`, ``absorbing`` by default) and stored with the
+   cost in a replay buffer;
+2. the ConstraintCheck estimates J_cost from the batch's episodes (its window, z and tolerance);
+3. ``round(utd_ratio * frames)`` gradient steps on sampled minibatches, each: the multi-head soft
+   Q critics (:class:`~dsmop_torchrl.objectives.multihead_sac.MultiHeadDiscreteSACLoss`), the cost Q
+   critic (:class:`~dsmop_torchrl.objectives.cost_critic.CostQValueLoss`) and the temperature learn
+   as in SAC-Lag; the actor moves along
+   * NCR-PG's direction (Eq. 6-9, :func:`~dsmop_torchrl.objectives.functional.ncr_direction`) of
+     the heads' actor-objective gradients, in the Euclidean metric (``psi1 = 0``: Adam takes the
+     place of the Fisher's scaling) with the consensus pull ``psi2``, when the constraint holds;
+   * the rectification direction (Eq. 10's: descend the violated cost, here
+     ``-grad E_pi[Q_c] + grad alpha H``), when the check found it violated: every step of that epoch.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from dsmop_torchrl.hooks import ConstraintCheck
+from dsmop_torchrl.objectives.cost_critic import CostQValueLoss
+from dsmop_torchrl.objectives.functional import ncr_direction
+from dsmop_torchrl.objectives.multihead_sac import MultiHeadDiscreteSACLoss
+
+#: the entries the replay buffer keeps (the objectives' key is the head rewards')
+BUFFER_KEYS = ("observation", "action", ("next", "observation"), ("next", "cost"), ("next", "done"),
+               ("next", "terminated"))
+
+
+class NCRSACAgent:
+    """NCR-SAC: multi-head soft Q critics from a replay buffer, NCR-PG / rectification actor steps.
+
+    Args:
+        actor: the ``ProbabilisticActor`` (categorical over the meta-actions).
+        qvalue_networks: the twin multi-head Q networks (``observation -> [*, n, H]``).
+        cost_qvalue: the cost Q network (``make_qvalue_module(..., cost=True)``), one constraint.
+        check: the ConstraintCheck (one constraint).
+        head_rewards: a :class:`~dsmop_torchrl.train.dsmop.HeadRewards`; the heads learn its key.
+        xi: the objectives' weights ``[H]`` in NCR-PG's minimax (Eq. 6). psi2: the consensus pull (> 0).
+        gamma, lr, batch_size, buffer_size, utd_ratio, tau, target_entropy_weight (target entropy =
+        weight * log n), alpha_init, max_grad_norm (the actor's direction and the critics' gradient
+        are clipped apart), warmup_frames: as :class:`~dsmop_torchrl.train.baselines.SACAgent`.
+    """
+
+    def __init__(self, actor, qvalue_networks: Sequence[nn.Module], cost_qvalue, num_actions: int,
+                 check: ConstraintCheck, head_rewards, *, xi: Sequence[float] = (1.0, 1.0, 1.0), psi2: float = 0.1,
+                 gamma: float = 0.99, lr: float = 1e-3, batch_size: int = 256, buffer_size: int = 100_000,
+                 utd_ratio: float = 0.25, tau: float = 0.005, alpha_init: float = 0.2,
+                 target_entropy_weight: float = 0.5, max_grad_norm: float | None = 10.0,
+                 warmup_frames: int = 0) -> None:
+        from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        from torchrl.objectives import SoftUpdate
+
+        if check.num_constraints != 1:
+            raise ValueError(f"NCR-SAC has one cost critic; the check has {check.num_constraints} constraints")
+        if not (psi2 > 0 and math.isfinite(psi2)):
+            raise ValueError(f"psi2 must be a finite number > 0 (psi1 = 0 here), got {psi2!r}")
+        self.actor, self.check, self.head_rewards = actor, check, head_rewards
+        self.xi = torch.as_tensor(xi, dtype=torch.float32)
+        if self.xi.ndim != 1 or not bool((self.xi > 0).all()):
+            raise ValueError(f"xi must be positive weights, one per objective head, got {list(xi)!r}")
+        self.loss = MultiHeadDiscreteSACLoss(actor, qvalue_networks, target_entropy=target_entropy_weight * math.log(num_actions),
+                                             alpha_init=alpha_init, gamma=gamma)
+        self.loss.set_keys(reward=head_rewards.key)
+        self.cost_loss = CostQValueLoss(actor, cost_qvalue, discrete=True, gamma=gamma)
+        self.cost_target = SoftUpdate(self.cost_loss, tau=tau)
+        self.actor_params = [p for p in actor.parameters() if p.requires_grad]
+        self.critic_params = [*self.loss.qvalue_networks.parameters(), self.loss.log_alpha,
+                              *self.cost_loss.cost_qvalue_network_params.values(True, True)]
+        self.optimizer = torch.optim.Adam([*self.actor_params, *self.critic_params], lr=lr)
+        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size)
+        self.batch_size, self.utd_ratio, self.tau, self.psi2 = int(batch_size), float(utd_ratio), float(tau), float(psi2)
+        self.max_grad_norm, self.warmup_frames = max_grad_norm, int(warmup_frames)
+        self._keys = (*BUFFER_KEYS, ("next", head_rewards.key))
+
+    def _flat_grad(self, objective: torch.Tensor) -> torch.Tensor:
+        grads = torch.autograd.grad(objective, self.actor_params, retain_graph=True, allow_unused=True)
+        return torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1) for g, p in zip(grads, self.actor_params)])
+
+    def actor_direction(self, sample: TensorDictBase, rectify: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(d, lambda*)``: the ascent direction of the actor's flat parameters on ``sample``
+        (``lambda*`` is ``None`` for a rectification)."""
+        if rectify:
+            objective = self.loss.entropy_objective(sample) - self.cost_loss.penalty(sample)
+            return self._flat_grad(objective), None
+        objectives = self.loss.actor_objectives(sample)
+        grads = torch.stack([self._flat_grad(f) for f in objectives])
+        d, lam, _ = ncr_direction(grads, None, xi=self.xi.to(grads.dtype), psi1=0.0, psi2=self.psi2)
+        return d, lam
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        self.head_rewards(batch)
+        missing = [k for k in self._keys if k not in batch.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"NCRSACAgent needs {missing} in the batch")
+        self.buffer.extend(batch.reshape(-1).select(*self._keys))
+        report = self.check(batch)
+        metrics = report.to_dict()
+        rectify = report.any_violated
+        steps = 0
+        if len(self.buffer) >= max(self.batch_size, self.warmup_frames):
+            steps = max(1, round(self.utd_ratio * batch.numel()))
+        sums: dict[str, float] = {}
+        for _ in range(steps):
+            sample = self.buffer.sample()
+            out, cost_out = self.loss(sample), self.cost_loss(sample)
+            direction, lam = self.actor_direction(sample, rectify)
+            self.optimizer.zero_grad(set_to_none=True)
+            (out["loss_qvalue"] + out["loss_alpha"] + cost_out["loss_cost_qvalue"]).backward()
+            offset = 0
+            for p in self.actor_params:  # the step descends -d, i.e. ascends the direction
+                p.grad = -direction[offset: offset + p.numel()].view_as(p).to(p.dtype)
+                offset += p.numel()
+            if self.max_grad_norm:
+                torch.nn.utils.clip_grad_norm_(self.actor_params, self.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(self.critic_params, self.max_grad_norm)
+            self.optimizer.step()
+            self.loss.soft_update(self.tau)
+            self.cost_target.step()
+            values = {"critic/loss_qvalue": out["loss_qvalue"], "critic/loss_cost_qvalue": cost_out["loss_cost_qvalue"],
+                      "critic/cost_qvalue": cost_out["cost_qvalue"], "policy/alpha": out["alpha"],
+                      "policy/entropy": out["entropy"], "policy/direction_norm": direction.norm()}
+            if lam is not None:
+                values.update({f"policy/lambda_{i}": v for i, v in enumerate(lam)})
+            for name, value in values.items():
+                sums[name] = sums.get(name, 0.0) + float(value.detach())
+        metrics.update({k: v / steps for k, v in sums.items()})
+        metrics.update({"policy/branch": float(rectify), "sac/gradient_steps": float(steps),
+                        "sac/buffer_frames": float(len(self.buffer))})
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "cost_loss": self.cost_loss.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "buffer": self.buffer.state_dict(),
+                "check": self.check.state_dict()}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.cost_loss.load_state_dict(state["cost_loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.check.load_state_dict(state["check"])
