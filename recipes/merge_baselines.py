@@ -87,8 +87,13 @@ def validate(cfg: DictConfig) -> dict:
             raise ConfigError("sac.buffer_size must be >= sac.batch_size")
         if c["sac"]["target_entropy_weight"] < 0:
             raise ConfigError("sac.target_entropy_weight must be >= 0")
-    if c["algo"] == "ncr_sac" and not all(x > 0 for x in c["reward"]["xi"]):
-        raise ConfigError(f"reward.xi must be positive for algo=ncr_sac (NCR-PG's weights), got {c['reward']['xi']!r}")
+    if c["algo"] == "ncr_sac":
+        if not all(x > 0 for x in c["reward"]["xi"]):
+            raise ConfigError(f"reward.xi must be positive for algo=ncr_sac (NCR-PG's weights), got {c['reward']['xi']!r}")
+        action = (c["env"]["config"].get("action") or {}).get("type", "DiscreteMetaAction")
+        if action != "DiscreteMetaAction":
+            raise ConfigError(f"algo=ncr_sac needs the discrete meta-actions: env.config.action.type is {action!r}, "
+                              "expected 'DiscreteMetaAction' (its Q critics are over a finite action set)")
     if "ppo" in c and c["ppo"]["entropy_coeff"] < 0:
         raise ConfigError("ppo.entropy_coeff must be >= 0")
     if "trpo" in c and c["trpo"]["fisher"] not in ("score", "kl"):
@@ -111,8 +116,8 @@ def build(c: dict, obs_shape, action_spec) -> dict:
     k = check.num_constraints
     lagrange = LagrangeMultiplier(c["constraint"]["cost_limit"], **c["lagrangian"]) if algo.endswith("_lag") else None
     if algo == "ncr_sac":
-        if not isinstance(action_spec, OneHot):
-            raise ConfigError("algo=ncr_sac needs the discrete meta-actions (env.action_type=discrete)")
+        if not isinstance(action_spec, OneHot):  # validate() refuses a continuous action config before this
+            raise ConfigError(f"algo=ncr_sac needs the discrete meta-actions, got the action spec {action_spec}")
         r, s, n = c["reward"], c["sac"], action_spec.shape[-1]
         heads = HeadRewards(c["ncr"]["head_rewards"], v_max=r["v_max"], flow_scale=r["flow_scale"], w_steer=r["w_steer"],
                             horizon=episode_horizon(c), gamma=s["gamma"])

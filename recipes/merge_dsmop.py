@@ -29,7 +29,7 @@ from dsmop_torchrl.train.dsmop import ALGOS, DSMOPAgent
 from dsmop_torchrl.train.loop import TrainingRun, check_command_line, env_factory, prepare
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
-BASELINES = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")  # recipes/merge_baselines.py's
+BASELINES = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg", "ncr_sac")  # recipes/merge_baselines.py's
 
 
 def validate(cfg: DictConfig) -> dict:

@@ -314,6 +314,7 @@ ALGO_METRICS = {
     "sac_lag": ("lagrangian/lambda", "critic/loss_cost_qvalue"),
     "crpo": ("policy/branch", "policy/kl", "critic/loss_cost"),
     "npg": ("policy/kl", "policy/accepted", "critic/loss_reward"),
+    "ncr_sac": ("policy/branch", "policy/alpha", "critic/loss_qvalue", "critic/loss_cost_qvalue", "sac/gradient_steps"),
 }
 
 
@@ -367,7 +368,7 @@ def test_success_end_absorbing_trains_and_logs_the_utility_itself(tmp_path, algo
         assert a[key] == b[key], key
 
 
-@pytest.mark.parametrize("algo", ["ppo_lag", "sac_lag"])
+@pytest.mark.parametrize("algo", ["ppo_lag", "sac_lag", "ncr_sac"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, algo):
     full, split = tmp_path / "full", tmp_path / "split"
     every = "checkpoint.every=2"  # epoch 1 carries epoch 0's episodes on; the resume starts at epoch 2
@@ -386,6 +387,10 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, algo):
     ("ppo_lag", ["lagrangian.method=newton"], "lagrangian: method"),
     ("ppo", ["reward.crash_penalty=-1"], "crash_penalty"),
     ("sac_lag", ["success_end=halt"], "success_end must be one of ['terminal', 'absorbing']"),
+    ("ncr_sac", ["ncr.psi2=0"], "ncr.psi2"),
+    ("ncr_sac", ["ncr.head_rewards=raw"], "ncr.head_rewards"),
+    ("ncr_sac", ["reward.xi=[1.0,0.0,1.0]"], "reward.xi must be positive for algo=ncr_sac"),
+    ("ncr_sac", ["+env.config.action={type: ContinuousAction}"], "algo=ncr_sac needs the discrete meta-actions"),
 ])
 def test_invalid_config_fails_before_training(tmp_path, algo, args, message):
     proc = run([*tiny(algo), f"output_dir={tmp_path / 'run'}", *args], timeout=120, check=False)

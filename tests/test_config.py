@@ -51,7 +51,7 @@ def is_numeric_or_bool(value):
 
 
 ALGOS = {"merge_dsmop": ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo"),
-         "merge_baselines": ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")}
+         "merge_baselines": ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg", "ncr_sac")}
 RUNS = [(name, algo) for name, algos in ALGOS.items() for algo in algos]
 
 

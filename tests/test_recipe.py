@@ -237,7 +237,7 @@ def test_every_algorithm_shares_the_setting():
 
     reference = recipe_config("merge_baselines", "ppo")
     algos = [("merge_dsmop", a) for a in ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")]
-    algos += [("merge_baselines", a) for a in ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg")]
+    algos += [("merge_baselines", a) for a in ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg", "ncr_sac")]
     for name, algo in algos:
         c = recipe_config(name, algo)
         assert c["algo"] == algo and c["output_dir"] == f"outputs/{algo}/seed0"

@@ -158,12 +158,12 @@ class MultiHeadDiscreteSACLoss(LossModule):
         with torch.no_grad():
             probs, log_probs = self._policy(nxt)
             next_q = self._min_q(self.target_qvalue_networks, nxt.get(self.tensor_keys.observation))
+            if next_q.shape[-1] != reward.shape[-1]:
+                raise ValueError(f"the Q networks give {next_q.shape[-1]} heads, {_next(self.tensor_keys.reward)!r} "
+                                 f"has {reward.shape[-1]}")
             soft_value = (probs[..., None] * (next_q - alpha * log_probs[..., None])).sum(-2)  # [*, H]
             target = reward + self.gamma * (~terminated).to(reward.dtype) * soft_value
         qs = [(net(obs) * action[..., None]).sum(-2) for net in self.qvalue_networks]  # J x [*, H]
-        if qs[0].shape != target.shape:
-            raise ValueError(f"the Q networks give {tuple(qs[0].shape[-1:])} heads, {_next(self.tensor_keys.reward)!r} "
-                             f"has {tuple(target.shape[-1:])}")
         loss_qvalue = sum(((q - target) ** 2).mean(0).sum() for q in [q.reshape(-1, q.shape[-1]) for q in qs])
         with torch.no_grad():
             probs, log_probs = self._policy(tensordict)

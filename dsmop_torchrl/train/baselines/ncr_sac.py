@@ -96,7 +96,11 @@ class NCRSACAgent:
         objectives = self.loss.actor_objectives(sample)
         grads = torch.stack([self._flat_grad(f) for f in objectives])
         d, lam, _ = ncr_direction(grads, None, xi=self.xi.to(grads.dtype), psi1=0.0, psi2=self.psi2)
-        return d, lam
+        # with psi1 = 0, d = (g_lambda + psi2 v0) / psi2: 1 / psi2 times a gradient. Scaled by
+        # psi2 / (1 + psi2) it is the convex combination (g_lambda + psi2 v0) / (1 + psi2), of the
+        # rectification gradient's size: the two branches share Adam's moment estimates, and a
+        # 10x larger direction after a rectification epoch would take 10x larger steps
+        return d * (self.psi2 / (1.0 + self.psi2)), lam
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         self.head_rewards(batch)
