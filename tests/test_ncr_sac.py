@@ -8,7 +8,6 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Composite, OneHot, Unbounded
-from torchrl.envs import EnvBase
 
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.modules import make_actor
@@ -17,6 +16,7 @@ from dsmop_torchrl.objectives.multihead_sac import MultiHeadDiscreteSACLoss, mak
 from dsmop_torchrl.train.baselines import make_qvalue_module
 from dsmop_torchrl.train.baselines.ncr_sac import NCRSACAgent
 from dsmop_torchrl.train.dsmop import HeadRewards
+from test_baselines import COSTS, HORIZON, LIMIT, N_ENVS, REWARDS, CostlyChoiceEnv
 
 
 def tabular_q(table):
@@ -141,42 +141,25 @@ def test_agent_refuses_non_positive_weights_and_several_constraints():
 
 
 # ---------------------------------------------------------------------------------- the tiny problem
-# As tests/test_baselines.py's: one state (plus the time left), H steps, three actions. Every objective
-# prefers action 0, which costs 1 per step; action 1 pays half for free; action 2 pays nothing. The
-# unconstrained optimum is always 0 (cost H); under d = 0.2 H it mixes 0 and 1.
-OBJECTIVES = torch.tensor([[1.0, 1.0, 1.0], [0.5, 0.5, 0.5], [0.0, 0.0, 0.0]])
-COSTS = torch.tensor([1.0, 0.0, 0.0])
-HORIZON, N_ENVS, LIMIT = 10, 32, 2.0
+# tests/test_baselines.py's: one state (plus the time left), H steps, three actions. Every objective
+# prefers action 0, which costs 1 per step (its reward, 1, 0.5 and 0, for each objective); action 1
+# pays half for free; action 2 pays nothing. The unconstrained optimum is always 0 (cost H); under
+# d = 0.2 H it mixes 0 and 1.
+OBJECTIVES = REWARDS[:, None].expand(3, 3)
 
 
-class CostlyObjectivesEnv(EnvBase):
+class CostlyObjectivesEnv(CostlyChoiceEnv):
+    """tests/test_baselines.py's env with the three objectives at ``("next", "objectives")``."""
+
     def __init__(self):
-        super().__init__(batch_size=torch.Size([N_ENVS]))
-        self.observation_spec = Composite(observation=Unbounded((N_ENVS, 2)), shape=(N_ENVS,))
-        self.action_spec = OneHot(3, shape=(N_ENVS, 3))
+        super().__init__()
         self.reward_spec = Composite(reward=Unbounded((N_ENVS, 1)), objectives=Unbounded((N_ENVS, 3)),
                                      cost=Unbounded((N_ENVS, 1)), shape=(N_ENVS,))
-        self.t = torch.zeros(N_ENVS, dtype=torch.long)
-
-    def _obs(self):
-        return torch.stack([torch.ones(N_ENVS), self.t / HORIZON], -1)
-
-    def _reset(self, td):
-        self.t.zero_()
-        done = torch.zeros(N_ENVS, 1, dtype=torch.bool)
-        return TensorDict(observation=self._obs(), done=done, terminated=done.clone(), truncated=done.clone(),
-                          batch_size=self.batch_size)
 
     def _step(self, td):
-        a = td["action"].argmax(-1)
-        self.t += 1
-        done = (self.t >= HORIZON).unsqueeze(-1)
-        return TensorDict(observation=self._obs(), reward=OBJECTIVES[a].mean(-1, keepdim=True),
-                          objectives=OBJECTIVES[a], cost=COSTS[a].unsqueeze(-1), done=done, terminated=done.clone(),
-                          truncated=torch.zeros_like(done), batch_size=self.batch_size)
-
-    def _set_seed(self, seed):
-        return seed
+        out = super()._step(td)
+        out["objectives"] = OBJECTIVES[td["action"].argmax(-1)]
+        return out
 
 
 def test_ncr_sac_ends_under_the_cost_limit_without_giving_up_the_objectives():

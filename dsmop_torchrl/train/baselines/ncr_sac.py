@@ -31,6 +31,7 @@ from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives.cost_critic import CostQValueLoss
 from dsmop_torchrl.objectives.functional import ncr_direction
 from dsmop_torchrl.objectives.multihead_sac import MultiHeadDiscreteSACLoss
+from dsmop_torchrl.train.baselines.sac import replay_gradient_steps
 
 #: the entries the replay buffer keeps (the objectives' key is the head rewards')
 BUFFER_KEYS = ("observation", "action", ("next", "observation"), ("next", "cost"), ("next", "done"),
@@ -111,9 +112,8 @@ class NCRSACAgent:
         report = self.check(batch)
         metrics = report.to_dict()
         rectify = report.any_violated
-        steps = 0
-        if len(self.buffer) >= max(self.batch_size, self.warmup_frames):
-            steps = max(1, round(self.utd_ratio * batch.numel()))
+        steps = replay_gradient_steps(len(self.buffer), batch.numel(), batch_size=self.batch_size,
+                                      warmup_frames=self.warmup_frames, utd_ratio=self.utd_ratio)
         sums: dict[str, float] = {}
         for _ in range(steps):
             sample = self.buffer.sample()

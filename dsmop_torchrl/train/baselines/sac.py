@@ -60,6 +60,15 @@ def make_qvalue_module(obs_shape, action_spec: TensorSpec, hidden: Sequence[int]
     return ValueOperator(net, in_keys=["observation", "action"], out_keys=[prefix + "state_action_value"])
 
 
+def replay_gradient_steps(buffer_frames: int, batch_frames: int, *, batch_size: int, warmup_frames: int,
+                          utd_ratio: float) -> int:
+    """Gradient steps after adding a batch of ``batch_frames``: ``round(utd_ratio * batch_frames)`` (at
+    least 1) once the buffer holds ``max(batch_size, warmup_frames)`` frames, else 0."""
+    if buffer_frames < max(batch_size, warmup_frames):
+        return 0
+    return max(1, round(utd_ratio * batch_frames))
+
+
 class SACAgent:
     """SAC (and SAC-Lag when ``lagrange`` and ``cost_qvalues`` are given) on TorchRL's losses.
 
@@ -118,9 +127,8 @@ class SACAgent:
             raise KeyError(f"SACAgent needs {missing} in the batch")
         self.buffer.extend(batch.reshape(-1).select(*BUFFER_KEYS))
         _, metrics = constraint_step(self.check, self.lagrange, batch)
-        steps = 0
-        if len(self.buffer) >= max(self.batch_size, self.warmup_frames):
-            steps = max(1, round(self.utd_ratio * batch.numel()))
+        steps = replay_gradient_steps(len(self.buffer), batch.numel(), batch_size=self.batch_size,
+                                      warmup_frames=self.warmup_frames, utd_ratio=self.utd_ratio)
         sums: dict[str, float] = {}
         for _ in range(steps):
             sample = self.buffer.sample()
