@@ -248,7 +248,7 @@ def test_every_method_reads_the_shared_constraint_window_and_margin():
 def test_every_agent_satisfies_the_protocol():
     agents = {algo: build_agent(small_config(algo))[1] for algo in ALGOS}
     agents.update(baseline_agents())
-    assert {type(a).__name__ for a in agents.values()} == {"DSMOPAgent", "PPOAgent", "TrustRegionAgent", "SACAgent"}
+    assert {type(a).__name__ for a in agents.values()} == {"DSMOPAgent", "PPOAgent", "TrustRegionAgent", "SACAgent", "NCRSACAgent"}
     for name, agent in agents.items():
         assert isinstance(agent, Agent), name
         assert isinstance(agent.actor, torch.nn.Module), name
