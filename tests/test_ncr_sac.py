@@ -112,7 +112,7 @@ def test_ncr_branch_direction_is_ncr_pg_of_the_heads_gradients_and_rectification
         agent.loss.actor_objectives(sample)[h].backward()
         grads.append(torch.cat([p.grad.reshape(-1) for p in agent.actor_params]))
     grads = torch.stack(grads)
-    d_ref, lam_ref, info = ncr_direction(grads, None, psi1=0.0, psi2=0.1)
+    d_ref, lam_ref, _ = ncr_direction(grads, None, psi1=0.0, psi2=0.1)
     d_ref = d_ref * 0.1 / 1.1  # the agent's scale: a convex combination of gradients
     assert torch.allclose(d, d_ref, atol=1e-6) and torch.allclose(lam, lam_ref, atol=1e-6)
     gains = grads @ d  # Eq. 6's equal-gain property: the active heads gain alike, the others no less
