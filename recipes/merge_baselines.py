@@ -35,7 +35,8 @@ from dsmop_torchrl.train.baselines import PPOAgent, SACAgent, TrustRegionAgent, 
 from dsmop_torchrl.train.baselines.common import absorbing_success_utility
 from dsmop_torchrl.train.config import check_run_config, recipe_reference
 from dsmop_torchrl.train.baselines.ncr_sac import NCRSACAgent
-from dsmop_torchrl.train.dsmop import HeadRewards, episode_horizon
+from dsmop_torchrl.objectives.shaping import HeadRewards
+from dsmop_torchrl.train.dsmop import ALGOS as DSMOP_ALGOS, episode_horizon
 from dsmop_torchrl.train.loop import TrainingRun, check_command_line, env_factory, prepare
 
 ALGOS = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg", "ncr_sac")
@@ -62,7 +63,7 @@ def validate(cfg: DictConfig) -> dict:
     sections the config has."""
     c = OmegaConf.to_container(cfg, resolve=True)
     c.pop("hydra", None)
-    if c.get("algo") in ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo"):
+    if c.get("algo") in DSMOP_ALGOS:
         raise ConfigError(f"algo={c['algo']} is DSMOP-Drive: run it with recipes/merge_dsmop.py")
     if c.get("reward", {}).get("crash_penalty") == "auto":
         c["reward"]["crash_penalty"] = 1.0 if c.get("algo") in UNCONSTRAINED else 0.0
@@ -96,8 +97,6 @@ def validate(cfg: DictConfig) -> dict:
                               "expected 'DiscreteMetaAction' (its Q critics are over a finite action set)")
     if "ppo" in c and c["ppo"]["entropy_coeff"] < 0:
         raise ConfigError("ppo.entropy_coeff must be >= 0")
-    if "trpo" in c and c["trpo"]["fisher"] not in ("score", "kl"):
-        raise ConfigError(f"trpo.fisher must be 'score' or 'kl', got {c['trpo']['fisher']!r}")
     if "lagrangian" in c:
         try:
             LagrangeMultiplier(c["constraint"]["cost_limit"], **c["lagrangian"])

@@ -1,6 +1,7 @@
 """DSMOP-Drive on the merge ramp: train, log, checkpoint, resume, evaluate.
 
-    python recipes/merge_dsmop.py                                   # the paper's setup (250 epochs)
+    python recipes/merge_dsmop.py                                   # DSMOP-Drive (250 epochs)
+    python recipes/merge_dsmop.py algo=dsmop_paper                  # in the paper's own configuration
     python recipes/merge_dsmop.py algo=dsmop_no_jepa                # ablation: w/o DC-JEPA
     python recipes/merge_dsmop.py algo=dsmop_no_dsrmopo             # ablation: w/o DSR-MOPO
     python recipes/merge_dsmop.py resume=outputs/dsmop/seed0        # continue a killed run, in its directory
@@ -50,15 +51,6 @@ def validate(cfg: DictConfig) -> dict:
             raise ConfigError(f"critic.{key} must be positive, got {c['critic'][key]!r}")
     if not 0 <= c["critic"]["target_keep"] < 1 or not 0 <= c["jepa"]["tau"] < 1:
         raise ConfigError("critic.target_keep and jepa.tau must lie in [0, 1)")
-    if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["entropy_coef"]:
-        raise ConfigError("updater.entropy_coef applies to NCR-PG only: algo=dsmop_no_dsrmopo takes a plain "
-                          "natural-gradient step (NaturalGradientUpdater) without an entropy term; set it to 0")
-    if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["cost_objective_xi"]:
-        raise ConfigError("updater.cost_objective_xi is a weight of NCR-PG's objectives, which "
-                          "algo=dsmop_no_dsrmopo does not run (its cost enters through scalarized_cost_weight); set it to 0")
-    if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["rectify_max_kl"] is not None:
-        raise ConfigError("updater.rectify_max_kl applies to the rectification step (Eq. 10), which "
-                          "algo=dsmop_no_dsrmopo does not take; set it to null")
     return c
 
 

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=None,
                         help="frames of each batch (default: the run's collector.frames_per_epoch)")
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
-                        help="take the steps with another config value, e.g. updater.rectify_max_kl=0.03 "
+                        help="take the steps with another config value, e.g. updater.max_kl=0.03 "
                              "(YAML value; repeatable)")
     parser.add_argument("--out", default=None, help="JSON output (default outputs/step_effect/<run>.json)")
     args = parser.parse_args(argv)

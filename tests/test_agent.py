@@ -17,9 +17,10 @@ from recipe_helpers import ROOT, metrics, recipe_config, run_recipe
 
 OBS, ACTIONS = (5, 5), OneHot(5)
 #: DSMOPAgent.update on fixed_batch(), two epochs per case, as recipes/merge_dsmop.py's policy_evaluation +
-#: policy_improvement computed them at commit 0a57fc9 (before the agent existed); see fixed_batch_run
+#: policy_improvement computed them at commit 0a57fc9 (before the agent existed); see fixed_batch_run.
+#: dsmop_limit0_absorbing as commit 05cf0b7 computed it (the last with the study levers)
 REFERENCE = ROOT / "tests" / "data" / "dsmop_fixed_batch.json"
-#: the head settings of the config these references were computed with (the default until issue 11's study)
+#: the paper's head settings (algo/dsmop_paper.yaml), those of the references
 RAW_HEADS = {"critic.head_rewards": "raw", "critic.reward_scale": [0.0333, 0.1, 1.0, 1.0]}
 CASES = {
     "dsmop": ("dsmop", {**RAW_HEADS, "constraint.cost_limit": 10.0}),  # NCR-PG (no violation)
@@ -27,7 +28,7 @@ CASES = {
     "dsmop_no_jepa": ("dsmop_no_jepa", RAW_HEADS),
     "dsmop_no_dsrmopo": ("dsmop_no_dsrmopo", RAW_HEADS),
     "dsmop_limit0_absorbing": ("dsmop", {"constraint.cost_limit": 0.0, "critic.head_rewards": "absorbing",
-                                         "critic.reward_scale": [1, 1, 1, 1], "updater.entropy_coef": 0.01}),
+                                         "critic.reward_scale": [1, 1, 1, 1]}),
 }
 
 
@@ -115,8 +116,6 @@ def test_update_on_a_fixed_batch_reproduces_the_pre_agent_recipe(case):
         # sample space (cg_space="auto"): the same step within the tolerance, but its Fisher-product
         # counts are that path's (one product, the step's scale), not the recorded parameter space's.
         sample_space = bool(row.pop("policy/cg_sample_space"))
-        # logged since 2026-12-18: the accepted steps of the batch (updater.policy_steps, default 1)
-        assert row.pop("policy/policy_steps") == float(row["policy/accepted"]), (case, epoch)
         assert set(row) == set(ref), (epoch, set(row) ^ set(ref))
         for key, value in ref.items():
             if sample_space and key in ("policy/num_fvp", "policy/num_fvp_calls"):
@@ -124,30 +123,6 @@ def test_update_on_a_fixed_batch_reproduces_the_pre_agent_recipe(case):
                 continue
             exact = key in ("policy/branch", "policy/accepted", "constraint/most_violated", "constraint/n_episodes")
             assert same(row[key], value, exact), (case, epoch, key, row[key], value)
-
-
-def test_cost_objective_logs_the_cost_share_of_lambda():
-    """updater.cost_objective_xi > 0: the epoch logs policy/lambda_cost beside the objective heads' lambda*,
-    together on the simplex; with 0 (the default) the key is not logged (test above)."""
-    rows = fixed_batch_run(small_config("dsmop", **{**RAW_HEADS, "constraint.cost_limit": 10.0,
-                                                   "updater.cost_objective_xi": 1.0}))
-    for row in rows:
-        assert row["policy/branch"] == 0
-        share = sum(row[f"policy/lambda_{name}"] for name in ("eff", "flow", "comf")) + row["policy/lambda_cost"]
-        assert share == pytest.approx(1.0, abs=1e-5)
-
-
-@pytest.mark.parametrize("case", ["dsmop", "dsmop_rectify", "dsmop_no_dsrmopo"])
-def test_policy_steps_reach_the_updater_and_move_the_actor_further(case):
-    """updater.policy_steps: both updaters (NCR-PG with its rectification, and the ablation's natural
-    gradient) take several steps per batch, log how many, and the actor moves further from the batch's
-    policy than with one step (policy/kl: the KL from the batch's policy), within the total bound."""
-    algo, overrides = CASES[case]
-    one = fixed_batch_run(small_config(algo, **overrides), epochs=1)[0]
-    three = fixed_batch_run(small_config(algo, **overrides, **{"updater.policy_steps": 3}), epochs=1)[0]
-    assert one.get("policy/branch") == three.get("policy/branch") and one["policy/policy_steps"] == 1
-    assert three["policy/policy_steps"] >= 2
-    assert one["policy/kl"] < three["policy/kl"] <= 3 * small_config(algo)["updater"]["max_kl"] * (1 + 1e-6)
 
 
 def test_cost_lmbda_gives_the_cost_head_its_own_gae_lambda():

@@ -50,7 +50,7 @@ def is_numeric_or_bool(value):
     return isinstance(value, list) and bool(value) and all(isinstance(v, (int, float)) for v in value)
 
 
-ALGOS = {"merge_dsmop": ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo"),
+ALGOS = {"merge_dsmop": ("dsmop", "dsmop_paper", "dsmop_no_jepa", "dsmop_no_dsrmopo"),
          "merge_baselines": ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg", "ncr_sac")}
 RUNS = [(name, algo) for name, algos in ALGOS.items() for algo in algos]
 
@@ -132,16 +132,8 @@ def test_the_shipped_configs_pass(name):
     ("merge_dsmop", "epochs=0", "epochs must be an integer >= 1"),
     ("merge_dsmop", "logger.video=yes", "logger.video must be true or false, got 'yes'"),
     ("merge_dsmop", "logger.backend=mlflow", "logger.backend must be one of"),
-    ("merge_dsmop", "updater.fisher=exact", r"updater.fisher must be one of \['score', 'kl'\]"),
-    ("merge_dsmop", "updater.entropy_coef=-0.1", "updater.entropy_coef must be a finite number >= 0"),
-    ("merge_dsmop", "updater.rectify_max_kl=0", "updater.rectify_max_kl must be a finite number > 0"),
-    ("merge_dsmop", "updater.cost_objective_xi=-1", "updater.cost_objective_xi must be a finite number >= 0"),
-    ("merge_dsmop", "updater.policy_steps=0", "updater.policy_steps must be an integer >= 1"),
-    ("merge_dsmop", "updater.policy_steps=2.5", "updater.policy_steps must be an integer >= 1"),
-    ("merge_dsmop", "updater.max_total_kl=-0.1", "updater.max_total_kl must be a finite number > 0"),
     ("merge_dsmop", "updater.reuse_batches=0", "updater.reuse_batches must be an integer >= 1"),
     ("merge_dsmop", "updater.reuse_batches=1.5", "updater.reuse_batches must be an integer >= 1"),
-    ("merge_dsmop", "critic.reuse_batches=0", "critic.reuse_batches must be an integer >= 1"),
     ("merge_dsmop", "constraint.window=0", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.window=2.5", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.z=-1", "constraint.z must be a finite number >= 0"),
@@ -204,31 +196,9 @@ def test_no_type_error_escapes_for_any_ranged_setting(name, algo):
     assert checked >= 20
 
 
-def test_entropy_coef_is_refused_where_no_updater_reads_it():
-    """dsmop_no_dsrmopo's plain natural-gradient step has no entropy term: > 0 would be silently ignored."""
-    with pytest.raises(ConfigError, match="updater.entropy_coef applies to NCR-PG only"):
-        validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.entropy_coef=0.01"])
-    validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.entropy_coef=0"])
-    validate("merge_dsmop", ["updater.entropy_coef=0.01"])
-
-
-def test_cost_objective_xi_is_refused_where_ncr_pg_does_not_run():
-    with pytest.raises(ConfigError, match="updater.cost_objective_xi is a weight of NCR-PG's objectives"):
-        validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.cost_objective_xi=1.0"])
-    validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.cost_objective_xi=0"])
-    validate("merge_dsmop", ["updater.cost_objective_xi=1.0"])
-
-
-def test_rectify_max_kl_is_refused_where_nothing_rectifies():
-    with pytest.raises(ConfigError, match="updater.rectify_max_kl applies to the rectification step"):
-        validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.rectify_max_kl=0.03"])
-    validate("merge_dsmop", ["algo=dsmop_no_dsrmopo"])
-    validate("merge_dsmop", ["updater.rectify_max_kl=0.03"])
-
-
 @pytest.mark.parametrize("name, overrides, message", [
-    ("merge_dsmop", ["updater.polcy_steps=3"],
-     r"unknown config key 'updater.polcy_steps' \(did you mean 'updater.policy_steps'\?\); valid keys here: .*max_kl"),
+    ("merge_dsmop", ["updater.reuse_batchs=3"],
+     r"unknown config key 'updater.reuse_batchs' \(did you mean 'updater.reuse_batches'\?\); valid keys here: .*max_kl"),
     ("merge_dsmop", ["algo=dsmop_no_jepa", "jepa.cooef=1"], r"'jepa.cooef' \(did you mean 'jepa.coef'\?\)"),
     ("merge_dsmop", ["updatr.max_kl=0.1"], r"'updatr.max_kl' \(did you mean 'updater'\?\); valid keys at the top"),
     ("merge_dsmop", ["seed.x=1"], r"'seed.x': 'seed' is a value, not a section"),
@@ -243,7 +213,7 @@ def test_an_unknown_command_line_key_is_named_with_the_closest_valid_ones(name, 
 
     with pytest.raises(ConfigError, match=message):
         check_overrides(CONFIG_DIR, name, overrides)
-    check_overrides(CONFIG_DIR, name, ["updater.policy_steps=2" if name == "merge_dsmop" else "ppo.lr=3", "-m", "--cfg"])
+    check_overrides(CONFIG_DIR, name, ["updater.reuse_batches=2" if name == "merge_dsmop" else "ppo.lr=3", "-m", "--cfg"])
     check_overrides(CONFIG_DIR, name, ["+foo=1"])  # added on purpose: the run's unknown-key check decides
 
 
@@ -257,8 +227,8 @@ def test_the_recipe_exits_2_with_the_suggestion(tmp_path):
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "merge_dsmop.py"), "updater.polcy_steps=3",
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "merge_dsmop.py"), "updater.reuse_batchs=3",
                            f"output_dir={tmp_path}/run"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2, proc.stderr
-    assert "error: unknown config key 'updater.polcy_steps' (did you mean 'updater.policy_steps'?)" in proc.stderr
+    assert "error: unknown config key 'updater.reuse_batchs' (did you mean 'updater.reuse_batches'?)" in proc.stderr
     assert not (tmp_path / "run").exists()

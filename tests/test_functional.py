@@ -166,26 +166,9 @@ class _TinyPolicy:
     def log_prob(self, p):
         return self.dist(p).log_prob(self.actions)
 
-    def kl(self, p):
-        with torch.no_grad():
-            old = self.dist(self.params)
-        return torch.distributions.kl_divergence(old, self.dist(p))
-
     def score_fisher(self):
         J = torch.autograd.functional.jacobian(self.log_prob, self.params)  # [N, n] per-sample scores
         return J.T @ J / J.shape[0]
-
-    def distribution_fisher(self):
-        """E_s[J_out^T F_out J_out] with the closed-form Fisher of the distribution in output space."""
-        J = torch.autograd.functional.jacobian(self.outputs, self.params)  # [N, out, n]
-        out = self.outputs(self.params).detach()
-        if self.kind == "categorical":
-            p = out.softmax(-1)
-            f_out = torch.diag_embed(p) - p[:, :, None] * p[:, None, :]
-        else:
-            _, log_std = out.chunk(2, -1)
-            f_out = torch.diag_embed(torch.cat([torch.exp(-2 * log_std), torch.full_like(log_std, 2.0)], -1))
-        return torch.einsum("soi,sop,spj->ij", J, f_out, J) / J.shape[0]
 
 
 @pytest.mark.parametrize("kind", ["categorical", "gaussian"])
@@ -194,30 +177,17 @@ def test_score_fvp_equals_explicit_empirical_fisher(kind):
     F = policy.score_fisher()
     for damping in (0.0, 0.1):
         v = torch.randn(policy.n, dtype=DTYPE)
-        fv = fisher_vector_product(policy.log_prob, policy.params, v, kind="score", damping=damping)
+        fv = fisher_vector_product(policy.log_prob, policy.params, v, damping=damping)
         torch.testing.assert_close(fv, F @ v + damping * v, rtol=1e-10, atol=1e-12)
     # a product closure reuses one graph for many vectors
     params = policy.params.clone().requires_grad_(True)
-    mvp = make_fisher_vector_product(policy.log_prob(params), params, kind="score")
+    mvp = make_fisher_vector_product(policy.log_prob(params), params)
     V = torch.randn(3, policy.n, dtype=DTYPE)
     torch.testing.assert_close(torch.stack([mvp(v) for v in V]), V @ F, rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("kind", ["categorical", "gaussian"])
-def test_kl_hessian_fvp_equals_distribution_fisher(kind):
-    policy = _TinyPolicy(kind)
-    F = policy.distribution_fisher()
-    v = torch.randn(policy.n, dtype=DTYPE)
-    fv = fisher_vector_product(policy.kl, policy.params, v, kind="kl", damping=0.05)
-    torch.testing.assert_close(fv, F @ v + 0.05 * v, rtol=1e-9, atol=1e-11)
-    # the sampled-action Fisher of Eq. 5 is a different matrix (it only agrees in expectation)
-    assert not torch.allclose(policy.score_fisher(), F, atol=1e-3)
-
-
 def test_fvp_rejects_bad_arguments():
     p = torch.zeros(3, requires_grad=True)
-    with pytest.raises(ValueError, match="kind"):
-        make_fisher_vector_product(p * 1, p, kind="hessian")
     with pytest.raises(ValueError, match="damping"):
         make_fisher_vector_product(p * 1, p, damping=-1.0)
     with pytest.raises(ValueError, match="require grad"):
@@ -267,7 +237,7 @@ def _damped_score_fisher(damping: float):
     policy = _TinyPolicy("categorical", num_samples=60)
     F = policy.score_fisher() + damping * torch.eye(policy.n, dtype=DTYPE)
     params = policy.params.clone().requires_grad_(True)
-    mvp = make_fisher_vector_product(policy.log_prob(params), params, kind="score", damping=damping)
+    mvp = make_fisher_vector_product(policy.log_prob(params), params, damping=damping)
     return policy, F, mvp
 
 

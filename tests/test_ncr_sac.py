@@ -15,7 +15,7 @@ from dsmop_torchrl.objectives.functional import ncr_direction
 from dsmop_torchrl.objectives.multihead_sac import MultiHeadDiscreteSACLoss, make_multihead_qvalue_network
 from dsmop_torchrl.train.baselines import make_qvalue_module
 from dsmop_torchrl.train.baselines.ncr_sac import NCRSACAgent
-from dsmop_torchrl.train.dsmop import HeadRewards
+from dsmop_torchrl.objectives.shaping import HeadRewards
 from test_baselines import COSTS, HORIZON, LIMIT, N_ENVS, REWARDS, CostlyChoiceEnv
 
 

@@ -162,51 +162,6 @@ def test_ncr_step_equals_dense_reference_on_linear_softmax_policy():
     )
 
 
-def test_cost_objective_ncr_step_equals_dense_reference_over_objectives_and_negated_cost():
-    """cost_objective_xi: Eq. 6-9 over the rows (g_eff, g_flow, g_comf, -g_cost) with weights (xi, xi_c),
-    against dense solves and SLSQP; lambda splits into the objective and the cost part."""
-    actor = _linear_actor()
-    batch = _batch(actor)
-    max_kl, damping, psi1, psi2, xi_c = 0.01, 0.01, 1.0, 0.2, 0.7
-    xi = torch.tensor([1.0, 0.5, 2.0])
-    updater = NCRPGUpdater(actor, xi=xi, psi1=psi1, psi2=psi2, max_kl=max_kl, cg_damping=damping, cg_iters=60,
-                           normalize_advantage=False, cost_objective_xi=xi_c)
-    J, F = _linear_softmax_reference(actor, batch, damping)
-    G = (batch["advantage"].double().T @ J) / len(J)
-    rows, xi_all = torch.cat([G[:3], -G[3:]]), torch.cat([xi, torch.tensor([xi_c])])
-    lam_ref, d_ref = _dense_ncr_reference(rows, F, xi_all, psi1, psi2)
-    before = _params(actor)
-    info = updater(batch)
-    assert bool(info["accepted"]) and int(info["branch"]) == 0
-    torch.testing.assert_close(info["lambda"].double(), lam_ref[:3], atol=1e-4, rtol=0)
-    torch.testing.assert_close(info["lambda_cost"].double(), lam_ref[3:], atol=1e-4, rtol=0)
-    _assert_parallel(_params(actor) - before, d_ref)
-    torch.testing.assert_close(info["weighted_gain_cost"].double(), xi_c * (-G[3:] @ d_ref), rtol=1e-3, atol=1e-6)
-    weights = torch.cat([info["lambda"] * xi, -info["lambda_cost"] * xi_c])  # the cost surrogate enters negated
-    improvement = torch.cat([info["objective_improvement"], info["cost_improvement"]])
-    assert float(info["target_improvement"]) == pytest.approx(float(weights @ improvement), rel=1e-4)
-
-
-def test_cost_objective_keeps_ncr_steps_from_raising_a_conflicting_cost():
-    """An objective that rewards the costly action: the paper's NCR-PG step raises the cost surrogate, the
-    one with the cost as an objective lowers it (both measured at the applied step)."""
-    results = {}
-    for xi_c in (0.0, 1.0):
-        actor = _linear_actor(seed=3)
-        batch = _batch(actor, seed=4)
-        a = batch["action"]
-        batch["advantage"][:, 0] = (a == 3).float() + 0.1 * batch["advantage"][:, 0]  # eff likes action 3
-        info = NCRPGUpdater(actor, psi2=0.01, max_kl=0.01, cost_objective_xi=xi_c)(batch)
-        assert bool(info["accepted"]) and int(info["branch"]) == 0
-        assert ("lambda_cost" in info.keys()) == (xi_c > 0)
-        results[xi_c] = info
-    assert float(results[0.0]["cost_improvement"][0]) > 0
-    assert float(results[1.0]["cost_improvement"][0]) < 0
-    assert float(results[1.0]["lambda_cost"].sum()) > 0
-    with pytest.raises(ValueError, match="cost_objective_xi"):
-        NCRPGUpdater(_linear_actor(), cost_objective_xi=-1.0)
-
-
 def test_rectification_step_is_natural_cost_descent_and_lowers_cost_surrogate():
     actor = _linear_actor(seed=2)
     batch = _batch(actor, seed=3)
@@ -229,46 +184,12 @@ def test_rectification_step_is_natural_cost_descent_and_lowers_cost_surrogate():
     assert updater.state_dict()["num_rectified"] == 1
 
 
-def test_rectify_max_kl_bounds_only_the_rectification_step():
-    """Eq. 10's own step size: the rectification is the same natural cost descent, scaled so the
-    quadratic KL model equals rectify_max_kl (so sqrt(4) = 2x the max_kl step when both are
-    accepted in full), with the measured KL under that bound; the NCR-PG step is untouched."""
-    damping = 0.01
-    batch = _batch(_linear_actor(seed=2), seed=3)
-    steps, infos = {}, {}
-    for name, bound in (("same", None), ("wide", 0.02)):
-        actor = _linear_actor(seed=2)
-        before = _params(actor)
-        old = _dist(actor, batch)
-        updater = NCRPGUpdater(actor, max_kl=0.005, rectify_max_kl=bound, cg_damping=damping, cg_iters=60,
-                               normalize_advantage=False)
-        infos[name] = updater(batch.clone(), rectify=0)
-        steps[name] = _params(actor) - before
-        assert bool(infos[name]["accepted"]) and int(infos[name]["branch"]) == 1
-        assert 0 < _mean_kl(old, actor, batch) <= (0.005 if bound is None else bound)
-    J, F = _linear_softmax_reference(_linear_actor(seed=2), batch, damping)
-    _assert_parallel(steps["wide"], -torch.linalg.solve(F, (batch["advantage"][:, 3].double() @ J) / len(J)))
-    full = [float(infos[n]["step_size"]) for n in ("same", "wide")]
-    assert full[1] == pytest.approx(2 * full[0], rel=1e-6)
-    assert float(infos["wide"]["cost_improvement"][0]) < float(infos["same"]["cost_improvement"][0]) < 0
-    # NCR-PG: bit for bit the step without the argument
-    a, b = _linear_actor(seed=6), _linear_actor(seed=6)
-    ncr = _batch(a, seed=7)
-    info_a = NCRPGUpdater(a, max_kl=0.005)(ncr.clone())
-    info_b = NCRPGUpdater(b, max_kl=0.005, rectify_max_kl=0.05)(ncr.clone())
-    assert torch.equal(_params(a), _params(b)) and float(info_a["kl"]) == float(info_b["kl"]) <= 0.005
-    for bad in (0, -0.1, float("inf"), True, "0.1"):
-        with pytest.raises(ValueError, match="rectify_max_kl must be None or a finite number > 0"):
-            NCRPGUpdater(_linear_actor(), rectify_max_kl=bad)
-
-
-@pytest.mark.parametrize("fisher", ["score", "kl"])
 @pytest.mark.parametrize("actor_kind", ["categorical", "gaussian"])
 @pytest.mark.parametrize("rectify", [None, 0])
-def test_applied_step_keeps_measured_kl_within_bound(fisher, actor_kind, rectify):
+def test_applied_step_keeps_measured_kl_within_bound(actor_kind, rectify):
     actor = _linear_actor(seed=4) if actor_kind == "categorical" else _gaussian_actor(seed=4)
     batch = _batch(actor, seed=5)
-    updater = NCRPGUpdater(actor, max_kl=0.003, fisher=fisher, psi2=0.05)
+    updater = NCRPGUpdater(actor, max_kl=0.003, psi2=0.05)
     old = _dist(actor, batch)
     info = updater(batch, rectify=rectify)
     assert bool(info["accepted"])
@@ -556,7 +477,7 @@ def test_failed_line_search_zero_gradient_and_degenerate_fisher_keep_params(monk
 
     def broken_prepare(*args, **kwargs):
         ctx = prepare(*args, **kwargs)
-        ctx.mvp = lambda v: torch.full_like(v, float("nan"))
+        ctx.fisher._product = lambda v: torch.full_like(v, float("nan"))
         return ctx
 
     monkeypatch.setattr(updater, "_prepare", broken_prepare)
@@ -669,9 +590,6 @@ def test_keys_defaults_renaming_and_errors():
         NCRPGUpdater(actor, objective_heads=(0, 1), cost_heads=(1,))
     with pytest.raises(ValueError, match="scalar"):
         NaturalGradientUpdater(actor)(batch)
-    student = _gaussian_actor(distribution_class=torch.distributions.StudentT, distribution_kwargs={"df": 5.0})
-    with pytest.raises(ValueError, match="fisher='kl' needs"):  # no closed-form KL for StudentT
-        NCRPGUpdater(student, fisher="kl")(_batch(student))
 
 
 def test_time_dimension_batches_and_state_dict_round_trip():
@@ -767,112 +685,3 @@ def test_constrained_bandit_ends_feasible_with_improved_objectives():
     assert (objectives_end > objectives_start).all(), (objectives_start, objectives_end)
     assert 1 in branches and 0 in branches  # both the rectification and the NCR-PG branch ran
     assert max(kls) <= max_kl
-
-
-# ---------------------------------------------------------------------------------------------
-# entropy regularisation (entropy_coef: a deviation from the paper, 0 by default)
-# ---------------------------------------------------------------------------------------------
-def _mean_entropy(actor, batch):
-    with torch.no_grad():
-        return float(actor.get_dist(batch.select("observation").copy()).entropy().mean())
-
-
-def _near_deterministic_actor(seed):
-    actor = _linear_actor(seed=seed)
-    with torch.no_grad():
-        linear = actor.module[0].module
-        linear.weight.mul_(0.3)
-        linear.bias.copy_(torch.tensor([4.0, 0.0, 0.0, -1.0]))  # p(action 0) ~ 0.95
-    return actor
-
-
-def _softmax_entropy_gradient(actor, obs):
-    """d E_s[H(pi(.|s))] / d(weight, bias) of a linear-softmax policy: dH/dz_k = -p_k (log p_k + H)."""
-    linear = actor.module[0].module
-    with torch.no_grad():
-        p = torch.softmax(linear(obs), -1).double()
-    entropy = -(p * p.log()).sum(-1, keepdim=True)
-    dz = -p * (p.log() + entropy)
-    return torch.cat([(dz[:, :, None] * obs.double()[:, None, :]).mean(0).reshape(-1), dz.mean(0)])
-
-
-@pytest.mark.parametrize("rectify", [None, 0])
-def test_entropy_coef_raises_the_entropy_of_a_near_deterministic_policy(rectify):
-    plain, regularised = _near_deterministic_actor(30), _near_deterministic_actor(30)
-    batch = _batch(plain, n=1024, seed=31)
-    h0 = _mean_entropy(plain, batch)
-    info0 = NCRPGUpdater(plain, max_kl=0.01)(batch.clone(), rectify=rectify)
-    info = NCRPGUpdater(regularised, max_kl=0.01, entropy_coef=0.5)(batch.clone(), rectify=rectify)
-    assert bool(info0["accepted"]) and bool(info["accepted"])
-    assert float(info["entropy"]) == pytest.approx(h0, rel=1e-5) == float(info0["entropy"])
-    h_plain, h_regularised = _mean_entropy(plain, batch), _mean_entropy(regularised, batch)
-    assert h_regularised > h_plain + 0.01 and h_regularised > h0
-    assert float(info["entropy_improvement"]) == pytest.approx(h_regularised - h0, rel=1e-3)
-    assert float(info0["entropy_improvement"]) == 0.0  # not measured without the term
-    assert float(info["kl"]) <= 0.01
-
-
-def test_entropy_regularised_ncr_step_equals_dense_reference():
-    """Eq. 6-9 solved on g_i + beta grad H, with grad H of a linear-softmax policy in closed form."""
-    actor = _linear_actor(seed=32)
-    batch = _batch(actor, seed=33)
-    max_kl, damping, psi1, psi2, beta = 0.01, 0.01, 1.0, 0.2, 0.3
-    xi = torch.tensor([1.0, 0.5, 2.0])
-    updater = NCRPGUpdater(actor, xi=xi, psi1=psi1, psi2=psi2, max_kl=max_kl, cg_damping=damping, cg_iters=60,
-                           normalize_advantage=False, entropy_coef=beta)
-    J, F = _linear_softmax_reference(actor, batch, damping)
-    G = (batch["advantage"][:, :3].double().T @ J) / len(J) + beta * _softmax_entropy_gradient(actor, batch["observation"])
-    lam_ref, d_ref = _dense_ncr_reference(G, F, xi, psi1, psi2)
-    before = _params(actor)
-    info = updater(batch)
-    assert bool(info["accepted"]) and int(info["branch"]) == 0
-    torch.testing.assert_close(info["lambda"].double(), lam_ref, atol=1e-4, rtol=0)
-    _assert_parallel(_params(actor) - before, d_ref)
-    # the line search target is the lambda*-weighted regularised surrogate sum_i lambda_i xi_i (f_i + beta H)
-    weights = info["lambda"] * xi
-    target = float(weights @ info["objective_improvement"] + beta * weights.sum() * info["entropy_improvement"])
-    assert float(info["target_improvement"]) == pytest.approx(target, rel=1e-4)
-
-
-def test_entropy_regularised_rectification_is_natural_descent_of_cost_minus_beta_entropy():
-    actor = _linear_actor(seed=34)
-    batch = _batch(actor, seed=35)
-    damping, beta = 0.01, 0.3
-    updater = NCRPGUpdater(actor, max_kl=0.005, cg_damping=damping, cg_iters=60, normalize_advantage=False,
-                           entropy_coef=beta)
-    J, F = _linear_softmax_reference(actor, batch, damping)
-    grad = -(batch["advantage"][:, 3].double() @ J) / len(J) + beta * _softmax_entropy_gradient(actor, batch["observation"])
-    before = _params(actor)
-    info = updater(batch, rectify=0)
-    assert bool(info["accepted"]) and int(info["branch"]) == 1
-    _assert_parallel(_params(actor) - before, torch.linalg.solve(F, grad))
-    target = float(-info["cost_improvement"][0] + beta * info["entropy_improvement"])
-    assert float(info["target_improvement"]) == pytest.approx(target, rel=1e-4)
-
-
-@pytest.mark.parametrize("rectify", [None, 0])
-def test_entropy_coef_zero_runs_no_entropy_code_and_is_bit_identical(monkeypatch, rectify):
-    a, b = _gaussian_actor(seed=36), _gaussian_actor(seed=36)
-    batch = _batch(a, seed=37)
-    info_default = NCRPGUpdater(a, psi2=0.1)(batch.clone(), rectify=rectify)
-
-    def boom(*args, **kwargs):
-        raise AssertionError("the entropy term ran with entropy_coef=0")
-
-    monkeypatch.setattr(NCRPGUpdater, "_with_entropy_head", boom)
-    info_zero = NCRPGUpdater(b, psi2=0.1, entropy_coef=0.0)(batch.clone(), rectify=rectify)
-    assert torch.equal(_params(a), _params(b))
-    assert all(torch.equal(info_default[k], info_zero[k]) for k in info_default.keys())
-
-
-def test_entropy_coef_is_checked_and_needs_a_distribution_with_entropy():
-    for bad in (-0.1, float("nan"), float("inf"), True, "0.1"):
-        with pytest.raises(ValueError, match="entropy_coef must be a finite number >= 0"):
-            NCRPGUpdater(_linear_actor(), entropy_coef=bad)
-    actor = _gaussian_actor(seed=38, distribution_class=TanhNormal)  # no entropy() in closed form
-    batch = _batch(actor, seed=39)
-    assert math.isnan(float(NCRPGUpdater(actor)(batch)["entropy"]))
-    before = _params(actor)
-    with pytest.raises(ValueError, match=r"entropy_coef=0.1 needs the policy entropy.*TanhNormal"):
-        NCRPGUpdater(actor, entropy_coef=0.1)(batch)
-    assert torch.equal(_params(actor), before)

@@ -68,29 +68,26 @@ def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
     assert "|" in (out / "results.md").read_text()
 
 
-@pytest.mark.parametrize("algo", ["dsmop_no_jepa", "dsmop_no_dsrmopo"])
-def test_ablations_and_normalized_heads_run(tmp_path, algo):
+@pytest.mark.parametrize("algo", ["dsmop_paper", "dsmop_no_jepa", "dsmop_no_dsrmopo"])
+def test_the_paper_configuration_and_the_ablations_run(tmp_path, algo):
     out = tmp_path / "run"
-    run([*TINY, f"algo={algo}", f"output_dir={out}", "critic.head_rewards=normalized", "critic.reward_scale=[1,1,1,1]"])
+    run([*TINY, f"algo={algo}", f"output_dir={out}"])
     rows = metrics(out)
     assert [r["algo"] for r in rows] == [algo, algo]
-    if algo == "dsmop_no_jepa":
+    if algo == "dsmop_paper":  # the paper's step: this epoch's batch only
+        assert "policy/reused_batches" not in rows[-1] and rows[-1]["critic/loss_jepa"] > 0
+    elif algo == "dsmop_no_jepa":
         assert rows[-1]["critic/loss_jepa"] == 0.0  # lambda_JEPA = 0: no JEPA term
     else:
         assert "policy/lambda_0" not in rows[-1]  # a plain natural-gradient step, no NCR-PG weights
         assert "policy/ncr_share" not in rows[-1] and 0 < rows[-1]["policy/entropy"] <= math.log(5) + 1e-6
 
 
-ISSUE_11_OPTIONS = ["constraint.window=3", "constraint.z=0.5", "updater.entropy_coef=0.01",
-                    "critic.head_rewards=absorbing", "critic.reward_scale=[1,1,1,1]"]
+WINDOW_PAPER = ["constraint.window=3", "constraint.z=0.5", "algo=dsmop_paper"]
 
 
-CRITIC_REUSE = ["updater.reuse_batches=1", "critic.reuse_batches=3"]
-
-
-@pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS, ["collector.frames_per_epoch=512"], ["updater.reuse_batches=1"],
-                                     CRITIC_REUSE],
-                         ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots", "one_batch", "critic_reuse"])
+@pytest.mark.parametrize("options", [[], WINDOW_PAPER, ["collector.frames_per_epoch=512"]],
+                         ids=["defaults", "window_paper", "auto_two_episode_slots"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, options):
     """With a constraint window the check's episode buffer is learned state: resume must restore it.
     512 frames on one worker: envs_per_worker=auto steps 4 episodes together, and resume keeps them.
@@ -103,15 +100,13 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, options):
     assert [r["epoch"] for r in metrics(split)] == [0, 1, 2]
     assert [r["collector/episodes_restarted"] for r in metrics(split)] == [1.0, 0.0, 1.0]
     assert_same_metrics(metrics(full), metrics(split))
-    if options == ISSUE_11_OPTIONS:
+    if options == WINDOW_PAPER:
         assert metrics(full)[-1]["constraint/n_episodes"] > metrics(full)[-1]["constraint/n_batch_episodes"]
     assert metrics(split)[-1]["collector/envs_per_worker"] == (4 if "collector.frames_per_epoch=512" in options else 1)
     if options == []:  # reuse_batches=4: the resumed epoch's step used the two batches the checkpoint kept
         assert metrics(split)[-1]["policy/reused_batches"] == 2.0
-    if options == ["updater.reuse_batches=1"]:  # the paper's step: this epoch's batch only
+    if options == WINDOW_PAPER:  # the paper's step: this epoch's batch only
         assert "policy/reused_batches" not in metrics(split)[-1]
-    if options == CRITIC_REUSE:  # stage A of the resumed epoch on the two batches (with JEPA's inputs) the checkpoint kept
-        assert metrics(split)[-1]["critic/reused_batches"] == 2.0 and "policy/reused_batches" not in metrics(split)[-1]
 
 
 def start_recipe(args, **popen) -> subprocess.Popen:
@@ -200,6 +195,7 @@ def test_resume_re_exports_a_stale_actor(tmp_path):
     (["+critic.bogus=1"], "unknown config key 'critic.bogus'"),
     (["algo=ppo2"], "Could not find 'algo/ppo2'"),  # Hydra lists the algo files there are
     (["critic.head_rewards=scaled"], "critic.head_rewards"),
+    (["updater.policy_steps=2"], "unknown config key 'updater.policy_steps'"),  # a retired lever
     (["+env.config.lanes=3"], "env.config.lanes"),
     (["env.density=extreme"], "density level"),
     (["reward.xi=[1,1]"], "xi"),
@@ -272,12 +268,11 @@ def test_absorbing_head_rewards_in_the_recipe(tmp_path):
     from tensordict import TensorDict
 
     from dsmop_torchrl import rewards
-    from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
-
-    from dsmop_torchrl.train.dsmop import HeadRewards, episode_horizon
+    from dsmop_torchrl.objectives.shaping import HeadRewards, absorbing_terminal_rewards
+    from dsmop_torchrl.train.dsmop import episode_horizon
 
     c = default_config()
-    assert c["critic"]["head_rewards"] == "absorbing" and c["critic"]["reward_scale"] == [1.0] * 4  # issue 11's default
+    assert c["critic"]["head_rewards"] == "absorbing" and c["critic"]["reward_scale"] == [1.0] * 4  # the default
     assert episode_horizon(c) == 150  # 30 s at 5 decisions per second
     objectives = torch.tensor([[[20.0, -2.0, -0.1], [25.0, -1.0, 0.0], [10.0, -8.0, -1.0]]])
     flags = {"terminated": [[[False], [True], [True]]], "is_success": [[[False], [True], [False]]]}
@@ -291,7 +286,7 @@ def test_absorbing_head_rewards_in_the_recipe(tmp_path):
     torch.testing.assert_close(batch["next", "objectives_absorbing"], expected)
     assert batch["next", "objectives_absorbing"][0, 1, 0] > 50  # the success: 1 per step for 148 steps, discounted
     out = tmp_path / "run"
-    run([*TINY, f"output_dir={out}", "critic.head_rewards=absorbing", "critic.reward_scale=[1,1,1,1]"])
+    run([*TINY, f"output_dir={out}"])
     assert all(r["critic/loss_value"] == r["critic/loss_value"] for r in metrics(out))  # finite, not nan
 
 

@@ -11,7 +11,7 @@ from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from dsmop_torchrl.checkpoint import save_checkpoint
 from dsmop_torchrl.objectives import MultiHeadValueLoss
-from dsmop_torchrl.objectives.value import truncated_trace_gae
+from dsmop_torchrl.objectives.estimators import truncated_trace_gae
 from dsmop_torchrl.train import dsmop as dsmop_module
 from test_agent import build_agent, fixed_batch, same, small_config
 
@@ -256,42 +256,10 @@ def test_the_policy_step_reads_the_advantage_where_the_value_loss_writes_it(algo
         assert torch.equal(a, b)
 
 
-def critic_reuse_config(critic: int, policy: int = 1) -> dict:
-    return small_config("dsmop", **{"constraint.cost_limit": 10.0, "critic.reuse_batches": critic,
-                                    "updater.reuse_batches": policy})
-
-
-def test_critic_rows_are_v_trace_targets_from_the_lagged_critic_and_the_current_actor():
-    actor, agent = build_agent(critic_reuse_config(3))
-    batches = [fixed_batch(actor, B=2 + e) for e in range(2)]
-    for e, batch in enumerate(batches):
-        torch.manual_seed(e)
-        agent.update(batch)  # the actor moves after each: the kept actions are off-policy now
-    assert len(agent.kept) == 2
-    keys = ["observation", ("next", "observation"), "value_target"]
-    rows = agent.critic_rows(keys)
-    assert [r.shape for r in rows] == [(b.numel(),) for b in batches]  # oldest first, flat
-    lmbda = torch.tensor([0.95] * 4)  # small_config: one lambda
-    loss = agent.value_loss
-    for old, got in zip(batches, rows):
-        with torch.no_grad():
-            log_ratio = actor.get_dist(old.select("observation").copy()).log_prob(old["action"]) - old["action_log_prob"]
-            with loss.target_value_network_params.to_module(loss.value_network):  # the lagged critic (Eq. 2)
-                value = loss.value_network(old.select("observation").copy())["state_value"]
-                next_value = loss.value_network(old["next"].select("observation").copy())["state_value"]
-        advantage = explicit_sum(0.99, lmbda, value.double(), next_value.double(), loss.head_reward(old).double(),
-                                 old["next", "done"], old["next", "terminated"], log_ratio.double())
-        torch.testing.assert_close(got["value_target"], (advantage + value.double()).float().reshape(-1, 4),
-                                   rtol=1e-4, atol=1e-5)
-        assert torch.equal(got["observation"], old["observation"].reshape(-1, 5, 5))
-        assert bool((log_ratio.abs() > 1e-3).any())  # not the on-policy case
-    assert all("value_target" not in k.keys() for k in agent.kept)  # the kept batches stay as collected
-
-
-def test_stage_a_passes_over_the_kept_rows_and_the_policy_step_keeps_its_own_count():
-    """critic.reuse_batches = 3 with updater.reuse_batches = 1: K_v passes over this epoch's rows and
-    the last two batches', while the policy step stays the paper's, on this epoch's batch only."""
-    actor, agent = build_agent(critic_reuse_config(3))
+def test_stage_a_learns_from_this_epochs_batch_only():
+    """updater.reuse_batches = 3: the policy step reads the kept batches, stage A (K_v passes of the
+    critic with DC-JEPA) this epoch's rows alone, whatever the updater keeps."""
+    actor, agent = build_agent(reuse_config(3))
     seen, forward = [], agent.value_loss.forward
 
     def counting_forward(td):
@@ -299,35 +267,12 @@ def test_stage_a_passes_over_the_kept_rows_and_the_policy_step_keeps_its_own_cou
         return forward(td)
 
     agent.value_loss.forward = counting_forward
-    sizes = [2, 3, 4, 5]
+    sizes = [2, 3, 4]
     for e, B in enumerate(sizes):
         seen.clear()
         torch.manual_seed(e)
-        batch = fixed_batch(actor, B=B)
-        # as a collector's batch: ("collector", "traj_ids"), next to which the value loss looks for
-        # ("collector", "mask"), absent (the merge job's first run with critic.reuse_batches failed here)
-        batch["collector", "traj_ids"] = torch.arange(B)[:, None].expand(B, 30)
-        metrics = agent.update(batch)
-        rows = sum(30 * b for b in sizes[max(0, e - 2):e + 1])  # T = 30; this epoch's and up to 2 kept
-        # K_v = 2 passes of minibatches, then one diagnostic pass over this epoch's batch alone
-        assert sum(seen[:-1]) == 2 * rows and seen[-1] == 30 * B
-        assert metrics["critic/reused_batches"] == min(e, 2)
-        assert "policy/reused_batches" not in metrics
-    assert [k.shape[0] for k in agent.kept] == [4, 5]
-
-
-def test_critic_reuse_one_is_the_paper_stage_a():
-    actor1, agent1 = build_agent(critic_reuse_config(1))
-    actor3, agent3 = build_agent(critic_reuse_config(3))
-    torch.manual_seed(0)
-    m1 = agent1.update(fixed_batch(actor1))
-    torch.manual_seed(0)
-    m3 = agent3.update(fixed_batch(actor3))  # nothing kept yet: the same update
-    assert m3.pop("critic/reused_batches") == 0.0
-    assert all(same(m1[k], m3[k], exact=True) for k in m1) and m1.keys() == m3.keys()
-    assert not agent1.kept and len(agent3.kept) == 1
-
-
-def test_critic_reuse_batches_must_be_a_count():
-    with pytest.raises(ValueError, match="critic_reuse_batches must be an integer >= 1, got 0"):
-        build_agent(critic_reuse_config(0))
+        metrics = agent.update(fixed_batch(actor, B=B))
+        # K_v = 2 passes of minibatches, then one diagnostic pass, over this epoch's batch (T = 30)
+        assert sum(seen[:-1]) == 2 * 30 * B and seen[-1] == 30 * B
+        assert metrics["policy/reused_batches"] == min(e, 2)
+    assert [k.shape[0] for k in agent.kept] == [3, 4]

@@ -168,8 +168,8 @@ def test_state_differences_and_the_settings_check():
 
 
 def test_parse_settings_reads_yaml_values():
-    assert parse_settings(["updater.rectify_max_kl=null", "epochs=275", "env.density=[0.5, 1.0]", "a=x"]) == {
-        "updater.rectify_max_kl": None, "epochs": 275, "env.density": [0.5, 1.0], "a": "x"}
+    assert parse_settings(["critic.cost_lmbda=null", "epochs=275", "env.density=[0.5, 1.0]", "a=x"]) == {
+        "critic.cost_lmbda": None, "epochs": 275, "env.density": [0.5, 1.0], "a": "x"}
     for bad in ("epochs", "=3"):
         with pytest.raises(ValueError, match="KEY=VALUE"):
             parse_settings([bad])
@@ -233,12 +233,13 @@ def test_step_effect_recipe_on_a_tiny_checkpoint(tiny_run, tmp_path):
     recipe = _load("step_effect")
     out = tmp_path / "effect.json"
     assert recipe.main([str(run_dir), "--batches", "1", "--episodes", "3", "--frames", "64",
-                        "--set", "updater.rectify_max_kl=0.002", "--out", str(out)]) == 0
+                        "--set", "updater.max_kl=0.002", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     row = result["batches"][0]
     assert set(row["branches"]) == {"ncr", "rectify"} and result["episodes"] == 3 and result["frames"] == 64
-    assert result["settings"] == {"updater.rectify_max_kl": 0.002}
-    assert row["branches"]["rectify"]["kl"] <= 0.002 * 1.5 < row["branches"]["ncr"]["kl"]  # the setting took effect
+    assert result["settings"] == {"updater.max_kl": 0.002}
+    # the setting took effect: both branches within it (the tiny run's own bound, 0.01, lets NCR-PG reach more)
+    assert max(b["kl"] for b in row["branches"].values()) <= 0.002 * 1.5
     assert -1 <= row["step_cosine"]["ncr/rectify"] < 1
     for b in row["branches"].values():
         for field in ("cost", "success", "speed"):

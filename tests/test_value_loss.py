@@ -287,7 +287,7 @@ def test_k_constraints_need_head_names():
 # ---------------------------------------------------------------------------------------------
 # Episode ends: absorbing terminal values (critic.head_rewards=absorbing)
 from dsmop_torchrl import rewards  # noqa: E402
-from dsmop_torchrl.objectives.value import absorbing_terminal_rewards, episode_mean_rewards  # noqa: E402
+from dsmop_torchrl.objectives.shaping import absorbing_terminal_rewards  # noqa: E402
 
 HORIZON = 12
 RAW_STEP = (20.0, -2.0, -0.1)  # r_eff, r_flow, r_comf of every step: the same driving in every episode
@@ -315,16 +315,16 @@ def ending_batch(ends, t=6, seed=5):
 
 
 def returns_at_step_0(td, mode, lmbda=LMBDA, seed=0, gamma=GAMMA):
-    """Each head's lambda-return R^0 = A_0 + V(s_0) [n, 4] under head_rewards=mode, a random critic."""
+    """Each head's lambda-return R^0 = A_0 + V(s_0) [n, 4] under head_rewards=mode, a random critic
+    (``normalized``: the [0, 1] objectives without the absorbing end, for comparison)."""
     nxt = td["next"]
     normalized = torch.stack(rewards.normalized_objectives(*nxt["objectives"].unbind(-1), 30.0, 10.0, 0.5), -1)
     if mode == "normalized":
         nxt["objectives_mode"] = normalized
-    elif mode in ("absorbing", "absorbing_mean"):
-        rate = episode_mean_rewards(normalized, nxt["step_count"]) if mode == "absorbing_mean" else None
+    elif mode == "absorbing":
         nxt["objectives_mode"] = absorbing_terminal_rewards(
             normalized, nxt["terminated"], nxt["is_success"], nxt["step_count"],
-            low=[0.0] * 3, high=[1.0] * 3, horizon=HORIZON, gamma=gamma, success_rate=rate)
+            low=[0.0] * 3, high=[1.0] * 3, horizon=HORIZON, gamma=gamma)
     else:
         nxt["objectives_mode"] = nxt["objectives"]
     loss = MultiHeadValueLoss(make_value(seed)).make_value_estimator(gamma=gamma, lmbda=lmbda)
@@ -377,45 +377,6 @@ def test_absorbing_terminal_rewards_adds_the_discounted_bound_for_the_steps_left
         args = {"low": [0.0, 0.0], "high": [1.0, 1.0], "horizon": 10, "gamma": 0.9, **kwargs}
         with pytest.raises(ValueError, match=message):
             absorbing_terminal_rewards(reward, terminated, success, steps, **args)
-
-
-def test_episode_mean_rewards_equals_a_loop_over_each_episode():
-    g = torch.Generator().manual_seed(3)
-    reward = torch.rand(2, 3, 9, 2, generator=g)
-    step_count = torch.zeros(2, 3, 9, dtype=torch.long)
-    for row in step_count.view(-1, 9):
-        count = int(torch.randint(1, 5, (1,), generator=g))  # the row may start inside an episode
-        for t in range(9):
-            row[t] = count
-            count = 1 if bool(torch.rand(1, generator=g) < 0.3) else count + 1
-    expected = torch.empty_like(reward)
-    for i in range(2):
-        for j in range(3):
-            start = 0
-            for t in range(9):
-                if step_count[i, j, t] == 1:
-                    start = t
-                expected[i, j, t] = reward[i, j, start:t + 1].mean(0)
-    torch.testing.assert_close(episode_mean_rewards(reward, step_count[..., None]), expected)
-    torch.testing.assert_close(episode_mean_rewards(reward, step_count), expected)
-    with pytest.raises(ValueError, match="step_count"):
-        episode_mean_rewards(reward, step_count[..., :8])
-
-
-def test_absorbing_mean_heads_pay_neither_for_haste_nor_for_dawdling():
-    """Monte Carlo, gamma = 1: successes at steps 3 and 6 with the same driving are worth the same
-    (the episode's mean times the horizon), a crash at 3 less; absorbing pays for the earlier success."""
-    td = ending_batch([(3, "crash"), (3, "success"), (6, "success")])
-    mean = returns_at_step_0(td.clone(), "absorbing_mean", lmbda=1.0, gamma=1.0)[:, :3]
-    torch.testing.assert_close(mean[1], mean[2])
-    assert (mean[0] < mean[1]).all(), mean
-    step = torch.stack(rewards.normalized_objectives(*torch.tensor(RAW_STEP).unbind(-1), 30.0, 10.0, 0.5), -1)
-    torch.testing.assert_close(mean[1], HORIZON * step)  # the hand value: the per-step rate over the horizon
-    absorbing = returns_at_step_0(td.clone(), "absorbing", lmbda=1.0, gamma=1.0)[:, :3]
-    assert (absorbing[1] > absorbing[2]).all(), absorbing  # the best rate for every step saved
-    with pytest.raises(ValueError, match="success_rate"):
-        absorbing_terminal_rewards(step[None], torch.tensor([True]), torch.tensor([True]), torch.tensor([1]),
-                                   low=[0.0] * 3, high=[1.0] * 3, horizon=5, gamma=1.0, success_rate=step)
 
 
 PER_HEAD_LMBDA = (0.8, 0.95, 0.5, 0.3)

@@ -7,9 +7,8 @@ or block products ``mvp(V [c, n]) -> [c, n]`` that multiply every row.
 
 Contents (paper equation -> function):
 
-- Eq. 5  Fisher ``F(w) = E[grad log pi grad log pi^T]``: :func:`make_fisher_vector_product`
-  (``kind="score"``; ``kind="kl"`` gives the Hessian of ``KL(pi_old || pi_w)``, the exact Fisher of
-  the action distribution), one-shot :func:`fisher_vector_product`; in closed form for
+- Eq. 5  Fisher ``F(w) = E[grad log pi grad log pi^T]`` on the batch's actions:
+  :func:`make_fisher_vector_product`, one-shot :func:`fisher_vector_product`; in closed form for
   ``nn.Linear`` parameters, a whole block of vectors per matmul: :class:`LinearScoreJacobian`.
 - Solves of ``A x = b`` with ``A`` given by products: :func:`conjugate_gradient`; of ``A X_i = B_i``
   for several right-hand sides at once (one block product per iteration):
@@ -34,8 +33,7 @@ from __future__ import annotations
 
 import itertools
 import math
-import numbers
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, NamedTuple
 
 import torch
 from torch import Tensor
@@ -65,58 +63,41 @@ MatVec = Callable[[Tensor], Tensor]
 # ----------------------------------------------------------------------------------------------
 # Eq. 5: Fisher-vector products
 # ----------------------------------------------------------------------------------------------
-def make_fisher_vector_product(
-    outputs: Tensor, params: Tensor, *, kind: str = "score", damping: float = 0.0
-) -> MatVec:
-    """Builds ``v -> (F + damping I) v`` from a graph ``outputs = fn(params)``, never forming ``F``.
+def make_fisher_vector_product(outputs: Tensor, params: Tensor, *, damping: float = 0.0) -> MatVec:
+    """Builds ``v -> (F + damping I) v`` (Eq. 5) from a graph ``outputs = fn(params)``, never forming ``F``.
+
+    ``F = J^T J / N`` with ``J = d outputs / d params``: the empirical Fisher on the sampled actions.
 
     Args:
-        outputs: per-sample values computed from ``params`` with autograd tracking, shape ``[N]``
-            (any shape; it is flattened). For ``kind="score"`` the per-sample log-probabilities
-            ``log pi_w(a_k | s_k)``; for ``kind="kl"`` the per-sample ``KL(pi_old(.|s_k) || pi_w(.|s_k))``
-            with ``pi_old`` detached and equal to ``pi_w`` at ``params``.
+        outputs: the per-sample log-probabilities ``log pi_w(a_k | s_k)`` computed from ``params``
+            with autograd tracking, shape ``[N]`` (any shape; it is flattened).
         params: the flat parameter vector ``[n]`` (``requires_grad=True``) the graph starts from.
-        kind: ``"score"`` -> Eq. 5, ``F = J^T J / N`` with ``J = d outputs / d params`` (the empirical
-            Fisher on the sampled actions). ``"kl"`` -> Hessian of ``mean(outputs)``; at
-            ``pi_old = pi_w`` it equals ``E_s E_{a ~ pi}[grad log pi grad log pi^T]`` exactly (the
-            Fisher of the distribution, the Gauss-Newton matrix of the KL).
         damping: ``delta >= 0`` added as ``delta * v`` (Tikhonov damping).
 
     Returns:
         ``mvp(v)`` for ``v`` of shape ``[n]``, or a block ``[c, n]`` of row vectors (returns ``[c, n]``,
         row ``i`` is ``(F + damping I) v_i``), as :func:`batched_conjugate_gradient` needs. Each vector
-        of the score form costs two backward passes (``J v`` by the double-backward trick, then
-        ``J^T (J v) / N``); the KL form one backward pass through the gradient graph. A block is
+        costs two backward passes (``J v`` by the double-backward trick, then ``J^T (J v) / N``). A block is
         multiplied one row at a time: on one CPU thread these products are bound by arithmetic, and
         ``torch.autograd.grad(..., is_grads_batched=True)`` on a ``[3, n]`` block measured slower
         than three separate products (57 ms against 42 ms for the benchmark actor). For actors
         made of ``nn.Linear`` layers :class:`LinearScoreJacobian` gives the score form in closed
         form, a whole block per matmul. The graph is built once here and reused by every call.
     """
-    if kind not in ("score", "kl"):
-        raise ValueError(f"kind must be 'score' or 'kl', got {kind!r}")
     if not damping >= 0:
         raise ValueError(f"damping must be >= 0, got {damping}")
     if not params.requires_grad:
         raise ValueError("params must require grad and be the input of the graph that built outputs")
     outputs = outputs.reshape(-1)
-    if kind == "score":
-        num_samples = outputs.numel()
-        # J^T u is linear in the dummy u; differentiating <J^T u, v> w.r.t. u gives J v (no forward mode).
-        dummy = torch.zeros_like(outputs, requires_grad=True)
-        (jt_dummy,) = torch.autograd.grad(outputs, params, grad_outputs=dummy, create_graph=True)
+    num_samples = outputs.numel()
+    # J^T u is linear in the dummy u; differentiating <J^T u, v> w.r.t. u gives J v (no forward mode).
+    dummy = torch.zeros_like(outputs, requires_grad=True)
+    (jt_dummy,) = torch.autograd.grad(outputs, params, grad_outputs=dummy, create_graph=True)
 
-        def one(v: Tensor) -> Tensor:
-            (jv,) = torch.autograd.grad(jt_dummy, dummy, grad_outputs=v, retain_graph=True)
-            (jtjv,) = torch.autograd.grad(outputs, params, grad_outputs=jv / num_samples, retain_graph=True)
-            return jtjv + damping * v if damping else jtjv
-
-    else:
-        (kl_grad,) = torch.autograd.grad(outputs.mean(), params, create_graph=True)
-
-        def one(v: Tensor) -> Tensor:
-            (hv,) = torch.autograd.grad(kl_grad, params, grad_outputs=v, retain_graph=True)
-            return hv + damping * v if damping else hv
+    def one(v: Tensor) -> Tensor:
+        (jv,) = torch.autograd.grad(jt_dummy, dummy, grad_outputs=v, retain_graph=True)
+        (jtjv,) = torch.autograd.grad(outputs, params, grad_outputs=jv / num_samples, retain_graph=True)
+        return jtjv + damping * v if damping else jtjv
 
     def mvp(v: Tensor) -> Tensor:
         if v.ndim == 1:
@@ -127,9 +108,9 @@ def make_fisher_vector_product(
 
 
 def fisher_vector_product(
-    fn: Callable[[Tensor], Tensor], params: Tensor, v: Tensor, *, kind: str = "score", damping: float = 0.0
+    fn: Callable[[Tensor], Tensor], params: Tensor, v: Tensor, *, damping: float = 0.0
 ) -> Tensor:
-    """One-shot ``(F(params) + damping I) v``; ``fn(params)`` returns per-sample log-probs or KLs.
+    """One-shot ``(F(params) + damping I) v``; ``fn(params)`` returns per-sample log-probs.
 
     See :func:`make_fisher_vector_product` (build it once when you need many products).
 
@@ -141,7 +122,7 @@ def fisher_vector_product(
         torch.Size([2])
     """
     params = params.detach().requires_grad_(True)
-    return make_fisher_vector_product(fn(params), params, kind=kind, damping=damping)(v).detach()
+    return make_fisher_vector_product(fn(params), params, damping=damping)(v).detach()
 
 
 class LinearScoreJacobian:
@@ -776,9 +757,9 @@ class LineSearchResult(NamedTuple):
 
 
 def backtracking_line_search(
-    evaluate: Callable[[Tensor], tuple[Tensor | float, Tensor | float | Sequence[Tensor | float]]],
+    evaluate: Callable[[Tensor], tuple[Tensor | float, Tensor | float]],
     full_step: Tensor,
-    max_kl: float | Sequence[float],
+    max_kl: float,
     *,
     expected_improvement: float | None = None,
     accept_ratio: float = 0.0,
@@ -793,30 +774,20 @@ def backtracking_line_search(
     ``expected_improvement`` (the linear model at the full step) is given,
     ``improvement >= accept_ratio * fraction * expected_improvement``. The search stops at the first
     accepted fraction, so the last ``evaluate`` call is the accepted point.
-
-    Several KL bounds (e.g. the step's and one against an older policy): ``max_kl`` a sequence and
-    ``evaluate`` returning as many KLs, each within its bound to accept; ``LineSearchResult.kl`` is
-    the first.
     """
     if not 0 < decay < 1:
         raise ValueError(f"decay must be in (0, 1), got {decay}")
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-    bounds = (float(max_kl),) if isinstance(max_kl, numbers.Real) else tuple(float(b) for b in max_kl)
+    max_kl = float(max_kl)
     improvement = kl = float("nan")
     fraction = 1.0
     for k in range(max_steps):
-        improvement, kls = evaluate(fraction * full_step)
-        improvement = float(improvement)
-        several = isinstance(kls, (tuple, list)) or (isinstance(kls, Tensor) and kls.ndim == 1)
-        kls = tuple(float(x) for x in kls) if several else (float(kls),)
-        if len(kls) != len(bounds):
-            raise ValueError(f"evaluate returned {len(kls)} KLs for {len(bounds)} bounds max_kl={max_kl}")
-        kl = kls[0]
-        finite = math.isfinite(improvement) and all(math.isfinite(x) for x in kls)
-        within = all(x <= b for x, b in zip(kls, bounds))
+        improvement, kl = evaluate(fraction * full_step)
+        improvement, kl = float(improvement), float(kl)
+        finite = math.isfinite(improvement) and math.isfinite(kl)
         enough = expected_improvement is None or improvement >= accept_ratio * fraction * expected_improvement
-        if finite and within and improvement > 0 and enough:
+        if finite and kl <= max_kl and improvement > 0 and enough:
             return LineSearchResult(True, fraction, improvement, kl, k + 1)
         fraction *= decay
     return LineSearchResult(False, 0.0, improvement, kl, max_steps)

@@ -31,7 +31,7 @@ from dsmop_torchrl.objectives.functional import (
     natural_gradient_step,
 )
 
-__all__ = ["NaturalGradientUpdater", "SkipReason", "TrustRegionUpdaterBase"]
+__all__ = ["FisherOperator", "NaturalGradientUpdater", "SkipReason", "TrustRegionUpdaterBase"]
 
 
 class SkipReason(enum.IntEnum):
@@ -139,12 +139,86 @@ class _LinearCapture:
         return inputs, outputs
 
 
+class FisherOperator:
+    """The damped score Fisher ``F + damping I`` of Eq. 5 on one batch at ``w``: gradients ``J^T S``,
+    products ``F v`` and solves of ``(psi1 F + psi2 I) X = B``, in the one form chosen when it is built.
+
+    ``F = J^T J / N`` with ``J`` the per-sample score Jacobian of ``log_prob`` in ``params``. Two forms:
+
+    - *closed form* (``jacobian`` given, :class:`~dsmop_torchrl.objectives.functional.LinearScoreJacobian`):
+      when every trainable parameter is the weight or bias of a plain ``nn.Linear`` (the MLP actors of
+      this package; the updater checks it against autograd first). All head gradients in one product,
+      and a whole block of vectors per matmul, with about half the arithmetic of autograd's
+      double-backward product. Its solves can also run in sample space
+      (:meth:`~dsmop_torchrl.objectives.functional.LinearScoreJacobian.damped_solve`: the same
+      iterates up to float rounding, from the ``N x N`` Gram matrix ``J J^T`` shared by every
+      right-hand side): ``cg_space="auto"`` takes it when its multiply-add count is below the
+      parameter-space products' (``LinearScoreJacobian.solve_costs``) and ``N <= 8192`` (wide actors
+      and several solves, NCR-PG's ``m``); ``"parameter"`` and ``"sample"`` force one.
+    - *autograd* (``jacobian=None``: other parameters, such as a state-independent log-std, or samples
+      that interact, such as batch norm): gradients one head at a time, products by the double-backward
+      trick one vector at a time (:func:`~dsmop_torchrl.objectives.functional.make_fisher_vector_product`,
+      built at the first product), CG in parameter space.
+
+    Calling the operator multiplies: ``v [n]`` or a block ``[c, n]`` of rows. ``num_fvp`` counts vectors
+    multiplied, ``num_fvp_calls`` products (a block once); ``sample_space`` says whether the last
+    :meth:`solver` ran in sample space.
+    """
+
+    CG_SPACES = ("auto", "parameter", "sample")
+    MAX_SAMPLE_SPACE = 8192  # N above which K = J J^T (N^2 floats) is never built
+
+    def __init__(self, log_prob: Tensor, params: Tensor, jacobian: LinearScoreJacobian | None, *, damping: float,
+                 cg_space: str = "auto", cg_iters: int = 10, cg_tol: float = 1e-10):
+        self.log_prob, self.params, self.jacobian = log_prob, params, jacobian
+        self.damping, self.cg_space, self.cg_iters, self.cg_tol = damping, cg_space, cg_iters, cg_tol
+        self.num_samples = log_prob.numel()
+        self._product = None if jacobian is None else jacobian.fisher_product(damping)
+        self.num_fvp = self.num_fvp_calls = 0
+        self.sample_space = False
+
+    @property
+    def closed_form(self) -> bool:
+        return self.jacobian is not None
+
+    def gradients(self, weights: Tensor) -> Tensor:
+        """``J^T weights`` ``[h, n]`` for per-sample weights ``[N, h]``: one surrogate gradient per column."""
+        if self.jacobian is not None:
+            return self.jacobian.vjp(weights)
+        return torch.stack([torch.autograd.grad(self.log_prob, self.params, w, retain_graph=True)[0]
+                            for w in weights.unbind(1)])
+
+    def __call__(self, v: Tensor) -> Tensor:
+        if self._product is None:
+            self._product = make_fisher_vector_product(self.log_prob, self.params, damping=self.damping)
+        self.num_fvp += 1 if v.ndim == 1 else v.shape[0]
+        self.num_fvp_calls += 1
+        return self._product(v).detach()
+
+    def solver(self, num_rhs: int, psi1: float = 1.0, psi2: float = 0.0):
+        """``rhs [r, n] -> BatchedCGResult`` solving ``(psi1 F + psi2 I) X = rhs`` in sample space, or
+        ``None`` where CG runs in parameter space on this operator's products (``cg_space`` and the cost
+        model decide, for ``num_rhs`` right-hand sides)."""
+        use = self.jacobian is not None and self.cg_space != "parameter"
+        if use and self.cg_space == "auto":
+            parameter, sample = self.jacobian.solve_costs(num_rhs, self.cg_iters)
+            use = sample < parameter and self.num_samples <= self.MAX_SAMPLE_SPACE
+        self.sample_space = bool(use)
+        if not use:
+            return None
+        scale, shift = psi1 / self.num_samples, psi1 * self.damping + psi2
+
+        def solve(rhs: Tensor):
+            return self.jacobian.damped_solve(rhs.detach(), scale, shift, self.cg_iters, self.cg_tol)
+
+        return solve
+
+
 class _BatchContext:
     """Everything one update needs about one batch at the current parameters ``w``."""
 
     def __init__(self):
-        self.num_fvp = 0  # vectors multiplied by the Fisher
-        self.num_fvp_calls = 0  # evaluations of the Fisher product (a block of rows counts once)
+        self.fisher: FisherOperator | None = None
         self.last_surrogate = None  # (scaled, raw) surrogates at the last evaluated point
 
 
@@ -168,44 +242,13 @@ class TrustRegionUpdaterBase:
     actions for a continuous distribution, or a log-probability shaped neither ``[N]`` nor like the
     distribution's own, raise ``ValueError`` naming the key).
 
-    Fisher products (Eq. 5). When every trainable parameter is the weight or bias of a plain
-    ``nn.Linear`` (the MLP actors of this package), the per-sample score Jacobian is used in closed
-    form (:class:`~dsmop_torchrl.objectives.functional.LinearScoreJacobian`): all head gradients in
-    one product, and the score Fisher on a whole block of vectors per matmul, with about half the
-    arithmetic of autograd's double-backward product. Each update first checks it against autograd
-    (one backward pass with a fixed random weighting); where it does not apply (other parameters,
-    such as a state-independent log-std; samples that interact, such as batch norm) autograd does
-    the products, one vector at a time. ``closed_form=False`` forces autograd. ``fisher="kl"``
-    always uses autograd for the Fisher. The diagnostics ``fisher_closed_form`` say which ran,
-    ``num_fvp`` counts vectors multiplied and ``num_fvp_calls`` product evaluations (a block once).
-
-    Where to run CG (``cg_space``). With the closed form, the solves can also run in sample space
-    (:meth:`~dsmop_torchrl.objectives.functional.LinearScoreJacobian.damped_solve`): the same
-    iterates up to float rounding, from the ``N x N`` Gram matrix ``J J^T`` built once and shared by
-    every right-hand side. ``"auto"`` (default) takes it when its multiply-add count is below
-    the parameter-space products' (``LinearScoreJacobian.solve_costs``) and ``N <= 8192``: wide
-    actors and several solves (NCR-PG's ``m``), not the recipes' 64-64 actor. ``"parameter"`` and
-    ``"sample"`` force one (``"sample"`` still needs the closed form). The diagnostic
-    ``cg_sample_space`` says which ran.
-
-    Several steps per batch (``policy_steps = P > 1``; a deviation from Eq. 3-10, which take one):
-    ``update`` takes up to ``P`` steps on the same batch, each computed afresh at the last accepted
-    parameters (surrogates, gradients and Fisher there; the ratios stay against the batch's behaviour
-    log-probabilities, so the surrogate is the importance-weighted one) and each with its own line
-    search under its own bound. From the second step on the line search also bounds the mean KL from
-    the batch's policy (the distribution before the first step) by ``max_total_kl`` (``None``: ``P``
-    times the step's bound), and the first step is bounded by the smaller of the two. The update stops
-    at the first step the line search refuses. Its diagnostics are the first step's, except the sums
-    over the steps (``policy_steps`` the accepted ones, the improvements, which add up to the change
-    from the batch's policy, the step sizes, CG and Fisher counts, line-search evaluations), the
-    largest ``cg_residual``, ``accepted`` (any step) and ``kl``, the mean KL from the batch's policy to
-    the final one. ``num_calls`` and ``num_accepted`` count steps. ``P = 1`` is the one-step update,
-    bit for bit.
+    The score Fisher of Eq. 5 on the batch, its products and solves come from one
+    :class:`FisherOperator`, chosen once per batch (``closed_form``, ``cg_space``; see there). The
+    diagnostics ``fisher_closed_form`` and ``cg_sample_space`` say which ran, ``num_fvp`` counts
+    vectors multiplied by the Fisher and ``num_fvp_calls`` product evaluations (a block once).
     """
 
     _KL_SAMPLES = 16  # actions per state for the Monte Carlo KL of distributions without closed form
-    _CG_SPACES = ("auto", "parameter", "sample")
-    _MAX_SAMPLE_SPACE = 8192  # N above which K = J J^T (N^2 floats) is never built
 
     @dataclass
     class _AcceptedKeys:
@@ -232,15 +275,12 @@ class TrustRegionUpdaterBase:
         cg_iters: int = 10,
         cg_tol: float = 1e-10,
         cg_damping: float = 1e-2,
-        fisher: str = "score",
         line_search_steps: int = 10,
         line_search_decay: float = 0.5,
         accept_ratio: float = 0.0,
         normalize_advantage: bool = True,
         closed_form: bool = True,
         cg_space: str = "auto",
-        policy_steps: int = 1,
-        max_total_kl: float | None = None,
     ):
         if not hasattr(actor, "get_dist"):
             raise TypeError(
@@ -256,14 +296,8 @@ class TrustRegionUpdaterBase:
             raise ValueError(f"cg_tol must be a finite number >= 0, got {cg_tol!r}")
         if not (_is_real(accept_ratio) and 0 <= accept_ratio < math.inf):
             raise ValueError(f"accept_ratio must be a finite number >= 0, got {accept_ratio!r}")
-        if fisher not in ("score", "kl"):
-            raise ValueError(f"fisher must be 'score' (Eq. 5) or 'kl' (KL Hessian), got {fisher!r}")
-        if cg_space not in self._CG_SPACES:
-            raise ValueError(f"cg_space must be one of {self._CG_SPACES}, got {cg_space!r}")
-        if not (isinstance(policy_steps, numbers.Integral) and not isinstance(policy_steps, bool) and policy_steps >= 1):
-            raise ValueError(f"policy_steps must be an integer >= 1, got {policy_steps!r}")
-        if max_total_kl is not None and not (_is_real(max_total_kl) and 0 < max_total_kl < math.inf):
-            raise ValueError(f"max_total_kl must be None or a finite number > 0, got {max_total_kl!r}")
+        if cg_space not in FisherOperator.CG_SPACES:
+            raise ValueError(f"cg_space must be one of {FisherOperator.CG_SPACES}, got {cg_space!r}")
         if line_search_steps < 1 or not 0 < line_search_decay < 1:
             raise ValueError(
                 f"need line_search_steps >= 1 and 0 < line_search_decay < 1, "
@@ -274,14 +308,10 @@ class TrustRegionUpdaterBase:
         self.cg_iters = int(cg_iters)
         self.cg_tol = float(cg_tol)
         self.cg_damping = float(cg_damping)
-        self.fisher = fisher
         self.line_search_steps = int(line_search_steps)
         self.line_search_decay = float(line_search_decay)
         self.accept_ratio = float(accept_ratio)
         self.normalize_advantage = bool(normalize_advantage)
-        self.policy_steps = int(policy_steps)
-        self.max_total_kl = None if max_total_kl is None else float(max_total_kl)
-        self._anchor = self._last_ctx = None  # the batch's first step's context, while policy_steps > 1 run
         self._dist_of = _DistributionOf(actor)
         named = [(name, p) for name, p in self._dist_of.named_parameters() if p.requires_grad]
         if not named:
@@ -378,7 +408,6 @@ class TrustRegionUpdaterBase:
             raise KeyError(f"batch lacks the actor's in_keys {missing}")
         ctx = _BatchContext()
         ctx.num_samples = num_samples
-        ctx.anchor = self._anchor  # after a batch's first step: its context (the batch's policy), for the KL bound
         ctx.td_in = batch.select(*self.actor.in_keys).detach()  # the graph starts at the actor's parameters
         ctx.action = self._read(batch, self.tensor_keys.action, "action")
         stored_log_prob = self._read(batch, self.tensor_keys.sample_log_prob, "sample_log_prob").detach()
@@ -404,11 +433,6 @@ class TrustRegionUpdaterBase:
         try:
             torch.distributions.kl_divergence(ctx.old_dist, ctx.old_dist)
         except NotImplementedError:
-            if self.fisher == "kl":
-                raise ValueError(
-                    f"fisher='kl' needs torch.distributions.kl_divergence for {type(ctx.old_dist).__name__}; "
-                    "use fisher='score'"
-                ) from None
             ctx.analytic_kl = False  # Monte Carlo KL on actions drawn once from pi_old (see _mean_kl)
             with torch.no_grad():
                 ctx.kl_actions = ctx.old_dist.sample((self._KL_SAMPLES,))
@@ -427,33 +451,13 @@ class TrustRegionUpdaterBase:
         ctx.raw_surrogate0 = (ratio.detach()[:, None] * ctx.raw_advantage).mean(0)
         weights = ratio.detach()[:, None] * ctx.advantage / num_samples  # grad f_i = J^T weights_i
         ctx.finite = bool(torch.isfinite(ctx.surrogate0).all() and torch.isfinite(log_prob.detach()).all())
-        ctx.jacobian = None
+        jacobian = None
         if ctx.finite and capture is not None:
-            ctx.jacobian = self._closed_form_jacobian(capture, log_prob, flat, num_samples)
-        if ctx.jacobian is not None:  # all heads in one closed-form product
-            ctx.grads = ctx.jacobian.vjp(weights)
-        else:
-            ctx.grads = torch.stack(
-                [torch.autograd.grad(log_prob, flat, w, retain_graph=True)[0] for w in weights.unbind(1)]
-            )
+            jacobian = self._closed_form_jacobian(capture, log_prob, flat, num_samples)
+        ctx.fisher = FisherOperator(log_prob, flat, jacobian, damping=self.cg_damping, cg_space=self.cg_space,
+                                    cg_iters=self.cg_iters, cg_tol=self.cg_tol)
+        ctx.grads = ctx.fisher.gradients(weights)
         ctx.finite = ctx.finite and bool(torch.isfinite(ctx.grads).all())
-        ctx.mvp = None
-        if not ctx.finite:  # the caller skips the step; no Fisher graph needed
-            return ctx
-        if self.fisher == "score" and ctx.jacobian is not None:
-            fvp = ctx.jacobian.fisher_product(self.cg_damping)
-        elif self.fisher == "score":
-            fvp = make_fisher_vector_product(log_prob, flat, kind="score", damping=self.cg_damping)
-        else:
-            kl = _per_sample(torch.distributions.kl_divergence(ctx.old_dist, dist), num_samples)
-            fvp = make_fisher_vector_product(kl, flat, kind="kl", damping=self.cg_damping)
-
-        def counted_fvp(v: Tensor) -> Tensor:  # v [n] or a block [c, n] of rows
-            ctx.num_fvp += 1 if v.ndim == 1 else v.shape[0]
-            ctx.num_fvp_calls += 1
-            return fvp(v).detach()
-
-        ctx.mvp = counted_fvp
         return ctx
 
     def _check_action_and_log_prob(
@@ -531,40 +535,30 @@ class TrustRegionUpdaterBase:
         log_ratio = _per_sample(dist.log_prob(ctx.kl_actions), ctx.num_samples, 1) - ctx.kl_old_log_prob
         return (torch.expm1(log_ratio) - log_ratio).mean()
 
-    def _bounded_kls(self, ctx: _BatchContext, dist: torch.distributions.Distribution) -> Tensor:
-        """What the line search bounds at ``dist``: the step's mean KL ``[]``; after a batch's first step,
-        ``[2]``: that and the mean KL from the batch's policy (``policy_steps > 1``)."""
-        kl = self._mean_kl(ctx, dist)
-        if ctx.anchor is None:
-            return kl
-        return torch.stack([kl, self._mean_kl(ctx.anchor, dist)])
-
     def _evaluate(self, ctx: _BatchContext, step: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(scaled surrogates [h], raw surrogates [h], KLs)`` at ``w + step`` (:meth:`_bounded_kls`)."""
+        """``(scaled surrogates [h], raw surrogates [h], mean KL)`` at ``w + step``."""
         with torch.no_grad():
             dist = self._distribution(ctx.flat0 + step, ctx.td_in)
             log_prob = _per_sample(dist.log_prob(ctx.action), ctx.num_samples)
             ratio = torch.exp(log_prob - ctx.behaviour_log_prob)[:, None]
-            return (ratio * ctx.advantage).mean(0), (ratio * ctx.raw_advantage).mean(0), self._bounded_kls(ctx, dist)
+            return (ratio * ctx.advantage).mean(0), (ratio * ctx.raw_advantage).mean(0), self._mean_kl(ctx, dist)
 
     def _search_and_apply(
         self, ctx: _BatchContext, full_step: Tensor, head_weights: Tensor, expected: float, out: dict,
         max_kl: float | None = None,
     ) -> None:
         """Line search on ``head_weights . (f(w + s) - f(w))`` under ``KL <= max_kl`` (default
-        ``eps0``) and the bound from the batch's policy (:meth:`_total_kl_bound`); writes ``w + s`` if accepted."""
+        ``eps0``); writes ``w + s`` if accepted."""
 
         def evaluate(step: Tensor) -> tuple[Tensor, Tensor]:
-            surrogate, raw, kls = self._evaluate(ctx, step)
+            surrogate, raw, kl = self._evaluate(ctx, step)
             ctx.last_surrogate = (surrogate, raw)
-            return head_weights @ (surrogate - ctx.surrogate0), kls
+            return head_weights @ (surrogate - ctx.surrogate0), kl
 
-        step_bound = self.max_kl if max_kl is None else max_kl
-        total_bound = self._total_kl_bound(step_bound)
         result = backtracking_line_search(
             evaluate,
             full_step,
-            min(step_bound, total_bound) if ctx.anchor is None else (step_bound, total_bound),
+            self.max_kl if max_kl is None else max_kl,
             expected_improvement=expected,
             accept_ratio=self.accept_ratio,
             decay=self.line_search_decay,
@@ -581,76 +575,6 @@ class TrustRegionUpdaterBase:
         out["target_improvement"] = result.improvement
         out["head_improvement"] = ctx.last_surrogate[1] - ctx.raw_surrogate0
 
-    def _total_kl_bound(self, step_bound: float) -> float:
-        """The bound on the mean KL from the batch's policy: ``max_total_kl``, else ``policy_steps`` step bounds."""
-        return self.policy_steps * step_bound if self.max_total_kl is None else self.max_total_kl
-
-    # ------------------------------------------------------------------ several steps per batch
-    def _repeated(self, one_step) -> TensorDict:
-        """Runs ``one_step()`` (one update on the batch at the current parameters) ``policy_steps`` times,
-        stopping at the first step not accepted, and combines their diagnostics (:meth:`_combine`).
-
-        Every step after the first re-linearises at the last accepted point: the surrogates keep their
-        importance ratios against the batch's behaviour log-probabilities, and the line search bounds
-        the KL from the batch's policy too (the first step's distribution, :meth:`_total_kl_bound`).
-        """
-        if self.policy_steps == 1:
-            return one_step()
-        steps = []
-        try:
-            for _ in range(self.policy_steps):
-                steps.append(one_step())
-                if self._anchor is None:
-                    self._anchor = self._last_ctx
-                if not bool(steps[-1]["accepted"]):
-                    break
-            anchor = self._anchor
-            total_kl = 0.0
-            if bool(steps[0]["accepted"]):
-                with torch.no_grad():
-                    total_kl = float(self._mean_kl(anchor, self._distribution(self._flat_params(), anchor.td_in)))
-        finally:
-            self._anchor = self._last_ctx = None
-        return self._combine(steps, total_kl)
-
-    #: diagnostics that add up over a batch's steps (the improvements telescope: each step starts where
-    #: the last one ended, on the same ratio-weighted surrogates)
-    _SUMMED = ("step_size", "expected_improvement", "target_improvement", "head_improvement", "objective_improvement",
-               "cost_improvement", "entropy_improvement", "cg_iterations", "num_fvp", "num_fvp_calls",
-               "line_search_steps", "policy_steps")
-
-    def _combine(self, steps: list[TensorDict], total_kl: float) -> TensorDict:
-        """One batch's diagnostics from its steps: the first step's (lambda, gradients, entropy before the
-        update, skip_reason), the sums of :attr:`_SUMMED`, the largest ``cg_residual``, ``accepted`` if
-        any step was, and ``kl`` the mean KL from the batch's policy to the final one."""
-        out = steps[0].clone()
-        for key in self._SUMMED:
-            if key in out.keys():
-                out[key] = torch.stack([s[key] for s in steps]).sum(0)
-        out["cg_residual"] = torch.stack([s["cg_residual"] for s in steps]).max()
-        out["accepted"] = torch.tensor(any(bool(s["accepted"]) for s in steps))
-        out["kl"] = torch.as_tensor(total_kl, dtype=steps[0]["kl"].dtype)
-        return out
-
-    def _sample_space_solver(self, ctx: _BatchContext, num_rhs: int, psi1: float = 1.0, psi2: float = 0.0, out=None):
-        """``rhs -> BatchedCGResult`` for ``(psi1 F + psi2 I) X = rhs`` in sample space, or ``None``
-        (parameter space) as ``cg_space`` and the cost model decide; records ``cg_sample_space``."""
-        jacobian = getattr(ctx, "jacobian", None)
-        use = jacobian is not None and self.fisher == "score" and self.cg_space != "parameter"
-        if use and self.cg_space == "auto":
-            parameter, sample = jacobian.solve_costs(num_rhs, self.cg_iters)
-            use = sample < parameter and ctx.num_samples <= self._MAX_SAMPLE_SPACE
-        if out is not None:
-            out["cg_sample_space"] = bool(use)
-        if not use:
-            return None
-        scale, shift = psi1 / ctx.num_samples, psi1 * self.cg_damping + psi2
-
-        def solve(rhs: Tensor):
-            return jacobian.damped_solve(rhs.detach(), scale, shift, self.cg_iters, self.cg_tol)
-
-        return solve
-
     def _natural_gradient_ascent(self, ctx: _BatchContext, grad: Tensor, head_weights: Tensor, out: dict,
                                  max_kl: float | None = None) -> None:
         """Eq. 10 / NPG: step ``beta F^+ grad`` scaled to ``max_kl`` (default ``eps0``; ascends
@@ -658,8 +582,7 @@ class TrustRegionUpdaterBase:
         if not bool(grad.abs().max() > 0):
             raise _Skip(SkipReason.ZERO_GRADIENT)
         max_kl = self.max_kl if max_kl is None else max_kl
-        solve = self._sample_space_solver(ctx, 1, out=out)
-        step = natural_gradient_step(grad, ctx.mvp, max_kl, self.cg_iters, self.cg_tol, solve=solve)
+        step = natural_gradient_step(grad, ctx.fisher, max_kl, self.cg_iters, self.cg_tol, solve=ctx.fisher.solver(1))
         out["cg_residual"] = step.cg_residual
         out["cg_iterations"] = step.cg_iterations
         self._check_step(step, out)
@@ -669,7 +592,7 @@ class TrustRegionUpdaterBase:
         """Scales a precomputed direction to ``eps0`` (Eq. 3); one Fisher product."""
         if not bool(torch.isfinite(direction).all()):
             raise _Skip(SkipReason.DEGENERATE_FISHER)
-        step = kl_bounded_step(direction, ctx.mvp, self.max_kl)
+        step = kl_bounded_step(direction, ctx.fisher, self.max_kl)
         self._check_step(step, out)
         return step
 
@@ -695,7 +618,6 @@ class TrustRegionUpdaterBase:
             "line_search_steps": 0,
             "accepted": False,
             "skip_reason": int(SkipReason.OK),
-            "policy_steps": 0,
         }
 
     def _finish(self, out: dict, ctx: _BatchContext | None, skip: _Skip | None) -> TensorDict:
@@ -707,13 +629,12 @@ class TrustRegionUpdaterBase:
             out["head_improvement"] = torch.zeros_like(torch.as_tensor(out["head_improvement"]))
         else:
             self.num_accepted += 1
-            out["policy_steps"] = 1
-        if self.policy_steps > 1:  # _repeated keeps the first step's context as the KL anchor, then drops it
-            self._last_ctx = ctx
-        if ctx is not None:
-            out["num_fvp"] = ctx.num_fvp
-            out["num_fvp_calls"] = ctx.num_fvp_calls
-            out["fisher_closed_form"] = getattr(ctx, "jacobian", None) is not None and self.fisher == "score"
+        fisher = getattr(ctx, "fisher", None)
+        if fisher is not None:
+            out["num_fvp"] = fisher.num_fvp
+            out["num_fvp_calls"] = fisher.num_fvp_calls
+            out["fisher_closed_form"] = fisher.closed_form
+            out["cg_sample_space"] = fisher.sample_space
         return TensorDict(
             {k: torch.as_tensor(v).detach().clone() for k, v in out.items()}, batch_size=[]
         )
@@ -733,23 +654,20 @@ class NaturalGradientUpdater(TrustRegionUpdaterBase):
         advantage_head: column of a ``[*, H]`` advantage; ``None`` for a scalar advantage ``[*]``/``[*, 1]``.
         maximize: ascend (reward) or descend (cost) the surrogate.
         max_kl: ``eps0``. cg_iters, cg_tol, cg_damping: CG on ``F + damping I``.
-        fisher: ``"score"`` (Eq. 5, empirical Fisher on the batch) or ``"kl"`` (KL Hessian).
         line_search_steps, line_search_decay, accept_ratio: see
             :func:`~dsmop_torchrl.objectives.functional.backtracking_line_search`.
         normalize_advantage: standardise the advantage over the batch (mean 0, std 1).
         closed_form: use the closed-form score Jacobian of ``nn.Linear`` actors where it applies
             (see :class:`TrustRegionUpdaterBase`); ``False`` forces autograd products.
         cg_space: ``"auto"`` (default), ``"parameter"`` or ``"sample"``: where CG runs with the closed
-            form (see :class:`~dsmop_torchrl.objectives.trpo.TrustRegionUpdaterBase`); the same iterates.
-        policy_steps, max_total_kl: steps per batch and their KL bound from the batch's policy (see
-            :class:`TrustRegionUpdaterBase`); 1 and ``None`` by default.
+            form (:class:`FisherOperator`); the same iterates.
 
     ``update(batch)`` returns a TensorDict of diagnostics: ``kl``, ``step_size`` (``beta`` times the
     accepted fraction), ``expected_improvement``, ``target_improvement`` (sign-adjusted, scaled-advantage
     units), ``head_improvement`` ``[1]`` (raw change of ``E[ratio * A]``), ``grad_norm``,
     ``cg_residual``, ``cg_iterations``, ``num_fvp`` (vectors multiplied by the Fisher),
     ``num_fvp_calls`` (product evaluations), ``fisher_closed_form``, ``cg_sample_space``,
-    ``line_search_steps``, ``accepted``, ``skip_reason`` (:class:`SkipReason`), ``policy_steps`` (accepted steps).
+    ``line_search_steps``, ``accepted``, ``skip_reason`` (:class:`SkipReason`).
 
     Example:
         >>> import torch
@@ -777,16 +695,13 @@ class NaturalGradientUpdater(TrustRegionUpdaterBase):
         maximize: bool = True,
         **trust_region,
     ):
-        # max_kl, cg_*, fisher, line_search_*, accept_ratio, normalize_advantage: TrustRegionUpdaterBase
+        # max_kl, cg_*, line_search_*, accept_ratio, normalize_advantage, closed_form, cg_space: TrustRegionUpdaterBase
         super().__init__(actor, **trust_region)
         self.advantage_head = advantage_head
         self.maximize = bool(maximize)
 
     def update(self, batch: TensorDictBase) -> TensorDict:
-        """One NPG/TRPO update on ``batch`` (``policy_steps`` steps); the actor changes only if a step is accepted."""
-        return self._repeated(lambda: self._update_once(batch))
-
-    def _update_once(self, batch: TensorDictBase) -> TensorDict:
+        """One NPG/TRPO step on ``batch``; the actor changes only if the step is accepted."""
         out = self._base_diagnostics(1)
         out["grad_norm"] = 0.0
         ctx = skip = None

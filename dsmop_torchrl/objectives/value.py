@@ -1,4 +1,8 @@
-"""MultiHeadValueLoss: per-head GAE with a lagged target value network and the summed MSE of Eq. 1-2."""
+"""MultiHeadValueLoss: the summed per-head MSE of Eq. 1-2 against targets from a lagged target value network.
+
+The advantage estimators it calls (GAE with one lambda per head, its truncated-trace form) live in
+:mod:`dsmop_torchrl.objectives.estimators`.
+"""
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -11,10 +15,10 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
-from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from dsmop_torchrl.keys import check_key_names as _check_key_names
 from dsmop_torchrl.keys import next_key as _next
+from dsmop_torchrl.objectives.estimators import per_head_gae, truncated_trace_gae
 
 DEFAULT_HEAD_NAMES = ("eff", "flow", "comf", "cost")
 
@@ -298,7 +302,8 @@ class MultiHeadValueLoss(LossModule):
             use_target: ``True`` (default) evaluates V with the lagged target params φ_targ (the
                 regression target of Eq. 2); ``False`` uses the current online params (refined V̄).
             log_ratio: ``[*B, T]`` (or ``[*B, T, 1]``) ``log pi(a|s) - log mu(a|s)`` of a batch another
-                policy ``mu`` collected: the advantages are then :func:`truncated_trace_gae`'s (GAE with
+                policy ``mu`` collected: the advantages are then
+                :func:`~dsmop_torchrl.objectives.estimators.truncated_trace_gae`'s (GAE with
                 each trace cut by ``min(1, rho)``, the same gamma and per-head lambda), the targets
                 ``advantage + V``. ``None`` (default): TorchRL's GAE of an on-policy batch.
         """
@@ -347,17 +352,17 @@ class MultiHeadValueLoss(LossModule):
         if head_lmbda is not None:
             names = list(work.names)
             time_dim = names.index("time") if "time" in names else work.ndim - 1
-            value = work.get(keys.value)
-            advantage, value_target = generalized_advantage_estimate(
-                estimator.gamma, head_lmbda.to(value).expand(reward.shape), value, work.get(_next(keys.value)),
-                reward, flags["done"], flags["terminated"], time_dim=time_dim,
+            advantage, value_target = per_head_gae(
+                estimator.gamma, head_lmbda, work.get(keys.value), work.get(_next(keys.value)), reward,
+                flags["done"], flags["terminated"], time_dim=time_dim,
             )
         tensordict.set(self.tensor_keys.advantage, advantage)
         tensordict.set(self.tensor_keys.value_target, value_target)
         return tensordict
 
     def _off_policy_advantage(self, tensordict, work, params, reward, flags, log_ratio) -> TensorDictBase:
-        """``compute_advantage(log_ratio=...)``: V on both observations, then :func:`truncated_trace_gae`."""
+        """``compute_advantage(log_ratio=...)``: V on both observations, then
+        :func:`~dsmop_torchrl.objectives.estimators.truncated_trace_gae`."""
         if log_ratio.shape == reward.shape[:-1] + (1,):
             log_ratio = log_ratio.squeeze(-1)
         if log_ratio.shape != reward.shape[:-1]:
@@ -422,206 +427,3 @@ class MultiHeadValueLoss(LossModule):
             if key != self.tensor_keys.state_value:
                 result.set(key, out.get(key))
         return result
-
-
-def absorbing_terminal_rewards(
-    reward: torch.Tensor,
-    terminated: torch.Tensor,
-    success: torch.Tensor,
-    step_count: torch.Tensor,
-    *,
-    low: Sequence[float] | torch.Tensor,
-    high: Sequence[float] | torch.Tensor,
-    horizon: int,
-    gamma: float,
-    success_rate: torch.Tensor | None = None,
-) -> torch.Tensor:
-    r"""Per-head rewards ``[*, H]`` with the value of an absorbing end added at terminal steps.
-
-    A head whose per-step reward lies in ``[low_i, high_i]`` is told how an episode ended: a
-    *success* termination gets the best continuation, ``high_i`` for each of the ``R`` steps left
-    to the horizon, a *failure* termination (crash, off-road: terminated and not a success) the
-    worst, ``low_i`` for each, both discounted and added to the terminal step's reward:
-
-    .. math::  r'_T = r_T + \gamma\, b_i \sum_{k=0}^{R-1} \gamma^k = r_T + \gamma\, b_i \frac{1-\gamma^R}{1-\gamma},
-       \qquad R = \max(\text{horizon} - \text{step\_count}_T, 0),\ b_i \in \{\text{low}_i, \text{high}_i\}.
-
-    The GAE then zeroes the bootstrap at the termination as before; truncations and ordinary steps
-    are unchanged. Every episode's return is thereby one over the full horizon, so for each head:
-    a failure at step t is worth no more than any continuation from t (a crash never pays), and a
-    success at t no less (dawdling never pays); in particular a crash at t is worth no more than a
-    success at t, strictly less where ``low_i < high_i`` and R > 0. ``low = high = 0`` leaves a
-    head as it was (the cost head: crashes are already costed per step).
-
-    ``success_rate`` (``[*, H]``, optional) replaces ``high`` as the per-step value a success continues
-    at: e.g. :func:`episode_mean_rewards`, the episode's own mean per-step reward so far. Then (for
-    ``gamma = 1``) a success's return is that mean times the horizon, whatever step it ends at, so a
-    head does not pay for finishing early (``high`` rewards every step saved at the best rate), and a
-    failure at t still loses the mean for each of the R steps left.
-
-    Args:
-        reward: per-head rewards ``[*, H]``.
-        terminated, success: ``[*]`` or ``[*, 1]`` bools of the step (``("next", "terminated")``,
-            ``("next", "is_success")``).
-        step_count: ``[*]`` or ``[*, 1]`` steps taken in the episode including this one
-            (``("next", "step_count")`` of TorchRL's ``StepCounter``).
-        low, high: per-step bounds of each head, ``[H]`` (``low <= high``).
-        horizon: the most steps an episode can have (time limit x decisions per second).
-        gamma: the discount of the value estimator.
-
-    Example:
-        >>> r = torch.tensor([[0.5], [0.5]])   # two terminal steps, one head in [0, 1]
-        >>> out = absorbing_terminal_rewards(r, torch.tensor([True, True]), torch.tensor([True, False]),
-        ...                                  torch.tensor([8, 8]), low=[0.0], high=[1.0], horizon=10, gamma=0.5)
-        >>> out.squeeze(-1).tolist()   # success: 0.5 + 0.5 * (1 + 0.5); crash: 0.5 + 0
-        [1.25, 0.5]
-    """
-    low_t = torch.as_tensor(low, dtype=reward.dtype, device=reward.device).reshape(-1)
-    high_t = torch.as_tensor(high, dtype=reward.dtype, device=reward.device).reshape(-1)
-    heads = reward.shape[-1] if reward.ndim else 0
-    if low_t.shape != (heads,) or high_t.shape != (heads,):
-        raise ValueError(f"low and high need one bound per head ({heads}), got {tuple(low_t.shape)} and "
-                         f"{tuple(high_t.shape)}")
-    if not (torch.isfinite(low_t).all() and torch.isfinite(high_t).all()) or bool((low_t > high_t).any()):
-        raise ValueError(f"need finite bounds with low <= high, got low={low_t.tolist()} high={high_t.tolist()}")
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"horizon must be an integer >= 1 (steps), got {horizon!r}")
-    if not 0 < gamma <= 1:
-        raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
-
-    def flag(x: torch.Tensor, name: str) -> torch.Tensor:
-        if x.shape == reward.shape[:-1] + (1,):
-            x = x.squeeze(-1)
-        if x.shape != reward.shape[:-1]:
-            raise ValueError(f"{name} has shape {tuple(x.shape)}, expected {tuple(reward.shape[:-1])} [+ 1]")
-        return x
-
-    terminated, success = flag(terminated, "terminated").bool(), flag(success, "success").bool()
-    left = (horizon - flag(step_count, "step_count").to(torch.float64)).clamp(min=0)
-    # gamma * sum_{k < R} gamma^k, in float64 (gamma = 1: R)
-    steps_value = gamma * (left if gamma == 1 else (1 - gamma ** left) / (1 - gamma))
-    if success_rate is None:
-        success_value = high_t
-    else:
-        if success_rate.shape != reward.shape:
-            raise ValueError(f"success_rate has shape {tuple(success_rate.shape)}, expected the reward's "
-                             f"{tuple(reward.shape)}")
-        success_value = success_rate.to(reward.dtype)
-    bound = torch.where(success[..., None], success_value, low_t)
-    bonus = torch.where(terminated[..., None], steps_value[..., None].to(reward.dtype) * bound, 0.0)
-    return reward + bonus
-
-
-def episode_mean_rewards(reward: torch.Tensor, step_count: torch.Tensor) -> torch.Tensor:
-    r"""Each step's mean per-head reward over its episode so far, that step included: ``[*, T, H]``.
-
-    Episodes are contiguous along the time dimension ``T`` (the one before the heads); a step with
-    ``step_count == 1`` starts one, and so does the first step of each row. An episode that began
-    before the row is averaged over the steps the row holds.
-
-    .. math::  \bar r_t = \frac{1}{t - s_t + 1} \sum_{k=s_t}^{t} r_k, \qquad s_t = \text{the start of } t\text{'s episode}
-
-    Args:
-        reward: per-head rewards ``[*, T, H]``.
-        step_count: ``[*, T]`` or ``[*, T, 1]`` steps taken in the episode including this one
-            (``("next", "step_count")`` of TorchRL's ``StepCounter``).
-
-    Example:
-        >>> r = torch.tensor([[[1.0], [3.0], [2.0], [4.0]]])        # one row, one head
-        >>> episode_mean_rewards(r, torch.tensor([[1, 2, 1, 2]]))[0, :, 0].tolist()
-        [1.0, 2.0, 2.0, 3.0]
-    """
-    if reward.ndim < 2:
-        raise ValueError(f"reward needs shape [*, T, H], got {tuple(reward.shape)}")
-    if step_count.shape == reward.shape[:-1] + (1,):
-        step_count = step_count.squeeze(-1)
-    if step_count.shape != reward.shape[:-1]:
-        raise ValueError(f"step_count has shape {tuple(step_count.shape)}, expected {tuple(reward.shape[:-1])} [+ 1]")
-    steps = reward.shape[-2]
-    index = torch.arange(steps, device=reward.device).expand(step_count.shape)
-    start = (step_count == 1) | (index == 0)
-    # the index of each step's episode start: the latest start at or before it
-    first = torch.where(start, index, torch.zeros_like(index)).cummax(-1).values
-    total = reward.to(torch.float64).cumsum(-2)
-    before = torch.cat([torch.zeros_like(total[..., :1, :]), total[..., :-1, :]], -2)  # sum of the steps before t
-    total = total - before.gather(-2, first[..., None].expand(total.shape))
-    return (total / (index - first + 1)[..., None]).to(reward.dtype)
-
-
-def truncated_trace_gae(
-    gamma: float,
-    lmbda: float | torch.Tensor,
-    value: torch.Tensor,
-    next_value: torch.Tensor,
-    reward: torch.Tensor,
-    done: torch.Tensor,
-    terminated: torch.Tensor,
-    log_ratio: torch.Tensor,
-    *,
-    time_dim: int = -2,
-) -> torch.Tensor:
-    r"""GAE of a batch another policy collected: each step's trace cut by the next action's ``min(1, rho)``.
-
-    .. math::  \hat A_t = \delta_t + \gamma \lambda\, (1 - \text{done}_t)\, \min(1, \rho_{t+1})\, \hat A_{t+1},
-       \qquad \delta_t = r_t + \gamma (1 - \text{terminated}_t) V(s_{t+1}) - V(s_t),
-       \qquad \rho = \pi(a|s) / \mu(a|s) = e^{\text{log\_ratio}}
-
-    with ``A_T = delta_T`` at the last step of the batch. These are Retrace's traces (Munos et al.,
-    2016: ``c = lambda min(1, rho)``), V-trace's with ``c-bar = 1`` (Espeholt et al., 2018) on GAE's
-    lambda-weighted TD errors: the correction stops where the current policy ``pi`` would not have
-    taken the behaviour policy ``mu``'s action, so the variance stays that of GAE. On ``mu = pi``
-    (``log_ratio = 0``) it is GAE(lambda). The action of step ``t`` itself is not corrected: its
-    weight (``min(1, rho_t)`` for V-trace's policy gradient) is the caller's.
-
-    Args:
-        gamma: the discount.
-        lmbda: one number, or one per head ``[H]``.
-        value, next_value, reward: ``[*B, T, H]``.
-        done, terminated: ``[*B, T, H]`` or ``[*B, T, 1]`` bools (``done``: the trajectory ends at the
-            step, by termination or truncation; ``terminated``: no bootstrap).
-        log_ratio: ``[*B, T]`` ``log pi - log mu`` of each step's action, shared by the heads.
-        time_dim: the time dimension of ``value`` (``-2``: ``[*B, T, H]``).
-
-    Example:
-        >>> v, r = torch.zeros(1, 3, 1), torch.ones(1, 3, 1)
-        >>> flag = torch.zeros(1, 3, 1, dtype=torch.bool)
-        >>> truncated_trace_gae(1.0, 1.0, v, v, r, flag, flag, torch.zeros(1, 3))[0, :, 0].tolist()  # GAE
-        [3.0, 2.0, 1.0]
-        >>> log_ratio = torch.tensor([[1.0, 0.5, 2.0]]).log()  # pi / mu of each action; the 2 is cut to 1
-        >>> [round(a, 4) for a in truncated_trace_gae(1.0, 1.0, v, v, r, flag, flag, log_ratio)[0, :, 0].tolist()]
-        [2.0, 2.0, 1.0]
-    """
-    if not (value.shape == next_value.shape == reward.shape) or value.ndim < 2:
-        raise ValueError(f"value, next_value and reward must share one shape [*B, T, H], got {tuple(value.shape)}, "
-                         f"{tuple(next_value.shape)} and {tuple(reward.shape)}")
-    time_dim = time_dim % value.ndim
-    if time_dim == value.ndim - 1:
-        raise ValueError("time_dim is the heads' dimension; the time dimension comes before it")
-    flags = []
-    for name, flag in (("done", done), ("terminated", terminated)):
-        if flag.shape != value.shape:
-            if flag.shape != value.shape[:-1] + (1,):
-                raise ValueError(f"{name} has shape {tuple(flag.shape)}, expected {tuple(value.shape)} or "
-                                 f"{tuple(value.shape[:-1]) + (1,)}")
-            flag = flag.expand(value.shape)
-        flags.append(flag.to(torch.bool))
-    done, terminated = flags
-    if log_ratio.shape != value.shape[:-1]:
-        raise ValueError(f"log_ratio has shape {tuple(log_ratio.shape)}, expected {tuple(value.shape[:-1])}")
-    lmbda = torch.as_tensor(lmbda, dtype=value.dtype, device=value.device)
-    if lmbda.ndim and lmbda.shape != value.shape[-1:]:
-        raise ValueError(f"lmbda must be one number or one per head ({value.shape[-1]}), got {tuple(lmbda.shape)}")
-    # the truncated ratio of each step's action, per head
-    trace = log_ratio.clamp(max=0.0).exp()[..., None].to(value.dtype).expand(value.shape)
-    delta = reward + gamma * next_value.masked_fill(terminated, 0.0) - value  # in the values' dtype
-    # along dim 0: time first
-    delta, done, trace = (x.movedim(time_dim, 0) for x in (delta, done, trace))
-    advantage = torch.empty_like(delta)
-    running = torch.zeros_like(delta[0])
-    for t in range(delta.shape[0] - 1, -1, -1):
-        if t == delta.shape[0] - 1:
-            running = delta[t]
-        else:
-            running = delta[t] + gamma * lmbda * (trace[t + 1] * running).masked_fill(done[t], 0.0)
-        advantage[t] = running
-    return advantage.movedim(0, time_dim)

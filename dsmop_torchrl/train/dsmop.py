@@ -3,7 +3,7 @@
 One update follows Sec. III-A / Fig. 1 of the paper:
 
 * (A) policy evaluation (:meth:`DSMOPAgent.policy_evaluation`): the objective heads' rewards
-  (:class:`HeadRewards`), GAE targets ``R = A + V(s; phi_targ)`` from the lagged target critic, then
+  (:class:`~dsmop_torchrl.objectives.shaping.HeadRewards`), GAE targets ``R = A + V(s; phi_targ)`` from the lagged target critic, then
   ``K_v`` shuffled passes of ``L = L_V + lambda_JEPA L_JEPA`` over minibatches (Eq. 1-2, 15-18; one
   Adam over the shared encoder's deduplicated parameters, the JEPA target encoder's EMA after each
   minibatch step, the critic's lagged target after each pass);
@@ -11,6 +11,7 @@ One update follows Sec. III-A / Fig. 1 of the paper:
 * (B) one NCR-PG step (Eq. 3-9) if every constraint holds, else (C) a rectification step on the most
   violated one (Eq. 10) (:meth:`DSMOPAgent.policy_improvement`).
 
+``dsmop_paper`` is the same agent in the paper's own configuration (``recipes/config/algo/dsmop_paper.yaml``).
 The ablations: ``dsmop_no_jepa`` is the same agent with ``lambda_JEPA = 0`` (the JEPA loss is not
 evaluated); ``dsmop_no_dsrmopo`` gives a :class:`~dsmop_torchrl.objectives.NaturalGradientUpdater`
 instead of the NCR-PG updater, which then ascends the linear scalarization
@@ -25,70 +26,15 @@ from collections.abc import Mapping, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from dsmop_torchrl import rewards
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
-from dsmop_torchrl.objectives.value import absorbing_terminal_rewards, episode_mean_rewards
+from dsmop_torchrl.objectives.shaping import HeadRewards
 from dsmop_torchrl.train.agent import loss_inputs, make_adam, optimizer_step, shuffled_passes, standardize
 from dsmop_torchrl.train.metrics import diagnostics_metrics, ncrpg_metrics, policy_entropy
 
-ALGOS = ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo")
+ALGOS = ("dsmop", "dsmop_paper", "dsmop_no_jepa", "dsmop_no_dsrmopo")
 #: the advantage column the ablation w/o DSR-MOPO writes and its natural-gradient step ascends
 SCALARIZED_ADVANTAGE = "advantage_scalarized"
-#: per-step bounds of the normalized objectives (rewards.normalized_objectives clips to [0, 1])
-NORMALIZED_BOUNDS = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
-
-
-class HeadRewards:
-    """What the three objective heads learn (``critic.head_rewards``), written into the batch before GAE.
-
-    ``raw``: the objectives as the env gives them (``("next", "objectives")``, Eq. 11-13), nothing
-    written. ``normalized``: the [0, 1] normalized objectives of the utility at
-    ``("next", "objectives_normalized")``. ``absorbing``: those, plus the value of an absorbing end at
-    terminal steps (``absorbing_terminal_rewards``) at ``("next", "objectives_absorbing")``: a success
-    continues at the best per-step reward (1) to the horizon, a crash or off-road end at the worst (0),
-    so no head prefers a crash to a success, nor dawdling to succeeding (docs/method_map.md, "Episode ends").
-    ``absorbing_mean``: the same, but a success continues at the episode's own mean per-step reward so
-    far (``episode_mean_rewards``), at ``("next", "objectives_absorbing_mean")``: a success's return is
-    then about that mean times the horizon whenever it ends, so no head pays for finishing early either.
-
-    Args:
-        mode: ``"raw"``, ``"normalized"``, ``"absorbing"`` or ``"absorbing_mean"``.
-        v_max, flow_scale, w_steer: the utility's normalizations (``reward.*``).
-        horizon: the most decisions an episode can have (the absorbing modes only; :func:`episode_horizon`).
-        gamma: the critic's discount (the absorbing modes only).
-    """
-
-    KEYS = {"raw": "objectives", "normalized": "objectives_normalized", "absorbing": "objectives_absorbing",
-            "absorbing_mean": "objectives_absorbing_mean"}
-
-    def __init__(self, mode: str = "raw", *, v_max: float = 30.0, flow_scale: float = 10.0, w_steer: float = 0.5,
-                 horizon: int = 150, gamma: float = 0.99) -> None:
-        if mode not in self.KEYS:
-            raise ValueError(f"head rewards must be one of {list(self.KEYS)}, got {mode!r}")
-        self.mode, self.v_max, self.flow_scale, self.w_steer = mode, v_max, flow_scale, w_steer
-        self.horizon, self.gamma = horizon, gamma
-
-    @property
-    def key(self) -> str:
-        """The key (relative: read under ``"next"``) the value loss reads the objectives from."""
-        return self.KEYS[self.mode]
-
-    def __call__(self, batch: TensorDictBase) -> None:
-        if self.mode == "raw":
-            return
-        raw = batch["next", "objectives"]
-        normalized = torch.stack(rewards.normalized_objectives(
-            raw[..., 0], raw[..., 1], raw[..., 2], self.v_max, self.flow_scale, self.w_steer), -1)
-        if self.mode == "normalized":
-            batch["next", self.key] = normalized
-            return
-        nxt = batch["next"]
-        rate = episode_mean_rewards(normalized, nxt["step_count"]) if self.mode == "absorbing_mean" else None
-        batch["next", self.key] = absorbing_terminal_rewards(
-            normalized, nxt["terminated"], nxt["is_success"], nxt["step_count"], low=NORMALIZED_BOUNDS[0],
-            high=NORMALIZED_BOUNDS[1], horizon=self.horizon, gamma=self.gamma, success_rate=rate)
-
 
 def episode_horizon(c: dict) -> int:
     """The most decisions an episode of the run's env can have: time_limit x policy_frequency."""
@@ -113,23 +59,20 @@ class DSMOPAgent:
             or :class:`~dsmop_torchrl.objectives.NaturalGradientUpdater` (the ablation w/o DSR-MOPO;
             its advantage key is set to :data:`SCALARIZED_ADVANTAGE`).
         check: the :class:`~dsmop_torchrl.hooks.ConstraintCheck` that picks the branch.
-        head_rewards: :class:`HeadRewards` (default ``raw``); the value loss is set to read its key.
+        head_rewards: :class:`~dsmop_torchrl.objectives.shaping.HeadRewards` (default ``raw``); the value
+            loss is set to read its key.
         lr, k_v, minibatch, max_grad_norm: stage A's Adam, passes, minibatch size and gradient clipping.
         target_keep: the lagged critic's ``phi_targ <- target_keep phi_targ + (1 - target_keep) phi``, per pass.
         jepa_tau: Eq. 16's EMA of the target encoder, per minibatch step.
         xi, scalarized_cost_weight: the ablation w/o DSR-MOPO's scalarization ``sum_i xi_i A_i - w A_cost``.
         reuse_batches: how many batches the policy step learns from: this epoch's and up to
             ``reuse_batches - 1`` earlier ones (:meth:`policy_batch`; a deviation when > 1). 1 (default):
-            the paper, this epoch's batch only. The constraint check uses this epoch's batch only.
-        critic_reuse_batches: how many batches stage A learns from: this epoch's and up to
-            ``critic_reuse_batches - 1`` earlier ones (:meth:`critic_rows`: V-trace targets from the
-            lagged critic; a deviation when > 1). 1 (default): the paper, this epoch's batch only.
+            the paper, this epoch's batch only. Stage A and the constraint check use this epoch's batch only.
 
     ``update(batch)`` returns ``critic/*`` (stage A), ``constraint/*`` (the check's report) and
     ``policy/*`` (the updater's diagnostics; ``policy/entropy``; for DSR-MOPO ``policy/ncr_share`` and
     ``policy/lambda_<head>``; with ``reuse_batches > 1`` ``policy/reused_batches`` and
-    ``policy/reuse_weight``, the mean truncated ratio of the earlier batches' actions; with
-    ``critic_reuse_batches > 1`` ``critic/reused_batches``). ``state_dict()``
+    ``policy/reuse_weight``, the mean truncated ratio of the earlier batches' actions). ``state_dict()``
     holds the losses (with their target parameters), the optimizer, the updater, the check and the
     kept batches; the actor's weights are checkpointed apart.
 
@@ -144,12 +87,11 @@ class DSMOPAgent:
                  head_rewards: HeadRewards | None = None, lr: float = 1e-3, k_v: int = 10, minibatch: int = 256,
                  max_grad_norm: float = 1.0, target_keep: float = 0.8, jepa_tau: float = 0.99,
                  xi: Sequence[float] = (1.0, 1.0, 1.0), scalarized_cost_weight: float = 1.0,
-                 reuse_batches: int = 1, critic_reuse_batches: int = 1) -> None:
+                 reuse_batches: int = 1) -> None:
         from torchrl.objectives import SoftUpdate
 
-        for name, count in (("reuse_batches", reuse_batches), ("critic_reuse_batches", critic_reuse_batches)):
-            if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {count!r}")
+        if isinstance(reuse_batches, bool) or not isinstance(reuse_batches, int) or reuse_batches < 1:
+            raise ValueError(f"reuse_batches must be an integer >= 1, got {reuse_batches!r}")
 
         if value_loss.num_heads != 4:
             raise ValueError(f"DSMOPAgent needs 4 value heads (3 objectives, the cost), got {value_loss.num_heads}")
@@ -168,10 +110,10 @@ class DSMOPAgent:
         self.jepa_target = SoftUpdate(jepa_loss, eps=jepa_tau)
         self.k_v, self.minibatch, self.max_grad_norm = int(k_v), int(minibatch), max_grad_norm
         self.xi, self.scalarized_cost_weight = tuple(float(x) for x in xi), float(scalarized_cost_weight)
-        self.reuse_batches, self.critic_reuse_batches = reuse_batches, critic_reuse_batches
-        # the last max(reuse_batches, critic_reuse_batches) - 1 batches, oldest first
+        self.reuse_batches = reuse_batches
+        # the last reuse_batches - 1 batches, oldest first
         self.kept: list[TensorDictBase] = []
-        self.keep_count = max(reuse_batches, critic_reuse_batches) - 1
+        self.keep_count = reuse_batches - 1
 
     @classmethod
     def from_config(cls, c: Mapping, actor, obs_shape, action_spec, horizon: int | None = None) -> "DSMOPAgent":
@@ -201,20 +143,17 @@ class DSMOPAgent:
         jepa_loss = JEPALoss(value_module, ActionEncoder(action_spec.shape[-1], m["action_embed"]),
                              LatentPredictor(m["latent_dim"], m["action_embed"], hidden=tuple(m["predictor_hidden"])),
                              jepa_coeff=jepa_coef)
-        common = dict(max_kl=u["max_kl"], cg_iters=u["cg_iters"], cg_damping=u["cg_damping"], fisher=u["fisher"],
-                      line_search_steps=u["line_search_steps"], policy_steps=u.get("policy_steps", 1),
-                      max_total_kl=u.get("max_total_kl"))  # .get: configs of runs from before 2026-12-18
+        common = dict(max_kl=u["max_kl"], cg_iters=u["cg_iters"], cg_damping=u["cg_damping"],
+                      line_search_steps=u["line_search_steps"])
         if c["algo"] == "dsmop_no_dsrmopo":
             updater = NaturalGradientUpdater(actor, **common)
         else:
-            updater = NCRPGUpdater(actor, xi=r["xi"], psi1=u["psi1"], psi2=u["psi2"], entropy_coef=u["entropy_coef"],
-                                   rectify_max_kl=u["rectify_max_kl"], cost_objective_xi=u["cost_objective_xi"],
-                                   **common)
+            updater = NCRPGUpdater(actor, xi=r["xi"], psi1=u["psi1"], psi2=u["psi2"], **common)
         check = ConstraintCheck.from_config(k)
         return cls(actor, value_loss, jepa_loss, updater, check, head_rewards=heads, lr=cr["lr"], k_v=cr["k_v"],
                    minibatch=cr["minibatch"], max_grad_norm=cr["max_grad_norm"], target_keep=cr["target_keep"],
                    jepa_tau=c["jepa"]["tau"], xi=r["xi"], scalarized_cost_weight=u["scalarized_cost_weight"],
-                   reuse_batches=u.get("reuse_batches", 1), critic_reuse_batches=cr.get("reuse_batches", 1))
+                   reuse_batches=u["reuse_batches"])
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """Stages A, then the check and B or C, on a batch ``[*B, T]`` the current actor collected."""
@@ -233,9 +172,6 @@ class DSMOPAgent:
         steps = 0
         inputs = loss_inputs(flat, [*value_loss.in_keys, *(jepa_loss.in_keys if use_jepa else ())],
                              [value_loss, jepa_loss] if use_jepa else [value_loss])
-        reused = self.critic_rows(inputs.keys(include_nested=True, leaves_only=True))
-        if reused:
-            inputs = torch.cat([inputs, *reused])
         for one_pass in shuffled_passes(inputs, self.minibatch, self.k_v, equal=False):
             for sub in one_pass:
                 out = value_loss(sub)
@@ -256,8 +192,6 @@ class DSMOPAgent:
         with torch.no_grad():
             diag = value_loss(flat)
         out = {f"critic/{k}": v / steps for k, v in sums.items()}
-        if self.critic_reuse_batches > 1:
-            out["critic/reused_batches"] = float(len(reused))
         out.update({f"critic/{k}": float(v) for k, v in diag.items() if k.startswith("explained_variance")})
         return out
 
@@ -304,16 +238,13 @@ class DSMOPAgent:
 
     def kept_keys(self) -> list:
         """What :meth:`keep` keeps of a batch: the value loss's inputs (observations, the heads' rewards,
-        the cost, done flags), the actor's inputs, the action and its behaviour log-probability, and
-        with ``critic_reuse_batches > 1`` the JEPA loss's inputs (where it is used)."""
+        the cost, done flags), the actor's inputs, the action and its behaviour log-probability."""
         keys = self.updater.tensor_keys
         value_keys = [k for k in self.value_loss.in_keys if k != self.value_loss.tensor_keys.value_target]
-        jepa_keys = self.jepa_loss.in_keys if self.critic_reuse_batches > 1 and self.uses_jepa else []
-        return list(dict.fromkeys([*value_keys, *jepa_keys, *self.actor.in_keys, keys.action, keys.sample_log_prob]))
+        return list(dict.fromkeys([*value_keys, *self.actor.in_keys, keys.action, keys.sample_log_prob]))
 
     def keep(self, batch: TensorDictBase) -> None:
-        """Keeps this epoch's batch (:meth:`kept_keys`, as collected) for the next
-        ``max(reuse_batches, critic_reuse_batches) - 1`` updates."""
+        """Keeps this epoch's batch (:meth:`kept_keys`, as collected) for the next ``reuse_batches - 1`` updates."""
         self.kept = [*self.kept, batch.select(*self.kept_keys()).detach().clone()][-self.keep_count:]
 
     def last_kept(self, count: int) -> list[TensorDictBase]:
@@ -327,29 +258,11 @@ class DSMOPAgent:
         return log_prob, log_prob - old[keys.sample_log_prob].reshape(log_prob.shape)
 
     @torch.no_grad()
-    def critic_rows(self, keys) -> list[TensorDictBase]:
-        """Stage A's rows from the last ``critic_reuse_batches - 1`` kept batches, oldest first, flat.
-
-        Each kept batch's value targets are :func:`~dsmop_torchrl.objectives.value.truncated_trace_gae`'s
-        advantages plus ``V``, from the lagged target critic like this epoch's (Eq. 2) and with each
-        trace cut by ``min(1, pi / mu)`` of the current actor: V-trace's targets for the current
-        policy's values (Espeholt et al., 2018). ``keys``: the entries stage A reads (the rows of this
-        epoch's batch); a kept batch lacking one fails here.
-        """
-        rows = []
-        for old in self.last_kept(self.critic_reuse_batches - 1):
-            old = old.clone(False)  # new entries stay off the kept batch
-            _, log_ratio = self.behaviour_log_ratio(old)
-            self.value_loss.compute_advantage(old, use_target=True, log_ratio=log_ratio)
-            rows.append(old.reshape(-1).select(*keys))
-        return rows
-
-    @torch.no_grad()
     def policy_batch(self, batch: TensorDictBase) -> tuple[TensorDictBase, dict[str, float]]:
         """The policy step's batch: this epoch's (its advantages as they are) and the kept earlier ones, flat.
 
         A kept batch was collected by an earlier policy ``mu``. Its advantages come from the current
-        critic with :func:`~dsmop_torchrl.objectives.value.truncated_trace_gae` (each trace cut by the
+        critic with :func:`~dsmop_torchrl.objectives.estimators.truncated_trace_gae` (each trace cut by the
         next action's ``min(1, pi / mu)``), each weighted by its own action's ``min(1, pi / mu)``
         (V-trace's policy-gradient weight), and its behaviour log-probability is replaced by the
         current policy's. So every row's ratio is 1 at the step's start, the surrogate's gradient there

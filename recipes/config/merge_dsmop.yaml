@@ -13,7 +13,7 @@ defaults:
   - constraint: default
   - logger: default
   - eval: default
-  - algo: dsmop              # dsmop | dsmop_no_jepa | dsmop_no_dsrmopo
+  - algo: dsmop              # dsmop | dsmop_paper | dsmop_no_jepa | dsmop_no_dsrmopo
   - _self_
   - override hydra/job_logging: disabled
   - override hydra/hydra_logging: disabled

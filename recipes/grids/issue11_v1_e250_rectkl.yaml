@@ -2,7 +2,8 @@
 # (Eq. 10's step under a KL bound of 0.1; NCR-PG's stays at max_kl = 0.01), 250 epochs, 3 seeds, 8
 # episodes per worker as in recipes/grids/issue11_v1_e250.yaml, its comparison (the same config with
 # rectify_max_kl null). The three runs ran as single runs (outputs/v1/dsmop_e250_envs8_rectkl0.1/seed*)
-# and are imported (trial.json imported_from). docs/results.md has the table.
+# and are imported (trial.json imported_from). docs/results.md has the table. updater.rectify_max_kl has
+# left the code (issue 38): this grid runs with commit 05cf0b7.
 name: issue11_v1_e250_rectkl
 table: 1
 methods:

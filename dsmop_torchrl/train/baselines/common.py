@@ -7,7 +7,7 @@ from tensordict import TensorDictBase
 
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
-from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
+from dsmop_torchrl.objectives.shaping import absorbing_terminal_rewards
 
 
 def constraint_step(check: ConstraintCheck, lagrange: LagrangeMultiplier | None, batch: TensorDictBase):
@@ -34,7 +34,7 @@ def absorbing_success_utility(batch: TensorDictBase, *, horizon: int, gamma: flo
     (at gamma = 0.99: 55.3 u for a success after 80 decisions, 77.9 u for a time-out after 150).
     Here a success continues at the utility's best per-step value, 1, for the decisions left to
     ``horizon``, discounted at the agent's ``gamma`` and added to the success step's reward
-    (:func:`~dsmop_torchrl.objectives.value.absorbing_terminal_rewards`, the one implementation, also
+    (:func:`~dsmop_torchrl.objectives.shaping.absorbing_terminal_rewards`, the one implementation, also
     behind DSMOP-Drive's ``critic.head_rewards=absorbing``). A crash or off-road end continues at 0:
     its reward is unchanged, as are truncations and ordinary steps. Reads ``("next", "terminated")``,
     ``("next", "is_success")`` and ``("next", "step_count")``.

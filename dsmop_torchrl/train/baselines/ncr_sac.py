@@ -5,7 +5,7 @@ because its policy takes one trust-region step per batch, where SAC takes 512 gr
 2048 frames from a replay buffer (docs/method_map.md, "NCR-SAC"). Per epoch:
 
 1. the batch's objective rewards are rewritten as DSMOP-Drive's heads learn them
-   (:class:`~dsmop_torchrl.train.dsmop.HeadRewards`, ``absorbing`` by default) and stored with the
+   (:class:`~dsmop_torchrl.objectives.shaping.HeadRewards`, ``absorbing`` by default) and stored with the
    cost in a replay buffer;
 2. the ConstraintCheck estimates J_cost from the batch's episodes (its window, z and tolerance);
 3. ``round(utd_ratio * frames)`` gradient steps on sampled minibatches, each: the multi-head soft
@@ -46,7 +46,7 @@ class NCRSACAgent:
         qvalue_networks: the twin multi-head Q networks (``observation -> [*, n, H]``).
         cost_qvalue: the cost Q network (``make_qvalue_module(..., cost=True)``), one constraint.
         check: the ConstraintCheck (one constraint).
-        head_rewards: a :class:`~dsmop_torchrl.train.dsmop.HeadRewards`; the heads learn its key.
+        head_rewards: a :class:`~dsmop_torchrl.objectives.shaping.HeadRewards`; the heads learn its key.
         xi: the objectives' weights ``[H]`` in NCR-PG's minimax (Eq. 6). psi2: the consensus pull (> 0).
         gamma, lr, batch_size, buffer_size, utd_ratio, tau, target_entropy_weight (target entropy =
         weight * log n), alpha_init, max_grad_norm (the actor's direction and the critics' gradient

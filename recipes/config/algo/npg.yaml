@@ -8,5 +8,4 @@ trpo:                        # NaturalGradientUpdater, the trust region of algo/
   max_kl: 0.01
   cg_iters: 10
   cg_damping: 0.1
-  fisher: score
   line_search_steps: 10
