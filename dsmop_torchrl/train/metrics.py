@@ -84,8 +84,7 @@ def ncrpg_metrics(diagnostics, reports, prefix: str = "policy/", names=OBJECTIVE
       It counts decisions, whether or not the line search then accepted the step.
     - ``lambda_<name>``: lambda*_i of Eq. 8 per objective head on NCR-PG epochs, NaN where no lambda*
       was solved (rectification epochs, and an NCR-PG step skipped before the QP; the ``lambda_<i>``
-      keys log 0 there), so a plot's mean is over the solved epochs only. With
-      ``updater.cost_objective_xi > 0`` also ``lambda_cost``, the cost objectives' share.
+      keys log 0 there), so a plot's mean is over the solved epochs only.
 
     The policy entropy of the batch is the updater's ``entropy`` diagnostic (``policy/entropy``).
     """
@@ -94,13 +93,9 @@ def ncrpg_metrics(diagnostics, reports, prefix: str = "policy/", names=OBJECTIVE
     if reports:
         out[f"{prefix}ncr_share"] = sum(r.most_violated is None for r in reports) / len(reports)
     lam = diagnostics["lambda"].reshape(-1)
-    lam_cost = diagnostics["lambda_cost"].reshape(-1) if "lambda_cost" in diagnostics.keys() else lam[:0]
-    # lambda* lies on the simplex (with the cost objectives: of all of them)
-    solved = int(diagnostics["branch"]) == 0 and float(lam.sum() + lam_cost.sum()) > 0
+    solved = int(diagnostics["branch"]) == 0 and float(lam.sum()) > 0  # lambda* lies on the simplex
     for name, value in zip(names, lam):
         out[f"{prefix}lambda_{name}"] = float(value) if solved else float("nan")
-    if lam_cost.numel():
-        out[f"{prefix}lambda_cost"] = float(lam_cost.sum()) if solved else float("nan")
     return out
 
 
