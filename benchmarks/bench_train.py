@@ -274,7 +274,7 @@ def recipe_overrides(method: str, frames: int, cores: int, output_dir: str, comp
 def worker_recipe(spec: dict) -> dict:
     _limit_threads()
     from dsmop_torchrl.grid import load_recipe
-    from dsmop_torchrl.train.config import compose_config
+    from dsmop_torchrl.train.spec.compose import compose_config
 
     name = RECIPES[spec["method"]][0]
     cfg = compose_config(ROOT / "recipes" / "config", name,
@@ -384,7 +384,7 @@ def env_spec_of_recipes() -> dict:
     gymnasium id and config that ``make_merge_env`` gives the gymnasium env."""
     from dsmop_torchrl.envs import env_id_of_config
     from dsmop_torchrl.envs.factory import resolve_density
-    from dsmop_torchrl.train.config import compose_config
+    from dsmop_torchrl.train.spec.compose import compose_config
 
     config_dir = ROOT / "recipes" / "config"
     envs = [compose_config(config_dir, name, overrides)["env"] for name, overrides in RECIPES.values()]

@@ -44,7 +44,7 @@ def measure(n: int, args) -> dict:
 
     from dsmop_torchrl.checkpoint import build_actor, load_checkpoint
     from dsmop_torchrl.grid import load_recipe
-    from dsmop_torchrl.train.config import compose_config
+    from dsmop_torchrl.train.spec.compose import compose_config
     from dsmop_torchrl.train.loop import env_factory, make_collector, seed_epoch
     from dsmop_torchrl.train.metrics import episode_metrics
 

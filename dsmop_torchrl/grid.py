@@ -31,7 +31,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dsmop_torchrl.train.config import ConfigError, compose_config
+from dsmop_torchrl.train.spec.compose import compose_config
+from dsmop_torchrl.train.spec.schema import ConfigError
 
 RECIPES = ("merge_dsmop", "merge_baselines")
 TRIAL_FILE = "trial.json"

@@ -33,7 +33,10 @@ from dsmop_torchrl.objectives.multihead_sac import make_multihead_qvalue_network
 from dsmop_torchrl.train import ConfigError
 from dsmop_torchrl.train.baselines import PPOAgent, SACAgent, TrustRegionAgent, ValueCritics, make_qvalue_module
 from dsmop_torchrl.train.baselines.common import absorbing_success_utility
-from dsmop_torchrl.train.config import check_run_config, recipe_reference
+from dsmop_torchrl.train.spec.compose import recipe_reference
+from dsmop_torchrl.train.spec.resolve import resolve_crash_penalty
+from dsmop_torchrl.train.spec.rules import check_run_config
+from dsmop_torchrl.train.spec.schema import BaselineRun
 from dsmop_torchrl.train.baselines.ncr_sac import NCRSACAgent
 from dsmop_torchrl.train.dsmop import HeadRewards, episode_horizon
 from dsmop_torchrl.train.loop import TrainingRun, check_command_line, env_factory, prepare
@@ -46,13 +49,6 @@ CONFIG_DIR = Path(__file__).resolve().parent / "config"
 SECTIONS = {"ppo": ("critic", "ppo"), "ppo_lag": ("critic", "ppo", "lagrangian"), "sac": ("sac",),
             "sac_lag": ("sac", "lagrangian"), "npg": ("critic", "trpo"), "crpo": ("critic", "trpo"),
             "ncr_sac": ("sac", "ncr")}
-#: (section, keys that must be > 0)
-POSITIVE = {
-    "critic": ("lr", "gamma", "lmbda", "epochs", "minibatch"),
-    "ppo": ("lr", "epochs", "minibatch", "clip_epsilon"),
-    "trpo": ("max_kl", "cg_iters", "line_search_steps"),
-    "sac": ("lr", "gamma", "batch_size", "buffer_size", "utd_ratio", "tau", "num_qvalue_nets", "alpha_init"),
-}
 
 
 def validate(cfg: DictConfig) -> dict:
@@ -65,44 +61,13 @@ def validate(cfg: DictConfig) -> dict:
     if c.get("algo") in ("dsmop", "dsmop_no_jepa", "dsmop_no_dsrmopo"):
         raise ConfigError(f"algo={c['algo']} is DSMOP-Drive: run it with recipes/merge_dsmop.py")
     if c.get("reward", {}).get("crash_penalty") == "auto":
-        c["reward"]["crash_penalty"] = 1.0 if c.get("algo") in UNCONSTRAINED else 0.0
+        c["reward"]["crash_penalty"] = resolve_crash_penalty(c["reward"]["crash_penalty"],
+                                                             constrained=c.get("algo") not in UNCONSTRAINED)
     check_run_config(c, recipe_reference(CONFIG_DIR, "merge_baselines", c.get("algo")) if c.get("algo") in ALGOS
-                     else {}, ALGOS)
+                     else {}, ALGOS, BaselineRun)
     missing = [s for s in SECTIONS[c["algo"]] if s not in c]
     if missing:
         raise ConfigError(f"algo={c['algo']} needs the config section(s) {missing} (recipes/config/algo/{c['algo']}.yaml)")
-    for section, keys in POSITIVE.items():
-        for key in keys if section in c else ():
-            value = c[section][key]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-                raise ConfigError(f"{section}.{key} must be positive, got {value!r}")
-    if "critic" in c:
-        for key in ("gamma", "lmbda"):
-            if c["critic"][key] > 1:
-                raise ConfigError(f"critic.{key} must lie in (0, 1], got {c['critic'][key]!r}")
-    if "sac" in c:
-        if c["sac"]["gamma"] >= 1 or c["sac"]["tau"] > 1:
-            raise ConfigError("sac.gamma must lie in (0, 1) and sac.tau in (0, 1]")
-        if c["sac"]["buffer_size"] < c["sac"]["batch_size"]:
-            raise ConfigError("sac.buffer_size must be >= sac.batch_size")
-        if c["sac"]["target_entropy_weight"] < 0:
-            raise ConfigError("sac.target_entropy_weight must be >= 0")
-    if c["algo"] == "ncr_sac":
-        if not all(x > 0 for x in c["reward"]["xi"]):
-            raise ConfigError(f"reward.xi must be positive for algo=ncr_sac (NCR-PG's weights), got {c['reward']['xi']!r}")
-        action = (c["env"]["config"].get("action") or {}).get("type", "DiscreteMetaAction")
-        if action != "DiscreteMetaAction":
-            raise ConfigError(f"algo=ncr_sac needs the discrete meta-actions: env.config.action.type is {action!r}, "
-                              "expected 'DiscreteMetaAction' (its Q critics are over a finite action set)")
-    if "ppo" in c and c["ppo"]["entropy_coeff"] < 0:
-        raise ConfigError("ppo.entropy_coeff must be >= 0")
-    if "trpo" in c and c["trpo"]["fisher"] not in ("score", "kl"):
-        raise ConfigError(f"trpo.fisher must be 'score' or 'kl', got {c['trpo']['fisher']!r}")
-    if "lagrangian" in c:
-        try:
-            LagrangeMultiplier(c["constraint"]["cost_limit"], **c["lagrangian"])
-        except (TypeError, ValueError) as err:
-            raise ConfigError(f"lagrangian: {err}") from None
     return c
 
 
@@ -156,7 +121,7 @@ def stateful(parts: dict) -> dict:
 
 def train(cfg: DictConfig | Mapping) -> dict:
     """One run, config in, results out (``TrainingRun.finish``): ``cfg`` is the composed config
-    (Hydra's, or a dict of ``dsmop_torchrl.train.config.compose_config``)."""
+    (Hydra's, or a dict of ``dsmop_torchrl.train.spec.compose.compose_config``)."""
     cfg = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(dict(cfg))
     c, out, ckpt = prepare(cfg, validate)
     torch.manual_seed(c["seed"])

@@ -24,9 +24,12 @@ from omegaconf import DictConfig, OmegaConf
 
 from dsmop_torchrl.modules import make_actor
 from dsmop_torchrl.train import ConfigError
-from dsmop_torchrl.train.config import check_run_config, recipe_reference
 from dsmop_torchrl.train.dsmop import ALGOS, DSMOPAgent
 from dsmop_torchrl.train.loop import TrainingRun, check_command_line, env_factory, prepare
+from dsmop_torchrl.train.spec.compose import recipe_reference
+from dsmop_torchrl.train.spec.resolve import resolve_crash_penalty
+from dsmop_torchrl.train.spec.rules import check_run_config
+from dsmop_torchrl.train.spec.schema import DSMOPRun
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 BASELINES = ("ppo", "sac", "ppo_lag", "sac_lag", "crpo", "npg", "ncr_sac")  # recipes/merge_baselines.py's
@@ -39,17 +42,12 @@ def validate(cfg: DictConfig) -> dict:
     if c.get("algo") in BASELINES:
         raise ConfigError(f"algo={c['algo']} is a baseline: run it with recipes/merge_baselines.py")
     if c.get("reward", {}).get("crash_penalty") == "auto":  # DSMOP-Drive sees crashes through the cost only
-        c["reward"]["crash_penalty"] = 0.0
+        c["reward"]["crash_penalty"] = resolve_crash_penalty(c["reward"]["crash_penalty"], constrained=True)
     check_run_config(c, recipe_reference(CONFIG_DIR, "merge_dsmop", c.get("algo")) if c.get("algo") in ALGOS else {},
-                     ALGOS)
+                     ALGOS, DSMOPRun)
     if c["algo"] == "dsmop_no_jepa" and c["jepa"]["coef"] != 0:
         raise ConfigError(f"jepa.coef must be 0 for algo=dsmop_no_jepa (w/o DC-JEPA is lambda_JEPA = 0), "
                           f"got {c['jepa']['coef']!r}")
-    for key in ("lr", "k_v", "minibatch", "gamma"):
-        if not c["critic"][key] > 0:
-            raise ConfigError(f"critic.{key} must be positive, got {c['critic'][key]!r}")
-    if not 0 <= c["critic"]["target_keep"] < 1 or not 0 <= c["jepa"]["tau"] < 1:
-        raise ConfigError("critic.target_keep and jepa.tau must lie in [0, 1)")
     if c["algo"] == "dsmop_no_dsrmopo" and c["updater"]["entropy_coef"]:
         raise ConfigError("updater.entropy_coef applies to NCR-PG only: algo=dsmop_no_dsrmopo takes a plain "
                           "natural-gradient step (NaturalGradientUpdater) without an entropy term; set it to 0")
@@ -76,7 +74,7 @@ def stateful(parts: dict) -> dict:
 
 def train(cfg: DictConfig | Mapping) -> dict:
     """One run, config in, results out (``TrainingRun.finish``): ``cfg`` is the composed config
-    (Hydra's, or a dict of ``dsmop_torchrl.train.config.compose_config``)."""
+    (Hydra's, or a dict of ``dsmop_torchrl.train.spec.compose.compose_config``)."""
     cfg = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(dict(cfg))
     c, out, ckpt = prepare(cfg, validate)
     torch.manual_seed(c["seed"])

@@ -12,7 +12,7 @@ CONFIG_DIR = ROOT / "recipes" / "config"
 def recipe_config(name: str, algo: str | None = None, overrides=()) -> dict:
     """The config recipes/<name>.py runs with (Hydra-composed from recipes/config, ``algo`` and the
     command-line ``overrides`` applied), as a resolved dict; ``reward.crash_penalty`` stays ``auto``."""
-    from dsmop_torchrl.train.config import compose_config
+    from dsmop_torchrl.train.spec.compose import compose_config
 
     return compose_config(CONFIG_DIR, name, ([f"algo={algo}"] if algo else []) + list(overrides))
 

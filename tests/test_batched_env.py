@@ -12,7 +12,8 @@ import dsmop_torchrl.envs as envs
 from dsmop_torchrl.envs import make_merge_env
 from dsmop_torchrl.envs.batched import MergeRampBatchEnv
 from dsmop_torchrl.train.checkpoint import check_resume_compatible
-from dsmop_torchrl.train.config import AUTO_SLOT_STEPS, ConfigError, resolve_envs_per_worker
+from dsmop_torchrl.train.spec.resolve import AUTO_SLOT_STEPS, resolve_envs_per_worker
+from dsmop_torchrl.train.spec.schema import ConfigError
 from recipe_helpers import assert_same_metrics, metrics, recipe_config
 
 ROOT = Path(__file__).resolve().parents[1]

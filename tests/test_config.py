@@ -1,4 +1,4 @@
-"""Recipe config validation (dsmop_torchrl/train/config.py): every numeric setting has a range, and a
+"""Recipe config validation (dsmop_torchrl/train/spec/): every setting has a schema entry, and a
 bad value of any kind is a ConfigError naming the key, raised before any work starts."""
 import importlib.util
 import math
@@ -8,14 +8,14 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from recipe_helpers import ROOT
 
-from dsmop_torchrl.train.config import RANGES, ConfigError, check_run_config
+from dsmop_torchrl.train.spec.compose import check_overrides
+from dsmop_torchrl.train.spec.rules import check_run_config
+from dsmop_torchrl.train.spec.schema import RUN_SPECS, ConfigError, ranges
 
 CONFIG_DIR = ROOT / "recipes" / "config"
 RECIPES = {"merge_dsmop": "dsmop", "merge_baselines": "ppo"}
-#: settings whose checks live elsewhere: the run directory (train/outputs.py), the env id
-#: (dsmop_torchrl.envs), the free-form env config (the env's own checks), "auto" worker counts
-CHECKED_ELSEWHERE = ("output_dir", "resume", "overwrite", "env.", "collector.workers", "eval.workers",
-                     "collector.envs_per_worker")
+#: every key either recipe's schema has
+SCHEMA_KEYS = {path for spec in RUN_SPECS.values() for path in ranges(spec)}
 
 
 def load_recipe(name):
@@ -64,14 +64,14 @@ def group_file_settings(path):
     return dict(leaves(node, "" if is_global else f"{relative.parts[0]}."))
 
 
-def test_every_numeric_setting_has_a_range():
+def test_every_setting_of_every_file_has_a_schema_entry():
     files = sorted(CONFIG_DIR.rglob("*.yaml"))
     assert len(files) >= 15, files  # the groups: run, env, reward, ..., one file per algorithm
-    missing = [(str(path.relative_to(CONFIG_DIR)), setting) for path in files
-               for setting, value in group_file_settings(path).items()
-               if is_numeric_or_bool(value) and setting not in RANGES
-               and not any(setting == p or (p.endswith(".") and setting.startswith(p)) for p in CHECKED_ELSEWHERE)]
-    assert not missing, f"add these settings to dsmop_torchrl.train.config.RANGES: {missing}"
+    found = [(str(path.relative_to(CONFIG_DIR)), setting) for path in files
+             for setting in group_file_settings(path) if not setting.startswith("env.config.")]
+    missing = [(file, setting) for file, setting in found if setting not in SCHEMA_KEYS]
+    assert not missing, f"add these settings to dsmop_torchrl/train/spec/schema.py: {missing}"
+    assert len(found) >= 100, found  # every file was read
 
 
 @pytest.mark.parametrize("name, algo", RUNS)
@@ -182,6 +182,7 @@ def test_no_type_error_escapes_for_any_ranged_setting(name, algo):
     if base["reward"]["crash_penalty"] == "auto":
         base["reward"]["crash_penalty"] = 1.0
     checked = 0
+    RANGES = ranges(RUN_SPECS[name])
     for path in RANGES:
         section, _, key = path.rpartition(".")
         node = base
@@ -199,7 +200,7 @@ def test_no_type_error_escapes_for_any_ranged_setting(name, algo):
             if RANGES[path].accepts(bad):
                 continue
             with pytest.raises(ConfigError, match=path.replace(".", r"\.")):
-                check_run_config(c, ref, (algo,))
+                check_run_config(c, ref, (algo,), RUN_SPECS[name])
         checked += 1
     assert checked >= 20
 
@@ -239,8 +240,6 @@ def test_rectify_max_kl_is_refused_where_nothing_rectifies():
 ])
 def test_an_unknown_command_line_key_is_named_with_the_closest_valid_ones(name, overrides, message):
     """check_overrides (the recipes' first step): before Hydra's 'Key ... is not in struct'."""
-    from dsmop_torchrl.train.config import check_overrides
-
     with pytest.raises(ConfigError, match=message):
         check_overrides(CONFIG_DIR, name, overrides)
     check_overrides(CONFIG_DIR, name, ["updater.policy_steps=2" if name == "merge_dsmop" else "ppo.lr=3", "-m", "--cfg"])

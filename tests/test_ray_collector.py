@@ -107,14 +107,14 @@ def validate(overrides):
     (["collector.backend=ray", "collector.ray_address=''"], r"collector\.ray_address must be null"),
 ], ids=["bogus_backend", "frames_not_a_multiple", "empty_address"])
 def test_bad_collector_setting_is_a_config_error_naming_it(overrides, message):
-    from dsmop_torchrl.train.config import ConfigError
+    from dsmop_torchrl.train.spec.schema import ConfigError
 
     with pytest.raises(ConfigError, match=message):
         validate(overrides)
 
 
 def test_ray_backend_without_ray_says_how_to_install_it(monkeypatch):
-    from dsmop_torchrl.train.config import ConfigError
+    from dsmop_torchrl.train.spec.schema import ConfigError
 
     find_spec = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else find_spec(name, *a))

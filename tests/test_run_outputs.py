@@ -10,7 +10,7 @@ import sys
 import pytest
 from recipe_helpers import ROOT, metrics
 
-from dsmop_torchrl.train.config import ConfigError
+from dsmop_torchrl.train.spec.schema import ConfigError
 from dsmop_torchrl.train.outputs import resolve_output_dir
 
 DSMOP = ROOT / "recipes" / "merge_dsmop.py"

@@ -8,7 +8,8 @@ from omegaconf import OmegaConf
 
 from dsmop_torchrl.train.agent import make_adam
 from dsmop_torchrl.train.checkpoint import check_resume_compatible
-from dsmop_torchrl.train.config import ConfigError, resolve_threads
+from dsmop_torchrl.train.spec.resolve import resolve_threads
+from dsmop_torchrl.train.spec.schema import ConfigError
 from recipe_helpers import ROOT, metrics, recipe_config
 
 

@@ -7,12 +7,13 @@ from dsmop_torchrl.train.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from dsmop_torchrl.train.config import ConfigError, check_output_dir, check_unknown_keys, resolve_workers
 from dsmop_torchrl.train.metrics import episode_metrics
 from dsmop_torchrl.train.run_logger import RunLogger
+from dsmop_torchrl.train.spec.resolve import check_output_dir, resolve_workers
+from dsmop_torchrl.train.spec.schema import ConfigError
 
 __all__ = [
     "CHECKPOINT_FORMAT", "ConfigError", "RunLogger", "check_output_dir", "check_resume_compatible",
-    "check_unknown_keys", "episode_metrics", "load_checkpoint", "resolve_workers", "rng_state",
+    "episode_metrics", "load_checkpoint", "resolve_workers", "rng_state",
     "save_checkpoint", "set_rng_state",
 ]

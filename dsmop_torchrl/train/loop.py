@@ -35,15 +35,15 @@ from dsmop_torchrl.checkpoint import (
     set_rng_state,
 )
 from dsmop_torchrl.train.checkpoint import check_resume_compatible
-from dsmop_torchrl.train.config import (
-    ConfigError,
+from dsmop_torchrl.train.spec.compose import check_overrides
+from dsmop_torchrl.train.spec.resolve import (
     auto_slot_steps,
     carries_episodes,
-    check_overrides,
     resolve_envs_per_worker,
     resolve_threads,
     resolve_workers,
 )
+from dsmop_torchrl.train.spec.schema import ConfigError
 from dsmop_torchrl.train.outputs import prepare_output_dir, resolve_output_dir
 from dsmop_torchrl.train.metrics import episode_metrics
 from dsmop_torchrl.train.run_logger import RunLogger
@@ -55,7 +55,7 @@ SIGNALS = (signal.SIGINT, signal.SIGTERM)
 def check_command_line(config_dir: str | os.PathLike, config_name: str, argv: list[str] | None = None) -> None:
     """A recipe's first step: an unknown setting on the command line (``argv``, default ``sys.argv[1:]``)
     exits with status 2 and the key, the closest valid names and the valid keys beside it, before Hydra
-    starts (:func:`~dsmop_torchrl.train.config.check_overrides`). A multirun (``-m``) is left to Hydra."""
+    starts (:func:`~dsmop_torchrl.train.spec.compose.check_overrides`). A multirun (``-m``) is left to Hydra."""
     argv = sys.argv[1:] if argv is None else argv
     if "-m" in argv or "--multirun" in argv:
         return

@@ -15,7 +15,8 @@ from collections.abc import Iterable, MutableMapping
 from pathlib import Path
 
 from dsmop_torchrl.checkpoint import ACTOR_NAME, CHECKPOINT_NAME
-from dsmop_torchrl.train.config import ConfigError, check_output_dir
+from dsmop_torchrl.train.spec.resolve import check_output_dir
+from dsmop_torchrl.train.spec.schema import ConfigError
 
 #: files whose presence marks a directory as holding a run
 RUN_MARKERS = (CHECKPOINT_NAME, "metrics.jsonl")
