@@ -384,7 +384,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, algo):
     ("sac", ["+sac.bogus=1"], "unknown config key 'sac.bogus'"),
     ("ppo", ["+sac.lr=0.1"], "unknown config key 'sac'"),  # PPO's config has no sac section
     ("sac", ["sac.tau=0"], "sac.tau"),
-    ("ppo_lag", ["lagrangian.method=newton"], "lagrangian: method"),
+    ("ppo_lag", ["lagrangian.method=newton"], "lagrangian.method must be one of"),
     ("ppo", ["reward.crash_penalty=-1"], "crash_penalty"),
     ("sac_lag", ["success_end=halt"], "success_end must be one of ['terminal', 'absorbing']"),
     ("ncr_sac", ["ncr.psi2=0"], "ncr.psi2"),

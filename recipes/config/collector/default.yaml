@@ -1,7 +1,7 @@
 workers: auto                # one worker process per core
 envs_per_worker: auto        # episodes stepped together in each worker (the native MergeRampBatchEnv, one
                              # policy call per step). auto: as many as keep 128 steps per episode slot and
-                             # epoch, at most 16 (256 steps without carry_episodes; dsmop_torchrl.train.config.
+                             # epoch, at most 16 (256 steps without carry_episodes; dsmop_torchrl.train.spec.resolve.
                              # resolve_envs_per_worker); 1 collects what the GymEnv path collects, bit for
                              # bit (the default until 2026-12-17)
 simulator: auto              # how a worker simulates its episodes: batched (dsmop_torchrl.envs.batched_sim: the
