@@ -132,16 +132,16 @@ def test_the_shipped_configs_pass(name):
     ("merge_dsmop", "epochs=0", "epochs must be an integer >= 1"),
     ("merge_dsmop", "logger.video=yes", "logger.video must be true or false, got 'yes'"),
     ("merge_dsmop", "logger.backend=mlflow", "logger.backend must be one of"),
-    ("merge_dsmop", "updater.fisher=exact", r"updater.fisher must be one of \['score', 'kl'\]"),
-    ("merge_dsmop", "updater.entropy_coef=-0.1", "updater.entropy_coef must be a finite number >= 0"),
-    ("merge_dsmop", "updater.rectify_max_kl=0", "updater.rectify_max_kl must be a finite number > 0"),
-    ("merge_dsmop", "updater.cost_objective_xi=-1", "updater.cost_objective_xi must be a finite number >= 0"),
-    ("merge_dsmop", "updater.policy_steps=0", "updater.policy_steps must be an integer >= 1"),
-    ("merge_dsmop", "updater.policy_steps=2.5", "updater.policy_steps must be an integer >= 1"),
-    ("merge_dsmop", "updater.max_total_kl=-0.1", "updater.max_total_kl must be a finite number > 0"),
+    ("merge_dsmop", "updater.fisher=exact", r"updater.fisher must be one of \['score', 'kl'\]"),  # RETIRING
+    ("merge_dsmop", "updater.entropy_coef=-0.1", "updater.entropy_coef must be a finite number >= 0"),  # RETIRING
+    ("merge_dsmop", "updater.rectify_max_kl=0", "updater.rectify_max_kl must be a finite number > 0"),  # RETIRING
+    ("merge_dsmop", "updater.cost_objective_xi=-1", "updater.cost_objective_xi must be a finite number >= 0"),  # RETIRING
+    ("merge_dsmop", "updater.policy_steps=0", "updater.policy_steps must be an integer >= 1"),  # RETIRING
+    ("merge_dsmop", "updater.policy_steps=2.5", "updater.policy_steps must be an integer >= 1"),  # RETIRING
+    ("merge_dsmop", "updater.max_total_kl=-0.1", "updater.max_total_kl must be a finite number > 0"),  # RETIRING
     ("merge_dsmop", "updater.reuse_batches=0", "updater.reuse_batches must be an integer >= 1"),
     ("merge_dsmop", "updater.reuse_batches=1.5", "updater.reuse_batches must be an integer >= 1"),
-    ("merge_dsmop", "critic.reuse_batches=0", "critic.reuse_batches must be an integer >= 1"),
+    ("merge_dsmop", "critic.reuse_batches=0", "critic.reuse_batches must be an integer >= 1"),  # RETIRING
     ("merge_dsmop", "constraint.window=0", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.window=2.5", "constraint.window must be an integer >= 1"),
     ("merge_dsmop", "constraint.z=-1", "constraint.z must be a finite number >= 0"),
@@ -150,9 +150,9 @@ def test_the_shipped_configs_pass(name):
     ("merge_baselines", "constraint.tolerance=abc", "constraint.tolerance must be a finite number >= 0, got 'abc'"),
     ("merge_dsmop", "collector.frames_per_epoch=many", "collector.frames_per_epoch must be an integer >= 2"),
     ("merge_dsmop", "collector.workers=two", "collector.workers must be 'auto' or an integer >= 1"),
-    # never read: device
-    ("merge_dsmop", "device=cuda", r"device must be one of \['cpu'\], got 'cuda'.*not wired"),
-    ("merge_baselines", "device=cuda:0", "device must be one of"),
+    # never read: device  # RETIRING
+    ("merge_dsmop", "device=cuda", r"device must be one of \['cpu'\], got 'cuda'.*not wired"),  # RETIRING
+    ("merge_baselines", "device=cuda:0", "device must be one of"),  # RETIRING
     # late before: eval.* was checked only after training
     ("merge_dsmop", "eval.workers=0", "eval.workers must be >= 1, got 0"),
     ("merge_baselines", "eval.workers=x", "eval.workers must be 'auto' or an integer"),
@@ -205,7 +205,7 @@ def test_no_type_error_escapes_for_any_ranged_setting(name, algo):
     assert checked >= 20
 
 
-def test_entropy_coef_is_refused_where_no_updater_reads_it():
+def test_entropy_coef_is_refused_where_no_updater_reads_it():  # RETIRING: the whole test
     """dsmop_no_dsrmopo's plain natural-gradient step has no entropy term: > 0 would be silently ignored."""
     with pytest.raises(ConfigError, match="updater.entropy_coef applies to NCR-PG only"):
         validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.entropy_coef=0.01"])
@@ -213,14 +213,14 @@ def test_entropy_coef_is_refused_where_no_updater_reads_it():
     validate("merge_dsmop", ["updater.entropy_coef=0.01"])
 
 
-def test_cost_objective_xi_is_refused_where_ncr_pg_does_not_run():
+def test_cost_objective_xi_is_refused_where_ncr_pg_does_not_run():  # RETIRING: the whole test
     with pytest.raises(ConfigError, match="updater.cost_objective_xi is a weight of NCR-PG's objectives"):
         validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.cost_objective_xi=1.0"])
     validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.cost_objective_xi=0"])
     validate("merge_dsmop", ["updater.cost_objective_xi=1.0"])
 
 
-def test_rectify_max_kl_is_refused_where_nothing_rectifies():
+def test_rectify_max_kl_is_refused_where_nothing_rectifies():  # RETIRING: the whole test
     with pytest.raises(ConfigError, match="updater.rectify_max_kl applies to the rectification step"):
         validate("merge_dsmop", ["algo=dsmop_no_dsrmopo", "updater.rectify_max_kl=0.03"])
     validate("merge_dsmop", ["algo=dsmop_no_dsrmopo"])
@@ -228,8 +228,8 @@ def test_rectify_max_kl_is_refused_where_nothing_rectifies():
 
 
 @pytest.mark.parametrize("name, overrides, message", [
-    ("merge_dsmop", ["updater.polcy_steps=3"],
-     r"unknown config key 'updater.polcy_steps' \(did you mean 'updater.policy_steps'\?\); valid keys here: .*max_kl"),
+    ("merge_dsmop", ["updater.reuse_batchs=3"],
+     r"unknown config key 'updater.reuse_batchs' \(did you mean 'updater.reuse_batches'\?\); valid keys here: .*max_kl"),
     ("merge_dsmop", ["algo=dsmop_no_jepa", "jepa.cooef=1"], r"'jepa.cooef' \(did you mean 'jepa.coef'\?\)"),
     ("merge_dsmop", ["updatr.max_kl=0.1"], r"'updatr.max_kl' \(did you mean 'updater'\?\); valid keys at the top"),
     ("merge_dsmop", ["seed.x=1"], r"'seed.x': 'seed' is a value, not a section"),
@@ -242,7 +242,7 @@ def test_an_unknown_command_line_key_is_named_with_the_closest_valid_ones(name, 
     """check_overrides (the recipes' first step): before Hydra's 'Key ... is not in struct'."""
     with pytest.raises(ConfigError, match=message):
         check_overrides(CONFIG_DIR, name, overrides)
-    check_overrides(CONFIG_DIR, name, ["updater.policy_steps=2" if name == "merge_dsmop" else "ppo.lr=3", "-m", "--cfg"])
+    check_overrides(CONFIG_DIR, name, ["updater.reuse_batches=2" if name == "merge_dsmop" else "ppo.lr=3", "-m", "--cfg"])
     check_overrides(CONFIG_DIR, name, ["+foo=1"])  # added on purpose: the run's unknown-key check decides
 
 
@@ -256,8 +256,8 @@ def test_the_recipe_exits_2_with_the_suggestion(tmp_path):
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "merge_dsmop.py"), "updater.polcy_steps=3",
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "merge_dsmop.py"), "updater.reuse_batchs=3",
                            f"output_dir={tmp_path}/run"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2, proc.stderr
-    assert "error: unknown config key 'updater.polcy_steps' (did you mean 'updater.policy_steps'?)" in proc.stderr
+    assert "error: unknown config key 'updater.reuse_batchs' (did you mean 'updater.reuse_batches'?)" in proc.stderr
     assert not (tmp_path / "run").exists()

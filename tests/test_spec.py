@@ -223,3 +223,12 @@ def test_the_architecture_docs_list_every_algorithms_key_count():
     text = (ROOT / "docs" / "architecture.md").read_text()
     documented = {algo: int(n) for algo, n in re.findall(r"^\| `(\w+)` \| \w+ \| (\d+) \|$", text, flags=re.M)}
     assert documented == shipped_key_counts()
+
+
+def test_the_keys_command_prints_each_keys_type_range_and_doc(capsys):
+    main(["--keys", "ppo"])
+    lines = capsys.readouterr().out.splitlines()
+    assert "ppo.clip_epsilon: float — a finite number > 0 — the ratio's clip" in lines
+    assert "collector.workers: int | 'auto' — 'auto' or an integer >= 1 — collector worker processes; auto: one per core" \
+        in lines
+    assert len(lines) == shipped_key_counts()["ppo"]

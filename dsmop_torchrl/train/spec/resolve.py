@@ -58,16 +58,16 @@ AUTO_SLOT_STEPS = 256
 #: the same with ``collector.carry_episodes``: an episode cut at an epoch's end goes on in the next epoch,
 #: so the slot length no longer censors the batch's episodes, except in the epochs where all episodes
 #: restart (one in ``checkpoint.every``); 128 steps keep those as long as a 2048-frame epoch on 16 slots
-AUTO_SLOT_STEPS_CARRIED = 128
+AUTO_SLOT_STEPS_CARRIED = 128  # RETIRING (collector.carry_episodes)
 #: the most episodes ``auto`` steps together in one worker (with carried episodes; 2048 frames on one worker)
 AUTO_MAX_ENVS = 16
 
 
-def _carries(collector: Mapping) -> bool:  # RETIRING
+def _carries(collector: Mapping) -> bool:  # RETIRING (collector.carry_episodes)
     return bool(collector.get("carry_episodes", False))  # RETIRING: absent (from before it existed): no
 
 
-def carries_episodes(c: Mapping) -> bool:  # RETIRING
+def carries_episodes(c: Mapping) -> bool:  # RETIRING (collector.carry_episodes)
     """``collector.carry_episodes`` of a run config: episodes go on across epochs (absent, from before
     it existed: no)."""
     return _carries(c["collector"])  # RETIRING
@@ -76,7 +76,7 @@ def carries_episodes(c: Mapping) -> bool:  # RETIRING
 def auto_slot_steps(collector: Mapping) -> int:
     """The slot length ``envs_per_worker=auto`` keeps: :data:`AUTO_SLOT_STEPS`, or
     :data:`AUTO_SLOT_STEPS_CARRIED` with ``collector.carry_episodes``."""
-    return AUTO_SLOT_STEPS_CARRIED if _carries(collector) else AUTO_SLOT_STEPS  # RETIRING: the carried branch
+    return AUTO_SLOT_STEPS_CARRIED if _carries(collector) else AUTO_SLOT_STEPS  # RETIRING (collector.carry_episodes)
 
 
 def resolve_envs_per_worker(collector: Mapping) -> int:
