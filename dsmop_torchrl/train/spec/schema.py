@@ -115,7 +115,8 @@ class Range:
             return False
         return True
 
-    def accepts(self, value) -> bool:
+    def _type_ok(self, value) -> bool:
+        """Whether ``value`` has the kind and bounds (``check_value`` aside)."""
         if value is None:
             return self.none_ok
         if self.auto_ok and value == "auto":
@@ -140,14 +141,26 @@ class Range:
             return all(self._number_ok(v) for v in value)
         return self._number_ok(value)
 
+    def _value_ok(self, value) -> bool:
+        if self.check_value is None or value is None:
+            return True
+        try:
+            self.check_value("", value)
+        except ConfigError:
+            return False
+        return True
+
+    def accepts(self, value) -> bool:
+        return self._type_ok(value) and self._value_ok(value)
+
     def check(self, path: str, value) -> None:
         """Raise ``ConfigError`` naming ``path``, the allowed values and ``value`` if it is outside."""
-        if not self.accepts(value):
+        if not self._type_ok(value):
             if self.auto_ok and isinstance(value, int) and not isinstance(value, bool):
                 raise ConfigError(f"{path} must be {self.bounds()}, got {value!r}")  # a count, out of range
             raise ConfigError(f"{path} must be {self.describe()}, got {value!r}" + (f": {self.hint}" if self.hint else ""))
         if self.check_value is not None and value is not None:
-            self.check_value(path, value)
+            self.check_value(path, value)  # its own message
 
 
 def setting(doc: str, *, low: float | None = None, high: float | None = None, open_low: bool = False,
