@@ -11,8 +11,13 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
+import gymnasium
 import torch
 
+from dsmop_torchrl.envs import env_id_of_config, register_envs
+from dsmop_torchrl.envs.batched_sim import check_supported
+from dsmop_torchrl.envs.factory import resolve_density
+from dsmop_torchrl.envs.merge_ramp import MergeRampEnv, _check_config
 from dsmop_torchrl.train.spec.schema import ConfigError, DSMOPRun, ranges
 
 _RANGES = ranges(DSMOPRun)
@@ -104,8 +109,6 @@ def resolve_envs_per_worker(collector: Mapping) -> int:
 def check_env_config(env_config: Mapping) -> None:
     """Unknown ``env.config`` keys would be silently ignored by highway-env: refuse them; then the
     env's own field checks on the merged config, as ``ConfigError``s naming ``env.config``."""
-    from dsmop_torchrl.envs.merge_ramp import MergeRampEnv, _check_config
-
     if not isinstance(env_config, Mapping):
         raise ConfigError(f"env.config must be a mapping of MergeRampEnv settings, got {env_config!r}")
     valid = MergeRampEnv.default_config()
@@ -122,12 +125,6 @@ def check_batched_simulator(c: Mapping) -> None:
     """``collector.simulator=batched``: the batched simulator runs the env config (it supports the
     discrete meta-actions and highway-env's IDM traffic only), else a ConfigError before training.
     ``auto`` needs no check: it falls back to the serial path."""
-    import gymnasium
-
-    from dsmop_torchrl.envs import env_id_of_config, register_envs
-    from dsmop_torchrl.envs.batched_sim import check_supported
-    from dsmop_torchrl.envs.factory import resolve_density
-
     register_envs()
     config = {"density_range": resolve_density(c["env"]["density"]), **dict(c["env"]["config"])}
     env = gymnasium.make(env_id_of_config(c), config=config)
