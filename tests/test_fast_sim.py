@@ -21,9 +21,12 @@ from highway_env.vehicle.objects import Landmark, Obstacle
 
 import dsmop_torchrl  # noqa: F401  (registers the env id)
 from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID
-from dsmop_torchrl.envs import fast_road
 from dsmop_torchrl.envs.fast_road import FastRoad
-from dsmop_torchrl.envs.fast_sim import numerics
+from dsmop_torchrl.envs.fast_sim.collisions import _surely_apart
+from dsmop_torchrl.envs.fast_sim.frame import _Frame
+from dsmop_torchrl.envs.fast_sim.kinds import _CONTROLLED, _IDM, _UNKNOWN, _vehicle_kind
+from dsmop_torchrl.envs.sim import numerics
+from dsmop_torchrl.envs.sim.lanes import LaneTable
 
 ATOL = 1e-9
 
@@ -247,7 +250,7 @@ def _merge_road(road_cls, connected=False):
 
 def test_lane_geometry_matches_stock():
     road = _merge_road(FastRoad)
-    lanes = fast_road._LaneTable(road.network)
+    lanes = LaneTable(road.network)
     assert lanes.supported and lanes.has_sine
     rng = np.random.default_rng(0)
     x, y = rng.uniform(-50, 520, 400), rng.uniform(-6, 20, 400)
@@ -274,16 +277,16 @@ _DOTS = {
 
 @pytest.mark.parametrize("dot", sorted(_DOTS))
 def test_rowwise_dot_is_np_dot(monkeypatch, dot):
-    """The property FastRoad relies on: ``_rowwise_dot`` equals the stock scalar ``np.dot`` bit for bit,
+    """The property the simulators rely on: ``rowwise_dot`` equals the stock scalar ``np.dot`` bit for bit,
     whichever way numpy rounds it (its detection picks the batched path only where that holds)."""
     monkeypatch.setattr(np, "dot", _DOTS[dot])
-    # the switch is read where _rowwise_dot lives, so it is patched there
-    monkeypatch.setattr(numerics, "_BATCHED_DOT_OK", numerics._batched_dot_is_np_dot())
+    # the switch is read where rowwise_dot lives, so it is patched there
+    monkeypatch.setattr(numerics, "_BATCHED_DOT_OK", numerics.batched_dot_is_np_dot())
     if dot == "one_ulp_off":
         assert not numerics._BATCHED_DOT_OK  # the detection sees the disagreement
     rng = np.random.default_rng(1)
     a, b = rng.normal(scale=20, size=(300, 2)), rng.normal(size=(300, 2))
-    got = numerics._rowwise_dot(a, b)
+    got = numerics.rowwise_dot(a, b)
     assert got.dtype == np.float64 and got.shape == (300,)
     assert all(got[k] == np.dot(a[k], b[k]) for k in range(300))
 
@@ -306,8 +309,8 @@ def test_neighbour_queries_match_stock(connected):
     _populate(road, np.random.default_rng(2))
     stock = Road(network=road.network, vehicles=road.vehicles, road_objects=road.objects,
                  neighbour_vehicles_connected_lanes=connected)
-    road._frame = fast_road._Frame(road, road._lane_table())  # as during act()
-    lane_indices = list(fast_road._LaneTable(road.network).indexes)
+    road._frame = _Frame(road, road._lane_table())  # as during act()
+    lane_indices = list(LaneTable(road.network).indexes)
     for v in road.vehicles:
         for lane_index in lane_indices + [None]:
             assert road.neighbour_vehicles(v, lane_index) == stock.neighbour_vehicles(v, lane_index)
@@ -366,7 +369,7 @@ def test_separating_axis_filter_never_hides_a_stock_collision():
             b = IDMVehicle(road, rng.uniform(-7, 7, 2) + [100.0, 2.0], float(rng.normal(0, 0.3)), float(rng.uniform(-5, 40)))
         intersecting, will_intersect, _ = a._is_colliding(b, 1 / 15)
         colliding += bool(intersecting or will_intersect)
-        if fast_road._surely_apart(a, b, 1 / 15):
+        if _surely_apart(a, b, 1 / 15):
             skipped += 1
             assert not intersecting and not will_intersect
     assert skipped > 500 and colliding > 500  # both outcomes well represented
@@ -397,14 +400,14 @@ def test_rendering_with_fast_road():
 
 
 def test_vehicle_kinds():
-    assert fast_road._vehicle_kind(IDMVehicle) == fast_road._IDM
-    assert fast_road._vehicle_kind(MDPVehicle) == fast_road._CONTROLLED
+    assert _vehicle_kind(IDMVehicle) == _IDM
+    assert _vehicle_kind(MDPVehicle) == _CONTROLLED
 
     class Tweaked(IDMVehicle):
         def acceleration(self, *args, **kwargs):
             return 0.0
 
-    assert fast_road._vehicle_kind(Tweaked) == fast_road._UNKNOWN
+    assert _vehicle_kind(Tweaked) == _UNKNOWN
 
 
 # --------------------------------------------------------------------------------- sweep

@@ -6,17 +6,18 @@ same positions, speeds, headings, lane indices, targets, timers, actions and cra
 stock road, bit for bit (the tests check 1e-9 over whole episodes).
 
 Where the time goes in the stock simulation, and what replaces it (each job in its own module of
-:mod:`dsmop_torchrl.envs.fast_sim`, whose docstrings give the details):
+:mod:`dsmop_torchrl.envs.fast_sim`, whose docstrings give the details; the vehicle model's arithmetic
+is the array kernels of :mod:`dsmop_torchrl.envs.sim`, which the batched simulator calls too):
 
 * ``Road.neighbour_vehicles`` (O(n^2) per frame): one numpy pass over every (lane, object) per
-  ``act()`` and a bisection per query (``fast_sim.lanes``: the vectorized lane geometry;
-  ``fast_sim.frame``: the per-frame snapshot and the neighbour queries).
-* ``IDMVehicle.act`` / ``ControlledVehicle.act`` (low level): re-implemented over all vehicles at
-  once with numpy arrays, with the stock operation order (``fast_sim.behaviour``), and likewise
+  ``act()`` (``sim.lanes``: the vectorized lane geometry) and a bisection per query
+  (``fast_sim.frame``: the per-frame snapshot and the neighbour queries).
+* ``IDMVehicle.act`` / ``ControlledVehicle.act`` (low level): computed over all vehicles at once on
+  the kernels of ``sim.vehicle``, gathered in the stock order (``fast_sim.behaviour``), and likewise
   ``Vehicle.step`` / ``get_closest_lane_index`` (``fast_sim.kinematics``).  Why this is exact:
-  ``fast_sim.numerics``.
-* ``Road.step``'s ``handle_collisions`` on every pair: a broad phase drops the pairs for which the
-  stock call is provably a no-op (``fast_sim.collisions``).
+  ``sim.numerics``.
+* ``Road.step``'s ``handle_collisions`` on every pair: a broad phase (``sim.collisions``) drops the
+  pairs for which the stock call is provably a no-op (``fast_sim.collisions``).
 * Vehicles that provably cannot interact any more until the time limit are culled
   (``fast_sim.culling``, which states and justifies the rule).
 
@@ -42,13 +43,7 @@ from dsmop_torchrl.envs.fast_sim.culling import Culling
 from dsmop_torchrl.envs.fast_sim.frame import NeighbourQueries, _Frame
 from dsmop_torchrl.envs.fast_sim.kinds import _UNKNOWN, _stock_object_motion, _vehicle_kind
 from dsmop_torchrl.envs.fast_sim.kinematics import VectorizedKinematics
-from dsmop_torchrl.envs.fast_sim.lanes import _LaneTable
-
-# Private helpers the tests reach through this module; they live (and are read) in fast_sim.  A
-# switch such as ``numerics._BATCHED_DOT_OK`` must be patched in its own module, not here.
-from dsmop_torchrl.envs.fast_sim.collisions import _surely_apart  # noqa: F401
-from dsmop_torchrl.envs.fast_sim.kinds import _CONTROLLED, _IDM  # noqa: F401
-from dsmop_torchrl.envs.fast_sim.numerics import _batched_dot_is_np_dot, _rowwise_dot  # noqa: F401
+from dsmop_torchrl.envs.sim.lanes import LaneTable
 
 __all__ = ["FastRoad"]
 
@@ -89,7 +84,7 @@ class FastRoad(NeighbourQueries, StockBehaviour, VectorizedKinematics, Collision
         self.perception_distance = perception_distance
         self.elapsed = 0.0  # simulated time since construction [s]
         self.culled_vehicles: list = []
-        self._lanes: _LaneTable | None = None
+        self._lanes: LaneTable | None = None
         self._lane_count = -1
         self._frame: _Frame | None = None
         self._known_vehicles: list = []  # every vehicle seen on the road (culling bookkeeping)
@@ -109,14 +104,14 @@ class FastRoad(NeighbourQueries, StockBehaviour, VectorizedKinematics, Collision
         state["_known_ids"] = None  # ids change in a copy; rebuilt from _known_vehicles
         return state
 
-    def _lane_table(self) -> _LaneTable:
+    def _lane_table(self) -> LaneTable:
         count = sum(len(lanes) for to in self.network.graph.values() for lanes in to.values())
         if self._lanes is None or count != self._lane_count:
-            self._lanes = _LaneTable(self.network)
+            self._lanes = LaneTable(self.network)
             self._lane_count = count
         return self._lanes
 
-    def _kinds(self, lanes: _LaneTable) -> list | None:
+    def _kinds(self, lanes: LaneTable) -> list | None:
         """Per vehicle kind, or None when the fast vehicle path does not apply to this road."""
         kinds = [_vehicle_kind(type(v)) for v in self.vehicles]
         if _UNKNOWN in kinds or not all(_stock_object_motion(o) for o in self.objects):

@@ -23,11 +23,11 @@ One frame, as stock ``Road.act()`` then ``Road.step(dt)`` (no culling):
   stock's tie rules (front: the last in list order of the smallest ``s >= s_q``; rear: the first of
   the largest ``s < s_q``; the querying vehicle skipped);
 * steering control, IDM acceleration / speed control, ``clip_actions``, the kinematic step, impacts,
-  ``get_closest_lane_index``: the stock operations, in the stock order, on arrays (``fast_sim.numerics``
-  explains why numpy's array ufuncs round like the stock scalar calls);
-* collisions: a conservative broad phase (bounding circles, then separating axes with a 1 micrometre
-  margin) over all pairs of an episode; the pairs left call the stock ``handle_collisions`` on the
-  objects (state synced first), in stock pair order, and impacts/crash flags are read back.
+  ``get_closest_lane_index``: the vehicle model's kernels (:mod:`dsmop_torchrl.envs.sim`, shared with
+  ``FastRoad``) on the E x K slots;
+* collisions: the kernels' conservative broad phase (``sim.collisions``) over all pairs of an
+  episode; the pairs left call the stock ``handle_collisions`` on the objects (state synced first),
+  in stock pair order, and impacts/crash flags are read back.
 
 The ego's meta-action (``action_type.act``) runs on the objects before the load, as in stock at the
 first frame of the step.
@@ -45,9 +45,18 @@ from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
 
-from dsmop_torchrl.envs.fast_sim.collisions import _boxes_surely_apart
-from dsmop_torchrl.envs.fast_sim.lanes import _LaneTable
-from dsmop_torchrl.envs.fast_sim.numerics import _QUARTER_PI, _rowwise_dot, _wrap_to_pi
+from dsmop_torchrl.envs.sim.collisions import boxes_apart, may_touch
+from dsmop_torchrl.envs.sim.lanes import LaneTable
+from dsmop_torchrl.envs.sim.vehicle import (
+    clip_actions,
+    desired_gap,
+    idm_acceleration,
+    idm_longitudinal,
+    mobil_accepts,
+    speed_control,
+    steering_control,
+    vehicle_step,
+)
 
 __all__ = ["BatchedMergeSim", "check_supported"]
 
@@ -89,17 +98,12 @@ def check_supported(env) -> None:
         raise ValueError("simulation_frequency must be >= policy_frequency")
 
 
-def _not_zero(x: np.ndarray, eps: float = 1e-2) -> np.ndarray:
-    """``utils.not_zero`` elementwise."""
-    return np.where(np.abs(x) > eps, x, np.where(x >= 0, eps, -eps))
-
-
 class _Network:
     """Per-network data: the lane objects of one episode's network in the lane table's row order."""
 
     __slots__ = ("network", "lanes")
 
-    def __init__(self, network, table: _LaneTable) -> None:
+    def __init__(self, network, table: LaneTable) -> None:
         self.network = network
         self.lanes = [network.get_lane(index) for index in table.indexes]
         for mine, ref in zip(self.lanes, table.lanes):
@@ -139,30 +143,16 @@ class BatchedMergeSim:
                              "in every episode")
         self.frames = int(next(iter(sim_f)) // next(iter(pol_f)))
         self.dt = 1 / next(iter(sim_f))
-        self._table: _LaneTable | None = None
+        self._table: LaneTable | None = None
         self._items = None
         self._networks: dict[int, _Network] = {}
 
     # ------------------------------------------------------------------------------ lane table
     def _setup_table(self, network) -> None:
-        t = _LaneTable(network)
+        t = LaneTable(network)
         if not t.supported:
             raise ValueError("the batched simulator needs axis-aligned StraightLane/SineLane lanes")
         self._table = t
-        R = t.count
-        self.R = R
-        self.len_row = t.length[:, 0].copy()
-        self.vl_row = t.vehicle_length[:, 0].copy()
-        self.width_row = np.array([lane.width for lane in t.lanes], dtype=np.float64)
-        self.forbidden_row = np.array([bool(lane.forbidden) for lane in t.lanes])
-        limits = [lane.speed_limit for lane in t.lanes]
-        self.has_limit_row = np.array([v is not None for v in limits])
-        self.limit_row = np.array([np.nan if v is None else v for v in limits], dtype=np.float64)
-        self.heading_row = np.array([float(h) for h in t.heading_list], dtype=np.float64)
-        self.sine_row = np.array(t.is_sine_list)
-        self.amp_row = np.array([getattr(lane, "amplitude", 0.0) for lane in t.lanes], dtype=np.float64)
-        self.puls_row = np.array([getattr(lane, "pulsation", 0.0) for lane in t.lanes], dtype=np.float64)
-        self.phase_row = np.array([getattr(lane, "phase", 0.0) for lane in t.lanes], dtype=np.float64)
         graph = network.graph
         edges = sorted({index[:2] for index in t.indexes})
         self.edge_row = np.array([edges.index(index[:2]) for index in t.indexes])
@@ -391,9 +381,6 @@ class BatchedMergeSim:
         self.dirv = direction
         self.vel = direction * self.speed[:, None]
 
-    def _at(self, rows: np.ndarray, items: np.ndarray) -> np.ndarray:
-        return self.s_flat[rows * self.EK + items]
-
     def _neighbours(self, q: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Stock ``neighbour_vehicles(items[q], lane of row)``: front and rear slot, -1 for None."""
         K = self.K
@@ -421,22 +408,14 @@ class BatchedMergeSim:
         ok = ego >= 0
         e = np.where(ok, ego, 0)
         ok &= self.is_veh[e]
-        spd = self.speed[e]
-        t = self.tspeed[e]
         lr = self.lane_row[e]
-        t = np.where(self.has_limit_row[lr], np.minimum(np.maximum(t, 0), self.limit_row[lr]), t)
-        delta = np.full(len(e), float(C.DELTA))
-        acc = C.COMFORT_ACC_MAX * (1 - np.power(np.maximum(spd, 0) / np.abs(_not_zero(t)), delta))
-        hf = ok & (front >= 0)
-        if hf.any():
-            f = np.where(hf, front, e)
-            base = lr * self.EK
-            d = self.s_flat[base + f] - self.s_flat[base + e]
-            dv = _rowwise_dot(self.vel[e] - self.vel[f], self.dirv[e])
-            ab = -C.COMFORT_ACC_MAX * C.COMFORT_ACC_MIN
-            gap = C.DISTANCE_WANTED + spd * C.TIME_WANTED + spd * dv / (2 * np.sqrt(ab))
-            acc = np.where(hf, acc - C.COMFORT_ACC_MAX * np.power(gap / _not_zero(d), 2), acc)
-        return np.where(ok, acc, 0.0)
+        has_front = ok & (front >= 0)
+        f = np.where(has_front, front, e)
+        base = lr * self.EK
+        d = self.s_flat[base + f] - self.s_flat[base + e]
+        return idm_acceleration(self.speed[e], self.tspeed[e], self._table.speed_limit_row[lr], d,
+                                self.vel[e] - self.vel[f], self.dirv[e], has_front, ok, C.COMFORT_ACC_MAX,
+                                C.COMFORT_ACC_MIN, float(C.DELTA), C.DISTANCE_WANTED, C.TIME_WANTED)
 
     def _act(self) -> None:
         self._coordinates()
@@ -449,7 +428,7 @@ class BatchedMergeSim:
         act_idx = np.nonzero(acting)[0]
         tr = target[act_idx]
         s_t = self.s_flat[tr * EK + act_idx]
-        at_end = (s_t > self.len_row[tr] - self.vl_row[tr] / 2) & self.has_next_row[tr]
+        at_end = (s_t > self._table.after_end_row[tr]) & self.has_next_row[tr]
         if at_end.any():
             t = self._table
             K = self.K
@@ -498,7 +477,9 @@ class BatchedMergeSim:
             target_acc[chg0] = acc_all[n_a:n_a + n_s]
             if n_p:
                 mobil = acc_all[n_a + n_s:].reshape(6, n_p)
-                go = self._mobil_decide(*mobil)
+                C = IDMVehicle
+                go = mobil_accepts(*mobil, C.POLITENESS, C.LANE_CHANGE_MIN_ACC_GAIN,
+                                   C.LANE_CHANGE_MAX_BRAKING_IMPOSED)
                 if go.any():
                     self_pred = mobil[2]  # IDM with the new lane's front: the second front once changing
                     indexes = self._table.indexes
@@ -515,12 +496,11 @@ class BatchedMergeSim:
         self._steering(act_idx)
         # --- longitudinal: IDM (own lane, and the target lane while changing) or speed control
         if n_a:
-            chg = lane_row[idm_act] != target[idm_act]
-            a = np.where(chg, np.minimum(a_own, target_acc), a_own)
-            self.acc[idm_act] = np.minimum(np.maximum(a, -IDMVehicle.ACC_MAX), IDMVehicle.ACC_MAX)
+            self.acc[idm_act] = idm_longitudinal(a_own, target_acc, lane_row[idm_act] != target[idm_act],
+                                                 IDMVehicle.ACC_MAX)
         ctrl_act = act_idx[self.is_ctrl[act_idx]]
         if len(ctrl_act):
-            self.acc[ctrl_act] = ControlledVehicle.KP_A * (self.tspeed[ctrl_act] - self.speed[ctrl_act])
+            self.acc[ctrl_act] = speed_control(self.tspeed[ctrl_act], self.speed[ctrl_act], ControlledVehicle.KP_A)
 
     def _mobil_pairs(self, cand: np.ndarray):
         """``change_lane_policy``'s side-lane loop: the (candidate, side lane) pairs MOBIL evaluates
@@ -533,20 +513,9 @@ class BatchedMergeSim:
         is_right = np.zeros(len(v), dtype=bool)
         is_right[int(has_l.sum()):] = True
         lin = side * self.EK + v
-        s, r = self.s_flat[lin], self.r_flat[lin]
-        # AbstractLane.is_reachable_from, then "only change lane when moving"
-        ok = (~self.forbidden_row[side]) & (np.abs(r) <= 2 * self.width_row[side]) & (0 <= s) & (
-            s < self.len_row[side] + self.vl_row[side]) & ~(np.abs(self.speed[v]) < 1)
+        # the side lane reachable, and "only change lane when moving"
+        ok = self._table.reachable(side, self.s_flat[lin], self.r_flat[lin]) & ~(np.abs(self.speed[v]) < 1)
         return v[ok], side[ok], is_right[ok]
-
-    @staticmethod
-    def _mobil_decide(nf_a, nf_pred, self_pred, self_a, of_a, of_pred) -> np.ndarray:
-        """``IDMVehicle.mobil`` (no route) from its six IDM accelerations (pure functions, so computing
-        them all, as here, is the same as stock's early returns)."""
-        C = IDMVehicle
-        safe = ~(nf_pred < -C.LANE_CHANGE_MAX_BRAKING_IMPOSED)
-        jerk = self_pred - self_a + C.POLITENESS * (nf_pred - nf_a + of_pred - of_a)
-        return safe & ~(jerk < C.LANE_CHANGE_MIN_ACC_GAIN)
 
     def _abort(self, changing: np.ndarray, target_pre: np.ndarray) -> None:
         """The lane-change abort of ``change_lane_policy``, in stock list order."""
@@ -559,13 +528,11 @@ class BatchedMergeSim:
         is_w = self.is_veh[W] & (W != changing[:, None]) & (self.lane_row[W] != T[:, None])
         lin = L[:, None] * EK
         d = self.s_flat[lin + W] - self.s_flat[L * EK + changing][:, None]
-        spd = self.speed[changing][:, None]
         n, k = W.shape
         vi = np.repeat(changing, k)
-        dv = _rowwise_dot(self.vel[vi] - self.vel[W.reshape(-1)], self.dirv[vi]).reshape(n, k)
         C = IDMVehicle
-        ab = -C.COMFORT_ACC_MAX * C.COMFORT_ACC_MIN
-        d_star = C.DISTANCE_WANTED + spd * C.TIME_WANTED + spd * dv / (2 * np.sqrt(ab))
+        d_star = desired_gap(self.speed[vi], self.vel[vi] - self.vel[W.reshape(-1)], self.dirv[vi], C.DISTANCE_WANTED,
+                             C.TIME_WANTED, C.COMFORT_ACC_MAX, C.COMFORT_ACC_MIN).reshape(n, k)
         close = is_w & (0 < d) & (d < d_star)
         if not close.any():
             return
@@ -591,26 +558,9 @@ class BatchedMergeSim:
         C = ControlledVehicle
         tr = self.target_row[idx]
         lin = tr * self.EK + idx
-        s_t, r_t = self.s_flat[lin], self.r_flat[lin]
-        speed = self.speed[idx]
-        heading = self.heading[idx]
-        nz_speed = _not_zero(speed)
-        lane_next = s_t + speed * C.TAU_PURSUIT
-        future_heading = self.heading_row[tr]
-        sine = self.sine_row[tr]
-        if sine.any():
-            rows = tr[sine]
-            future_heading = future_heading.copy()
-            future_heading[sine] = future_heading[sine] + np.arctan(
-                (self.amp_row[rows] * self.puls_row[rows])
-                * np.cos(self.puls_row[rows] * lane_next[sine] + self.phase_row[rows]))
-        lateral_speed_command = -C.KP_LATERAL * r_t
-        heading_command = np.arcsin(np.minimum(np.maximum(lateral_speed_command / nz_speed, -1), 1))
-        heading_ref = future_heading + np.minimum(np.maximum(heading_command, -_QUARTER_PI), _QUARTER_PI)
-        heading_rate_command = C.KP_HEADING * _wrap_to_pi(heading_ref - heading)
-        slip_angle = np.arcsin(np.minimum(np.maximum(C.LENGTH / 2 / nz_speed * heading_rate_command, -1), 1))
-        steering = np.arctan(2 * np.tan(slip_angle))
-        self.steer[idx] = np.minimum(np.maximum(steering, -C.MAX_STEERING_ANGLE), C.MAX_STEERING_ANGLE)
+        self.steer[idx] = steering_control(self._table, tr, self.s_flat[lin], self.r_flat[lin], self.speed[idx],
+                                           self.heading[idx], C.TAU_PURSUIT, C.KP_LATERAL, C.KP_HEADING, C.LENGTH,
+                                           C.MAX_STEERING_ANGLE)
 
     # ------------------------------------------------------------------------------ step
     def _step_kinematics(self) -> None:
@@ -618,14 +568,10 @@ class BatchedMergeSim:
         veh = self.veh
         idm = veh[self.idm_veh]
         self.timer[idm] = self.timer[idm] + dt
-        # Vehicle.clip_actions
         crashed = self.crashed[veh]
         speed = self.speed[veh]
-        steering = np.where(crashed, 0.0, self.steer[veh])
-        acceleration = np.where(crashed, -1.0 * speed, self.acc[veh])
-        acceleration = np.where(speed > Vehicle.MAX_SPEED, np.minimum(acceleration, 1.0 * (Vehicle.MAX_SPEED - speed)),
-                                np.where(speed < Vehicle.MIN_SPEED,
-                                         np.maximum(acceleration, 1.0 * (Vehicle.MIN_SPEED - speed)), acceleration))
+        steering, acceleration = clip_actions(self.steer[veh], self.acc[veh], speed, crashed, Vehicle.MAX_SPEED,
+                                              Vehicle.MIN_SPEED)
         self.steer[veh] = steering
         self.acc[veh] = acceleration
         ego = self.ego_slot.tolist()
@@ -633,27 +579,18 @@ class BatchedMergeSim:
         for e in range(self.E):
             self.ego_acc[e].append(ego_a[e])
             self.ego_steer[e].append(ego_s[e])
-        # Vehicle.step
-        heading = self.heading[veh]
-        length = self.length[veh]
-        beta = np.arctan(1 / 2 * np.tan(steering))
-        course = heading + beta
-        x = self.x[veh] + (speed * np.cos(course)) * dt
-        y = self.y[veh] + (speed * np.sin(course)) * dt
         hit = self.has_impact[veh]
+        x, y, heading, self.speed[veh] = vehicle_step(self.x[veh], self.y[veh], self.heading[veh], speed, steering,
+                                                      acceleration, self.length[veh], dt, hit, self.ix[veh],
+                                                      self.iy[veh])
         if hit.any():
-            x = np.where(hit, x + self.ix[veh], x)
-            y = np.where(hit, y + self.iy[veh], y)
-            crashed = crashed | hit
-            self.crashed[veh] = crashed
+            self.crashed[veh] = crashed | hit
             self.has_impact[veh] = False
-        new_heading = heading + speed * np.sin(beta) / (length / 2) * dt
-        self.speed[veh] = speed + acceleration * dt
         self.x[veh] = x
         self.y[veh] = y
-        self.heading[veh] = new_heading
+        self.heading[veh] = heading
         # on_state_update: get_closest_lane_index
-        rows, _, _ = self._table.closest(x, y, new_heading)
+        rows, _, _ = self._table.closest(x, y, heading)
         self.lane_row[veh] = rows
 
     def _collide(self) -> None:
@@ -662,15 +599,11 @@ class BatchedMergeSim:
         dt = self.dt
         if self._pairs is None:
             self._make_pairs()
-        pa, pb, half_diag = self._pairs
+        pa, pb = self._pairs
         if not len(pa):
             return
-        x, y = self.x, self.y
-        dx = x[pb] - x[pa]
-        dy = y[pb] - y[pa]
-        radius = half_diag + self.speed[pa] * dt
-        bound = np.where(radius > 0, (radius * (1 + 1e-9)) ** 2, -1.0)
-        near = np.nonzero(dx * dx + dy * dy <= bound)[0]
+        x, y, diag = self.x, self.y, self.diag
+        near = np.nonzero(may_touch(x[pa], y[pa], diag[pa], self.speed[pa], x[pb], y[pb], diag[pb], dt))[0]
         if not len(near):
             return
         a, b = pa[near], pb[near]  # in stock order: episode, then i, then j
@@ -717,40 +650,22 @@ class BatchedMergeSim:
         val = self.valid.reshape(E, K)
         mask = iv[:, :, None] & val[:, None, :] & np.triu(np.ones((K, K), dtype=bool), 1)[None]
         e, i, j = np.nonzero(mask)
-        pa, pb = e * K + i, e * K + j
-        # stock rejects when norm(b - a) > (diag_a + diag_b) / 2 + speed_a * dt; the squared
-        # distance differs from np.linalg.norm's by a few ulps, so a 1e-9 relative margin keeps every
-        # pair the stock test could accept (those then get the stock test)
-        self._pairs = (pa, pb, (self.diag[pa] + self.diag[pb]) / 2)
+        self._pairs = (e * K + i, e * K + j)
 
     def _surely_apart_scalar(self, a: int, b: int) -> bool:
-        """``fast_sim.collisions._surely_apart`` on the slots' values (conservative, 1e-6 m margin)."""
+        """``sim.collisions.boxes_apart`` for the slots a and b, on Python floats."""
         x, y, heading, length, width, speed = self.x, self.y, self.heading, self.length, self.width, self.speed
-        return _boxes_surely_apart(float(x[a]), float(y[a]), float(heading[a]), float(length[a]), float(width[a]),
-                                   float(speed[a]), float(x[b]), float(y[b]), float(heading[b]), float(length[b]),
-                                   float(width[b]), float(speed[b]), self.dt)
+        ha, hb = float(heading[a]), float(heading[b])
+        return boxes_apart(float(x[a]), float(y[a]), math.cos(ha), math.sin(ha), float(length[a]), float(width[a]),
+                           float(speed[a]), float(x[b]), float(y[b]), math.cos(hb), math.sin(hb), float(length[b]),
+                           float(width[b]), float(speed[b]), self.dt)
 
     def _surely_apart(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``fast_sim.collisions._surely_apart`` for pairs of slots, vectorized (conservative, 1e-6 m)."""
-        dt = self.dt
-        ax, ay, bx, by = self.x[a], self.y[a], self.x[b], self.y[b]
+        """``sim.collisions.boxes_apart`` for pairs of slots, vectorized."""
         ha, hb = self.heading[a], self.heading[b]
-        ca, sa, cb, sb = np.cos(ha), np.sin(ha), np.cos(hb), np.sin(hb)
-        la, wa = self.length[a] / 2, self.width[a] / 2
-        lb, wb = self.length[b] / 2, self.width[b] / 2
-        rx = (self.speed[a] * ca - self.speed[b] * cb) * dt
-        ry = (self.speed[a] * sa - self.speed[b] * sb) * dt
-        apart = np.zeros(len(a), dtype=bool)
-        for nx, ny in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
-            pa = ax * nx + ay * ny
-            pb = bx * nx + by * ny
-            ea = la * np.abs(ca * nx + sa * ny) + wa * np.abs(-sa * nx + ca * ny)
-            eb = lb * np.abs(cb * nx + sb * ny) + wb * np.abs(-sb * nx + cb * ny)
-            vp = rx * nx + ry * ny
-            lo_a = pa - ea + np.minimum(vp, 0.0)
-            hi_a = pa + ea + np.maximum(vp, 0.0)
-            apart |= (lo_a - (pb + eb) > 1e-6) | ((pb - eb) - hi_a > 1e-6)
-        return apart
+        return boxes_apart(self.x[a], self.y[a], np.cos(ha), np.sin(ha), self.length[a], self.width[a], self.speed[a],
+                           self.x[b], self.y[b], np.cos(hb), np.sin(hb), self.length[b], self.width[b], self.speed[b],
+                           self.dt)
 
     # ------------------------------------------------------------------------------ write back
     def _write_back(self) -> None:

@@ -1,10 +1,9 @@
-"""The collision broad phase: which pairs the stock ``handle_collisions`` call is provably a no-op for.
+"""``Road.step``'s collision loop for ``FastRoad``, on the broad-phase kernels of ``sim.collisions``.
 
-``Road.step`` runs ``handle_collisions`` on every pair.  Here a vectorized bounding-circle broad
-phase (a strictly conservative version of the stock pre-check) and then a separating-axis check with
-a 1 micrometre margin on the rectangles' own edge normals (the axes the stock polygon test uses,
-``_surely_apart``) drop the pairs for which the stock call is provably a no-op; the others call the
-stock ``handle_collisions`` in the stock order, so ``impact``/``crashed``/``hit`` are unchanged.
+The bounding-circle test (``may_touch``, on all pairs at once) and then the separating-axis test
+(``boxes_apart``, per pair, for the objects that are stock rectangles) drop the pairs for which the
+stock ``handle_collisions`` is provably a no-op; the others call it in the stock order, so
+``impact``/``crashed``/``hit`` are unchanged.
 """
 from __future__ import annotations
 
@@ -15,6 +14,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
 from dsmop_torchrl.envs.fast_sim.kinds import _same_methods
+from dsmop_torchrl.envs.sim.collisions import boxes_apart, may_touch
 
 _stock_collision_cache: dict[type, bool] = {}
 _stock_box_cache: dict[type, bool] = {}
@@ -45,34 +45,12 @@ def _stock_box(obj) -> bool:
 
 
 def _surely_apart(a, b, dt: float) -> bool:
-    """True only if ``a.handle_collisions(b, dt)`` is provably a no-op: on one of the rectangles'
-    edge normals (the axes ``utils.are_polygons_intersecting`` tests), the projections stay more
-    than 1 micrometre apart even with ``a``'s projection swept by the relative displacement over
-    ``dt``.  Stock then returns (False, False, None) on that axis; its own rounding errors are
-    ~1e-13 m, so the margin makes the decision safe.  Rectangles of half sizes (L/2, W/2)."""
-    return _boxes_surely_apart(float(a.position[0]), float(a.position[1]), a.heading, a.LENGTH, a.WIDTH, a.speed,
-                               float(b.position[0]), float(b.position[1]), b.heading, b.LENGTH, b.WIDTH, b.speed, dt)
-
-
-def _boxes_surely_apart(ax, ay, ha, length_a, width_a, va, bx, by, hb, length_b, width_b, vb, dt: float) -> bool:
-    """:func:`_surely_apart` on the two boxes' values (position, heading, length, width, speed); the
-    batched simulator calls it on its array slots."""
-    ca, sa = math.cos(ha), math.sin(ha)
-    cb, sb = math.cos(hb), math.sin(hb)
-    la, wa, lb, wb = length_a / 2, width_a / 2, length_b / 2, width_b / 2
-    # relative displacement of a w.r.t. b over dt
-    rx = (va * ca - vb * cb) * dt
-    ry = (va * sa - vb * sb) * dt
-    for nx, ny in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
-        pa = ax * nx + ay * ny
-        pb = bx * nx + by * ny
-        ea = la * abs(ca * nx + sa * ny) + wa * abs(-sa * nx + ca * ny)
-        eb = lb * abs(cb * nx + sb * ny) + wb * abs(-sb * nx + cb * ny)
-        vp = rx * nx + ry * ny
-        lo_a, hi_a = pa - ea + min(vp, 0.0), pa + ea + max(vp, 0.0)
-        if lo_a - (pb + eb) > 1e-6 or (pb - eb) - hi_a > 1e-6:
-            return True
-    return False
+    """``sim.collisions.boxes_apart`` for the objects ``a`` and ``b`` (both ``_stock_box``): True only
+    if ``a.handle_collisions(b, dt)`` is provably a no-op."""
+    ha, hb = float(a.heading), float(b.heading)
+    return boxes_apart(float(a.position[0]), float(a.position[1]), math.cos(ha), math.sin(ha), a.LENGTH, a.WIDTH,
+                       a.speed, float(b.position[0]), float(b.position[1]), math.cos(hb), math.sin(hb), b.LENGTH,
+                       b.WIDTH, b.speed, dt)
 
 
 class CollisionBroadPhase:
@@ -88,20 +66,13 @@ class CollisionBroadPhase:
         per_vehicle = np.array(
             [(v.position[0], v.position[1], v.diagonal, v.speed) for v in vehicles], dtype=np.float64
         ).reshape(n, 4)
-        x, y, diag = per_vehicle[:, 0], per_vehicle[:, 1], per_vehicle[:, 2]
-        reach = per_vehicle[:, 3] * dt
+        x, y, diag, speed = per_vehicle.T
         stock = [_stock_collisions(type(v)) for v in vehicles]
         boxes = [_stock_box(v) for v in vehicles]
 
-        def near(bx, by, b_diag):
-            # Stock rejects when norm(b - a) > (diag_a + diag_b) / 2 + speed_a * dt.  The squared
-            # distance here differs from np.linalg.norm's by a few ulps, so a 1e-9 relative margin
-            # keeps every pair the stock test could accept; those get the exact stock test.
-            radius = (diag[:, None] + b_diag[None, :]) / 2 + reach[:, None]
-            dx = bx[None, :] - x[:, None]
-            dy = by[None, :] - y[:, None]
-            bound = np.where(radius > 0, (radius * (1 + 1e-9)) ** 2, -1.0)
-            return dx * dx + dy * dy <= bound
+        def near(bx, by, b_diag):  # (vehicles, others)
+            return may_touch(x[:, None], y[:, None], diag[:, None], speed[:, None], bx[None, :], by[None, :],
+                             b_diag[None, :], dt)
 
         pairs_v = [[] for _ in range(n)]
         for i, j in zip(*np.nonzero(np.triu(near(x, y, diag), 1))):

@@ -47,8 +47,9 @@ from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from dsmop_torchrl.envs.fast_sim.kinds import _CONTROLLED, _IDM, _vehicle_kind
-from dsmop_torchrl.envs.fast_sim.lanes import _LaneTable
-from dsmop_torchrl.envs.fast_sim.numerics import _clip, _wrap_to_pi
+from dsmop_torchrl.envs.sim.lanes import LaneTable
+from dsmop_torchrl.envs.sim.numerics import wrap_to_pi
+from dsmop_torchrl.envs.sim.vehicle import desired_speed
 
 logger = logging.getLogger(__name__)
 
@@ -95,7 +96,7 @@ class Culling:
             return max(speed, float(np.max(np.abs(w.target_speeds))), abs(float(w.target_speed))) + 0.5
         return max(speed, float(w.MAX_SPEED)) + 1.0
 
-    def _cull(self, dt: float, lanes: _LaneTable) -> None:
+    def _cull(self, dt: float, lanes: LaneTable) -> None:
         """Remove the vehicles that satisfy the culling rule (module docstring), once per
         ``CULL_CHECK_PERIOD`` of simulated time."""
         if self.elapsed < self._next_cull_check - 1e-9:
@@ -154,7 +155,7 @@ class Culling:
             self.culled_vehicles.extend(candidates[i]["v"] for i in range(k))
             return
 
-    def _free_driver(self, v, lanes: _LaneTable) -> dict | None:
+    def _free_driver(self, v, lanes: LaneTable) -> dict | None:
         """Condition 1-2 of the rule: V is a centred stock IDM vehicle past the end of a dead-end
         lane and ahead of every lane's on-lane region, so it drives free-road IDM for good (unless
         something collides with it).  Returns its bounds, or None."""
@@ -164,11 +165,10 @@ class Culling:
             return None
         lane = v.lane
         s, r = lane.local_coordinates(v.position)
-        if abs(r) > 0.25 or abs(float(_wrap_to_pi(np.float64(v.heading - lane.heading_at(s))))) > 0.02:
+        if abs(r) > 0.25 or abs(float(wrap_to_pi(np.float64(v.heading - lane.heading_at(s))))) > 0.02:
             return None
-        desired = float(v.target_speed)
-        if lane.speed_limit is not None:
-            desired = _clip(desired, 0, lane.speed_limit)
+        limit = np.nan if lane.speed_limit is None else lane.speed_limit
+        desired = float(desired_speed(np.float64(v.target_speed), np.float64(limit)))
         speed = float(v.speed)
         if speed < 10.0 or desired < 10.0:
             return None

@@ -15,7 +15,7 @@ import numpy as np
 from highway_env.vehicle.objects import Landmark, RoadObject
 
 from dsmop_torchrl.envs.fast_sim.kinds import _same_methods
-from dsmop_torchrl.envs.fast_sim.lanes import _LaneTable
+from dsmop_torchrl.envs.sim.lanes import LaneTable
 
 if TYPE_CHECKING:
     from dsmop_torchrl.envs.fast_road import FastRoad
@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 class _Frame:
     """The road's state at the start of ``act()``: positions do not change until ``step()``."""
 
-    def __init__(self, road: FastRoad, lanes: _LaneTable, coordinates=None) -> None:
+    def __init__(self, road: FastRoad, lanes: LaneTable, coordinates=None) -> None:
         items = road.vehicles + road.objects
         n = len(items)
         self.items = items
@@ -44,6 +44,7 @@ class _Frame:
         direction[:, 1] = np.sin(heading)
         self.dir = direction  # RoadObject.direction, row by row
         self.vel = direction * heading_speed[:, 1:2]  # speed * direction
+        self.speed = heading_speed[:, 1].copy()
         self.on_lane = lanes.on_lane(s, r, margin=1)
         landmarks = [k for k, o in enumerate(items) if isinstance(o, Landmark)]
         if landmarks:  # neighbour_vehicles skips landmarks

@@ -1,54 +1,52 @@
-"""``Vehicle.step`` (the kinematic bicycle model) and ``get_closest_lane_index`` for every vehicle at
-once, with the stock operation order."""
+"""``Vehicle.step`` and ``get_closest_lane_index`` for every vehicle at once, on the vehicle model's
+kernels (``sim.vehicle.clip_actions`` / ``vehicle_step``, ``sim.lanes.LaneTable.closest``)."""
 from __future__ import annotations
 
 import numpy as np
 
 from dsmop_torchrl.envs.fast_sim.kinds import _IDM
-from dsmop_torchrl.envs.fast_sim.lanes import _LaneTable
+from dsmop_torchrl.envs.sim.lanes import LaneTable
+from dsmop_torchrl.envs.sim.vehicle import clip_actions, vehicle_step
 
 
 class VectorizedKinematics:
     """Vehicle stepping for ``FastRoad`` (a mixin: it reads the road's ``vehicles``, ``objects`` and
     ``record_history``, and leaves the new lane coordinates in ``_after_step`` for the next frame)."""
 
-    def _fast_step(self, dt: float, lanes: _LaneTable, kinds: list) -> None:
+    def _fast_step(self, dt: float, lanes: LaneTable, kinds: list) -> None:
         """``Vehicle.step`` (and ``IDMVehicle``'s timer) for every vehicle, vectorized."""
         vehicles = self.vehicles
         n = len(vehicles)
         if n == 0:
             return
         per_vehicle = []
+        hits = []
         for k, v in enumerate(vehicles):
             if kinds[k] == _IDM:
                 v.timer += dt
-            # Vehicle.clip_actions (it rewrites the action dict in place, which callers may read).
             a = v.action
-            if v.crashed:
-                a["steering"] = 0
-                a["acceleration"] = -1.0 * v.speed
-            a["steering"] = steering = float(a["steering"])
-            a["acceleration"] = acceleration = float(a["acceleration"])
-            speed = v.speed
-            if speed > v.MAX_SPEED:
-                a["acceleration"] = acceleration = min(acceleration, 1.0 * (v.MAX_SPEED - speed))
-            elif speed < v.MIN_SPEED:
-                a["acceleration"] = acceleration = max(acceleration, 1.0 * (v.MIN_SPEED - speed))
             position = v.position
-            per_vehicle.append((steering, acceleration, speed, v.heading, v.LENGTH, position[0], position[1]))
-        steering, acceleration, speed, heading, length, x, y = np.array(per_vehicle, dtype=np.float64).T.copy()
-        beta = np.arctan(1 / 2 * np.tan(steering))
-        course = heading + beta
-        x = x + (speed * np.cos(course)) * dt
-        y = y + (speed * np.sin(course)) * dt
-        new_heading = heading + speed * np.sin(beta) / (length / 2) * dt
-        new_speed = (speed + acceleration * dt).tolist()
-        for k, v in enumerate(vehicles):
-            if v.impact is not None:
-                x[k] = x[k] + v.impact[0]
-                y[k] = y[k] + v.impact[1]
-                v.crashed = True
-                v.impact = None
+            impact = v.impact
+            if impact is None:
+                ix = iy = 0.0
+            else:
+                ix, iy = impact[0], impact[1]
+                hits.append(k)
+            steering, acceleration = (0.0, 0.0) if v.crashed else (float(a["steering"]), float(a["acceleration"]))
+            per_vehicle.append((steering, acceleration, v.speed, v.heading, v.LENGTH, position[0], position[1],
+                                v.crashed, v.MAX_SPEED, v.MIN_SPEED, ix, iy))
+        (steering, acceleration, speed, heading, length, x, y, crashed, max_speed, min_speed, ix,
+         iy) = np.array(per_vehicle, dtype=np.float64).T.copy()
+        steering, acceleration = clip_actions(steering, acceleration, speed, crashed != 0, max_speed, min_speed)
+        hit = None
+        if hits:
+            hit = np.zeros(n, dtype=bool)
+            hit[hits] = True
+        x, y, new_heading, new_speed = vehicle_step(x, y, heading, speed, steering, acceleration, length, dt, hit, ix, iy)
+        for k in hits:
+            v = vehicles[k]
+            v.crashed = True
+            v.impact = None
         objects = self.objects
         if objects:
             # Objects do not move: their coordinates go along for the next frame's neighbour search.
@@ -59,16 +57,21 @@ class VectorizedKinematics:
             x_all, y_all = x, y
         rows, s_all, r_all = lanes.closest(x_all, y_all, np.concatenate([new_heading, np.zeros(len(objects))]))
         lane_rows = rows[:n].tolist()
-        x_list, y_list, heading_list = x.tolist(), y.tolist(), new_heading.tolist()
+        x_list, y_list, heading_list, speed_list = x.tolist(), y.tolist(), new_heading.tolist(), new_speed.tolist()
+        steering_list, acceleration_list = steering.tolist(), acceleration.tolist()
         self._after_step = (vehicles + objects, x_all.tolist(), y_all.tolist(), s_all, r_all)
         indexes, lane_objs = lanes.indexes, lanes.lanes
         record = self.record_history
         for k, v in enumerate(vehicles):
+            # Vehicle.clip_actions rewrites the action dict in place, which callers may read.
+            a = v.action
+            a["steering"] = steering_list[k]
+            a["acceleration"] = acceleration_list[k]
             position = v.position  # updated in place, as ``self.position += ...`` does
             position[0] = x_list[k]
             position[1] = y_list[k]
             v.heading = heading_list[k]
-            v.speed = new_speed[k]
+            v.speed = speed_list[k]
             row = lane_rows[k]
             v.lane_index = indexes[row]
             v.lane = lane_objs[row]

@@ -1,11 +1,11 @@
 """Numerical building blocks that reproduce highway-env's scalar code exactly, on arrays.
 
-Exact because (checked on this platform by the tests) numpy's ufuncs give the same result on arrays
-as on scalars, and the stock code only ever uses numpy ufuncs (``math.tan``/``atan``/``asin``/``pow``
-would *not* be identical to numpy's SIMD versions, so they are never substituted).  The one
-non-ufunc the stock code uses, 2-vector ``np.dot`` (BLAS, fused multiply-add), is reproduced by
-``_rowwise_dot`` with a batched matmul that calls the same dot kernel, verified at import
-(``_BATCHED_DOT_OK``); a per-pair ``np.dot`` loop is used otherwise.
+Exact because (checked by the tests) numpy's ufuncs give the same result on arrays as on scalars,
+and the stock code only ever uses numpy ufuncs (``math.tan``/``atan``/``asin``/``pow`` would *not*
+be identical to numpy's SIMD versions, so they are never substituted).  The one non-ufunc the stock
+code uses, 2-vector ``np.dot`` (BLAS, fused multiply-add), is reproduced by ``rowwise_dot`` with a
+batched matmul that calls the same dot kernel, verified at import (``_BATCHED_DOT_OK``); a per-pair
+``np.dot`` loop is used otherwise.
 """
 from __future__ import annotations
 
@@ -13,10 +13,9 @@ import numpy as np
 
 _PI = np.pi
 _TWO_PI = 2 * np.pi
-_QUARTER_PI = np.pi / 4
 
 
-def _batched_dot_is_np_dot() -> bool:
+def batched_dot_is_np_dot() -> bool:
     """Whether ``(A[:, None, :] @ B[:, :, None])`` equals ``np.dot(A[k], B[k])`` bit for bit.
 
     Stock code computes 2-vector dot products with ``np.dot`` (BLAS ddot, fused multiply-add on
@@ -32,27 +31,22 @@ def _batched_dot_is_np_dot() -> bool:
     return True
 
 
-_BATCHED_DOT_OK = _batched_dot_is_np_dot()
+_BATCHED_DOT_OK = batched_dot_is_np_dot()
 
 
-def _rowwise_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def rowwise_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``[np.dot(a[k], b[k]) for k]`` for (k, 2) float arrays, with np.dot's rounding."""
     if _BATCHED_DOT_OK:
         return (a[:, None, :] @ b[:, :, None]).reshape(-1)
     return np.array([np.dot(a[k], b[k]) for k in range(len(a))], dtype=np.float64)
 
 
-def _not_zero_scalar(x, eps: float = 1e-2):
-    """``highway_env.utils.not_zero``."""
-    if abs(x) > eps:
-        return x
-    elif x >= 0:
-        return eps
-    else:
-        return -eps
+def not_zero(x: np.ndarray, eps: float = 1e-2) -> np.ndarray:
+    """``highway_env.utils.not_zero`` elementwise."""
+    return np.where(np.abs(x) > eps, x, np.where(x >= 0, eps, -eps))
 
 
-def _clip(x, lo, hi):
+def clip(x, lo, hi):
     """Scalar ``np.clip`` (min(max(x, lo), hi)) without the numpy call overhead."""
     if x < lo:
         x = lo
@@ -61,7 +55,6 @@ def _clip(x, lo, hi):
     return x
 
 
-def _wrap_to_pi(x: np.ndarray) -> np.ndarray:
+def wrap_to_pi(x: np.ndarray) -> np.ndarray:
     """``highway_env.utils.wrap_to_pi`` on arrays (np.remainder == Python/np.float64 %)."""
     return ((x + _PI) % _TWO_PI) - _PI
-

@@ -1,18 +1,19 @@
-"""``_LaneTable``: every lane of a road network, with its geometry vectorized over (lane, point).
+"""``LaneTable``: every lane of a road network, with its geometry vectorized over (lane, point).
 
 Lane coordinates are vectorized only for axis-aligned ``StraightLane``/``SineLane`` lanes (direction
 components in {-1, 0, 1}), for which the dot product is exact in any evaluation order; with any
-other geometry ``_LaneTable.supported`` is False and ``FastRoad`` behaves exactly like ``Road``.
+other geometry ``LaneTable.supported`` is False (``FastRoad`` then behaves exactly like ``Road``; the
+batched simulator refuses the network).  Per-point methods take ``rows`` (one lane row per point).
 """
 from __future__ import annotations
 
 import numpy as np
 from highway_env.road.lane import SineLane, StraightLane
 
-from dsmop_torchrl.envs.fast_sim.numerics import _wrap_to_pi
+from dsmop_torchrl.envs.sim.numerics import wrap_to_pi
 
 
-class _LaneTable:
+class LaneTable:
     """Every lane of a network in ``get_closest_lane_index`` order, with vectorized geometry."""
 
     def __init__(self, network) -> None:
@@ -53,13 +54,24 @@ class _LaneTable:
         self.phase = np.array([lane.phase for lane in sines], dtype=np.float64)[:, None]
         # SineLane.heading_at computes ``amplitude * pulsation * cos(...)`` left to right.
         self.amp_puls = self.amp * self.puls
-        # Per-lane scalars for Python-side loops.
-        self.length_list = [float(lane.length) for lane in self.lanes]
-        self.heading_list = [lane.heading for lane in self.lanes]
-        self.is_sine_list = [type(lane) is SineLane for lane in self.lanes]
+        # Per row (1-D), for the per-point methods.
+        self.heading_row = self.heading[:, 0].copy()
+        self.amp_puls_row = np.zeros(self.count)
+        self.puls_row = np.zeros(self.count)
+        self.phase_row = np.zeros(self.count)
+        self.amp_puls_row[self.sine_rows] = self.amp_puls[:, 0]
+        self.puls_row[self.sine_rows] = self.puls[:, 0]
+        self.phase_row[self.sine_rows] = self.phase[:, 0]
+        self.width_row = f("width")
+        self.forbidden_row = np.array([bool(lane.forbidden) for lane in self.lanes])
+        # the end of is_reachable_from's range, and AbstractLane.after_end's threshold
+        self.reach_end_row = self.length[:, 0] + self.vehicle_length[:, 0]
+        self.after_end_list = [float(lane.length - lane.VEHICLE_LENGTH / 2) for lane in self.lanes]
+        self.after_end_row = np.array(self.after_end_list)
+        limits = [lane.speed_limit for lane in self.lanes]
+        self.speed_limit_row = np.array([np.nan if v is None else v for v in limits], dtype=np.float64)
         # Culling needs every lane parallel (see culling.Culling._free_driver).
         self.parallel = len({(float(lane.direction[0]), float(lane.direction[1])) for lane in self.lanes}) == 1
-        limits = [lane.speed_limit for lane in self.lanes]
         self.max_speed_limit = None if any(v is None for v in limits) else float(max(limits))
         # Extent of each lane's on-lane region (margin 1), for the culling rule.
         self.corners = []
@@ -111,6 +123,21 @@ class _LaneTable:
             h[rows] = h[rows] + np.arctan(self.amp_puls * np.cos(self.puls * s[rows] + self.phase))
         return h
 
+    def heading_at(self, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """``lanes[rows[k]].heading_at(s[k])`` for every point k."""
+        h = self.heading_row[rows]
+        if self.has_sine:
+            sine = self.sine_rows[rows]
+            if sine.any():
+                r = rows[sine]
+                h[sine] = h[sine] + np.arctan(self.amp_puls_row[r] * np.cos(self.puls_row[r] * s[sine] + self.phase_row[r]))
+        return h
+
+    def reachable(self, rows: np.ndarray, s: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """``lanes[rows[k]].is_reachable_from(position k)``, from the point's coordinates on that lane."""
+        return (~self.forbidden_row[rows]) & (np.abs(r) <= 2 * self.width_row[rows]) & (0 <= s) & (
+            s < self.reach_end_row[rows])
+
     def on_lane(self, s: np.ndarray, r: np.ndarray, margin: float) -> np.ndarray:
         return (np.abs(r) <= self.half_width + margin) & (-self.vehicle_length <= s) & (
             s < self.length + self.vehicle_length
@@ -120,6 +147,6 @@ class _LaneTable:
         """``network.get_closest_lane_index(position, heading)`` for every point; also returns the
         coordinate arrays it computed."""
         s, r = self.coordinates(x, y)
-        angle = np.abs(_wrap_to_pi(h[None, :] - self.headings_at(s)))
+        angle = np.abs(wrap_to_pi(h[None, :] - self.headings_at(s)))
         distance = np.abs(r) + np.maximum(s - self.length, 0.0) + np.maximum(0 - s, 0.0) + angle
         return np.argmin(distance, axis=0), s, r
