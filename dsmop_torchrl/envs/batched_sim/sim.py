@@ -413,7 +413,8 @@ class BatchedMergeSim:
         f = np.where(has_front, front, e)
         base = lr * self.EK
         d = self.s_flat[base + f] - self.s_flat[base + e]
-        return idm_acceleration(self.speed[e], self.tspeed[e], self._table.speed_limit_row[lr], d,
+        t = self._table
+        return idm_acceleration(self.speed[e], self.tspeed[e], t.speed_floor_row[lr], t.speed_limit_row[lr], d,
                                 self.vel[e] - self.vel[f], self.dirv[e], has_front, ok, C.COMFORT_ACC_MAX,
                                 C.COMFORT_ACC_MIN, float(C.DELTA), C.DISTANCE_WANTED, C.TIME_WANTED)
 

@@ -167,8 +167,8 @@ class Culling:
         s, r = lane.local_coordinates(v.position)
         if abs(r) > 0.25 or abs(float(wrap_to_pi(np.float64(v.heading - lane.heading_at(s))))) > 0.02:
             return None
-        limit = np.nan if lane.speed_limit is None else lane.speed_limit
-        desired = float(desired_speed(np.float64(v.target_speed), np.float64(limit)))
+        floor, limit = (-np.inf, np.inf) if lane.speed_limit is None else (0.0, lane.speed_limit)
+        desired = float(desired_speed(np.float64(v.target_speed), floor, limit))
         speed = float(v.speed)
         if speed < 10.0 or desired < 10.0:
             return None

@@ -28,6 +28,7 @@ class _Frame:
         items = road.vehicles + road.objects
         n = len(items)
         self.items = items
+        self.n_vehicles = len(road.vehicles)
         self.index = {id(o): k for k, o in enumerate(items)}
         if coordinates is None:
             xy = np.array([o.position for o in items], dtype=np.float64).reshape(n, 2)

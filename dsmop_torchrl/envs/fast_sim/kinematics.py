@@ -26,27 +26,27 @@ class VectorizedKinematics:
                 v.timer += dt
             a = v.action
             position = v.position
-            impact = v.impact
-            if impact is None:
-                ix = iy = 0.0
-            else:
-                ix, iy = impact[0], impact[1]
+            if v.impact is not None:
                 hits.append(k)
-            steering, acceleration = (0.0, 0.0) if v.crashed else (float(a["steering"]), float(a["acceleration"]))
-            per_vehicle.append((steering, acceleration, v.speed, v.heading, v.LENGTH, position[0], position[1],
-                                v.crashed, v.MAX_SPEED, v.MIN_SPEED, ix, iy))
-        (steering, acceleration, speed, heading, length, x, y, crashed, max_speed, min_speed, ix,
-         iy) = np.array(per_vehicle, dtype=np.float64).T.copy()
+            crashed = v.crashed
+            steering, acceleration = (0.0, 0.0) if crashed else (float(a["steering"]), float(a["acceleration"]))
+            per_vehicle.append((steering, acceleration, v.speed, v.heading, v.LENGTH, position[0], position[1], crashed,
+                                v.MAX_SPEED, v.MIN_SPEED))
+        steering, acceleration, speed, heading, length, x, y, crashed, max_speed, min_speed = np.array(
+            per_vehicle, dtype=np.float64).T.copy()
         steering, acceleration = clip_actions(steering, acceleration, speed, crashed != 0, max_speed, min_speed)
-        hit = None
+        hit = impact_x = impact_y = None
         if hits:
             hit = np.zeros(n, dtype=bool)
             hit[hits] = True
-        x, y, new_heading, new_speed = vehicle_step(x, y, heading, speed, steering, acceleration, length, dt, hit, ix, iy)
-        for k in hits:
-            v = vehicles[k]
-            v.crashed = True
-            v.impact = None
+            impact_x, impact_y = np.zeros(n), np.zeros(n)
+            impact_x[hits] = [vehicles[k].impact[0] for k in hits]
+            impact_y[hits] = [vehicles[k].impact[1] for k in hits]
+            for k in hits:
+                vehicles[k].crashed = True
+                vehicles[k].impact = None
+        x, y, new_heading, new_speed = vehicle_step(x, y, heading, speed, steering, acceleration, length, dt, hit,
+                                                    impact_x, impact_y)
         objects = self.objects
         if objects:
             # Objects do not move: their coordinates go along for the next frame's neighbour search.

@@ -69,7 +69,9 @@ class LaneTable:
         self.after_end_list = [float(lane.length - lane.VEHICLE_LENGTH / 2) for lane in self.lanes]
         self.after_end_row = np.array(self.after_end_list)
         limits = [lane.speed_limit for lane in self.lanes]
-        self.speed_limit_row = np.array([np.nan if v is None else v for v in limits], dtype=np.float64)
+        # IDM's desired-speed clip np.clip(target, 0, limit) as bounds: (-inf, inf) for a lane without a limit
+        self.speed_floor_row = np.array([-np.inf if v is None else 0.0 for v in limits], dtype=np.float64)
+        self.speed_limit_row = np.array([np.inf if v is None else v for v in limits], dtype=np.float64)
         # Culling needs every lane parallel (see culling.Culling._free_driver).
         self.parallel = len({(float(lane.direction[0]), float(lane.direction[1])) for lane in self.lanes}) == 1
         self.max_speed_limit = None if any(v is None for v in limits) else float(max(limits))
@@ -126,12 +128,11 @@ class LaneTable:
     def heading_at(self, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
         """``lanes[rows[k]].heading_at(s[k])`` for every point k."""
         h = self.heading_row[rows]
-        if self.has_sine:
-            sine = self.sine_rows[rows]
-            if sine.any():
-                r = rows[sine]
-                h[sine] = h[sine] + np.arctan(self.amp_puls_row[r] * np.cos(self.puls_row[r] * s[sine] + self.phase_row[r]))
-        return h
+        if not self.has_sine:
+            return h
+        # SineLane.heading_at, computed for every point and kept for those on a sine lane
+        sine = h + np.arctan(self.amp_puls_row[rows] * np.cos(self.puls_row[rows] * s + self.phase_row[rows]))
+        return np.where(self.sine_rows[rows], sine, h)
 
     def reachable(self, rows: np.ndarray, s: np.ndarray, r: np.ndarray) -> np.ndarray:
         """``lanes[rows[k]].is_reachable_from(position k)``, from the point's coordinates on that lane."""

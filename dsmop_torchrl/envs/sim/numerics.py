@@ -42,8 +42,10 @@ def rowwise_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def not_zero(x: np.ndarray, eps: float = 1e-2) -> np.ndarray:
-    """``highway_env.utils.not_zero`` elementwise."""
-    return np.where(np.abs(x) > eps, x, np.where(x >= 0, eps, -eps))
+    """``highway_env.utils.not_zero`` elementwise (x if |x| > eps, else eps for x >= 0 and -eps below):
+    ``|x|`` or ``eps`` with the sign of ``x + 0.0``, which is x's sign except for -0.0 (then +0.0, as
+    stock's ``x >= 0``)."""
+    return np.copysign(np.maximum(np.abs(x), eps), x + 0.0)
 
 
 def clip(x, lo, hi):

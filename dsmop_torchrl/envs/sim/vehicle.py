@@ -17,10 +17,11 @@ from dsmop_torchrl.envs.sim.numerics import not_zero, rowwise_dot, wrap_to_pi
 _QUARTER_PI = np.pi / 4
 
 
-def desired_speed(target_speed: np.ndarray, speed_limit: np.ndarray) -> np.ndarray:
+def desired_speed(target_speed, speed_floor, speed_limit) -> np.ndarray:
     """``IDMVehicle.acceleration``'s target: ``np.clip(target_speed, 0, speed_limit)`` where the ego's
-    lane has a limit (``speed_limit`` NaN: none)."""
-    return np.where(np.isnan(speed_limit), target_speed, np.minimum(np.maximum(target_speed, 0), speed_limit))
+    lane has a limit; floor and limit -inf and inf where it has none (``LaneTable.speed_floor_row`` and
+    ``speed_limit_row``: the max and min with infinities leave the target as it is, exactly)."""
+    return np.minimum(np.maximum(target_speed, speed_floor), speed_limit)
 
 
 def desired_gap(speed, rel_velocity, direction, d0, time_wanted, acc_max, acc_min) -> np.ndarray:
@@ -31,18 +32,17 @@ def desired_gap(speed, rel_velocity, direction, d0, time_wanted, acc_max, acc_mi
     return d0 + speed * time_wanted + speed * dv / (2 * np.sqrt(ab))
 
 
-def idm_acceleration(speed, target_speed, speed_limit, distance, rel_velocity, direction, has_front, is_vehicle,
-                     acc_max, acc_min, delta, d0, time_wanted) -> np.ndarray:
+def idm_acceleration(speed, target_speed, speed_floor, speed_limit, distance, rel_velocity, direction, has_front,
+                     is_vehicle, acc_max, acc_min, delta, d0, time_wanted) -> np.ndarray:
     """``IDMVehicle.acceleration(ego_vehicle, front_vehicle)``: per slot the ego's speed, target speed
-    and lane speed limit (NaN: none), ``distance`` = ``ego.lane_distance_to(front)``, the desired-gap
+    and the bounds of its lane's speed limit (see ``desired_speed``), ``distance`` = ``ego.lane_distance_to(front)``, the desired-gap
     inputs (see ``desired_gap``), whether there is a front vehicle (where not, ``distance`` and the
     velocities are ignored) and whether the ego is a ``Vehicle`` (else 0); the constants are those of
     the IDM vehicle that asks."""
-    target = desired_speed(target_speed, speed_limit)
-    acc = acc_max * (1 - np.power(np.maximum(speed, 0) / np.abs(not_zero(target)), delta))
-    if has_front.any():
-        gap = desired_gap(speed, rel_velocity, direction, d0, time_wanted, acc_max, acc_min)
-        acc = np.where(has_front, acc - acc_max * np.power(gap / not_zero(distance), 2), acc)
+    target = np.maximum(np.abs(desired_speed(target_speed, speed_floor, speed_limit)), 1e-2)  # abs(not_zero(.))
+    acc = acc_max * (1 - np.power(np.maximum(speed, 0) / target, delta))
+    gap = desired_gap(speed, rel_velocity, direction, d0, time_wanted, acc_max, acc_min)
+    acc = np.where(has_front, acc - acc_max * np.power(gap / not_zero(distance), 2), acc)
     return np.where(is_vehicle, acc, 0.0)
 
 
@@ -91,11 +91,14 @@ def steering_control(lanes: LaneTable, rows, s, r, speed, heading, tau_pursuit, 
 
 def clip_actions(steering, acceleration, speed, crashed, max_speed, min_speed) -> tuple[np.ndarray, np.ndarray]:
     """``Vehicle.clip_actions``: (steering, acceleration) as the step applies them."""
-    steering = np.where(crashed, 0.0, steering)
-    acceleration = np.where(crashed, -1.0 * speed, acceleration)
-    acceleration = np.where(speed > max_speed, np.minimum(acceleration, 1.0 * (max_speed - speed)),
-                            np.where(speed < min_speed, np.maximum(acceleration, 1.0 * (min_speed - speed)),
-                                     acceleration))
+    if crashed.any():
+        steering = np.where(crashed, 0.0, steering)
+        acceleration = np.where(crashed, -1.0 * speed, acceleration)
+    over, under = speed > max_speed, speed < min_speed
+    if over.any():
+        acceleration = np.where(over, np.minimum(acceleration, 1.0 * (max_speed - speed)), acceleration)
+    if under.any():  # (stock's elif: no speed is both over and under)
+        acceleration = np.where(under & ~over, np.maximum(acceleration, 1.0 * (min_speed - speed)), acceleration)
     return steering, acceleration
 
 
