@@ -41,7 +41,7 @@ from dsmop_torchrl.envs.fast_sim.behaviour import StockBehaviour
 from dsmop_torchrl.envs.fast_sim.collisions import CollisionBroadPhase
 from dsmop_torchrl.envs.fast_sim.culling import Culling
 from dsmop_torchrl.envs.fast_sim.frame import NeighbourQueries, _Frame
-from dsmop_torchrl.envs.fast_sim.kinds import _UNKNOWN, _stock_object_motion, _vehicle_kind
+from dsmop_torchrl.envs.fast_sim.kinds import _UNKNOWN, _stock_object_motion, _vehicle_kinds
 from dsmop_torchrl.envs.fast_sim.kinematics import VectorizedKinematics
 from dsmop_torchrl.envs.sim.lanes import LaneTable
 
@@ -113,7 +113,7 @@ class FastRoad(NeighbourQueries, StockBehaviour, VectorizedKinematics, Collision
 
     def _kinds(self, lanes: LaneTable) -> list | None:
         """Per vehicle kind, or None when the fast vehicle path does not apply to this road."""
-        kinds = [_vehicle_kind(type(v)) for v in self.vehicles]
+        kinds = _vehicle_kinds(self.vehicles)
         if _UNKNOWN in kinds or not all(_stock_object_motion(o) for o in self.objects):
             return None
         return kinds

@@ -149,14 +149,15 @@ class StockBehaviour:
         """``IDMVehicle.mobil`` for each (vehicle, side lane) pair; a recommended side lane becomes the
         vehicle's target (in the side-lane order, the last one wins) and its IDM acceleration on
         the target lane is MOBIL's own predicted one (the same query)."""
-        consts = np.array([(v.POLITENESS, v.LANE_CHANGE_MIN_ACC_GAIN, v.LANE_CHANGE_MAX_BRAKING_IMPOSED,
-                            bool(v.route and v.route[0][2] is not None)) for _, v, _, _ in pairs], dtype=np.float64)
+        routed = [bool(v.route and v.route[0][2] is not None) for _, v, _, _ in pairs]
+        consts = np.array([(v.POLITENESS, v.LANE_CHANGE_MIN_ACC_GAIN, v.LANE_CHANGE_MAX_BRAKING_IMPOSED)
+                           for _, v, _, _ in pairs], dtype=np.float64).T.copy()
         six = accelerations.reshape(len(pairs), 6).T
-        accepted = mobil_accepts(*six, consts[:, 0], consts[:, 1], consts[:, 2], routed=consts[:, 3] != 0).tolist()
+        accepted = mobil_accepts(*six, *consts, routed=np.array(routed) if any(routed) else None).tolist()
         self_pred = six[2].tolist()
-        for (k, v, vi, side), ok, a in zip(pairs, accepted, self_pred):
+        for (k, v, vi, side), ok, a, route in zip(pairs, accepted, self_pred, routed):
             # a routed vehicle also needs the side in its route's direction (from its current target)
-            if ok and v.route and v.route[0][2] is not None and (
+            if ok and route and (
                 np.sign(side[2] - v.target_lane_index[2]) != np.sign(v.route[0][2] - v.target_lane_index[2])
             ):
                 ok = False
@@ -199,10 +200,12 @@ class StockBehaviour:
         n_vehicles = frame.n_vehicles  # road.vehicles: all Vehicles on the fast path
         s_list = frame.s_list
         row_of_lane = self._lanes.row_of_lane
-        per_query = []
+        per_query = []  # flat: a flat list converts to an array faster than a list of tuples
+        all_vehicles = True
         for k, ei, fi in queries:
             if ei < 0 or (ei >= n_vehicles and not isinstance(items[ei], Vehicle)):
-                per_query.append((0.0, 0, 1.0, 0, 0, 0.0, 0.0, k))  # no acceleration: masked
+                per_query += (0.0, 1.0, 0.0, 0.0, 0, 0, 0, k)  # no acceleration: masked
+                all_vehicles = False
                 continue
             ego = items[ei]
             row = row_of_lane[id(ego.lane)]
@@ -211,14 +214,14 @@ class StockBehaviour:
                 d, has_front = s_row[fi] - s_row[ei], 1.0  # ego.lane_distance_to(front)
             else:
                 fi, d, has_front = ei, 1.0, 0.0  # no front vehicle: a placeholder, masked
-            per_query.append((getattr(ego, "target_speed", 0), row, d, ei, fi, has_front, 1.0, k))
-        cols = np.array(per_query, dtype=np.float64).T.copy()
-        target_speed, row, d, ei, fi, has_front, is_vehicle, k = cols
-        ei, fi, row = ei.astype(np.intp), fi.astype(np.intp), row.astype(np.intp)
+            per_query += (getattr(ego, "target_speed", 0), d, has_front, 1.0, ei, fi, row, k)
+        cols = np.array(per_query, dtype=np.float64).reshape(-1, 8).T.copy()
+        target_speed, d, has_front, is_vehicle = cols[:4]
+        ei, fi, row, k = cols[4:].astype(np.intp)
         lanes = self._lanes
         return idm_acceleration(frame.speed[ei], target_speed, lanes.speed_floor_row[row], lanes.speed_limit_row[row],
-                                d, frame.vel[ei] - frame.vel[fi], frame.dir[ei], has_front != 0, is_vehicle != 0,
-                                *consts[:5, k.astype(np.intp)])
+                                d, frame.vel[ei] - frame.vel[fi], frame.dir[ei], has_front != 0,
+                                None if all_vehicles else is_vehicle != 0, *consts[:5, k])
 
     def _steer_and_accelerate(self, frame: _Frame, lanes: LaneTable, acting: list, own, target_acc, consts) -> None:
         """``steering_control`` for every acting vehicle (on its final target lane), then IDM's
@@ -227,7 +230,7 @@ class StockBehaviour:
         ``_IDM_CONSTS``) or ``speed_control`` (controlled vehicles)."""
         row_of = lanes.row
         s_list, r_list = frame.s_list, frame.r_list
-        per_vehicle = []
+        per_vehicle = []  # flat, as in _accelerations
         changing = []
         for v, vi, kind in acting:
             target = v.target_lane_index
@@ -237,8 +240,10 @@ class StockBehaviour:
                 control = (0.0, 0.0)
             else:
                 control = (v.target_speed, v.KP_A)
-            per_vehicle.append((row, s_list[row][vi], r_list[row][vi], v.speed, v.heading) + _STEER_CONSTS(v) + control)
-        cols = np.array(per_vehicle, dtype=np.float64).T.copy()
+            per_vehicle += (row, s_list[row][vi], r_list[row][vi], v.speed, v.heading)
+            per_vehicle += _STEER_CONSTS(v)
+            per_vehicle += control
+        cols = np.array(per_vehicle, dtype=np.float64).reshape(-1, 12).T.copy()
         rows, s_t, r_t, speed, heading, tau, kp_lat, kp_head, length, max_steer, target_speed, kp_a = cols
         steering = steering_control(lanes, rows.astype(np.intp), s_t, r_t, speed, heading, tau, kp_lat, kp_head, length,
                                     max_steer).tolist()

@@ -18,6 +18,7 @@ from dsmop_torchrl.envs.sim.collisions import boxes_apart, may_touch
 
 _stock_collision_cache: dict[type, bool] = {}
 _stock_box_cache: dict[type, bool] = {}
+_flags_cache: dict[type, tuple[bool, bool]] = {}
 
 
 def _stock_collisions(cls: type) -> bool:
@@ -32,7 +33,10 @@ def _stock_collisions(cls: type) -> bool:
 def _stock_box(obj) -> bool:
     """Whether ``obj`` is the stock rectangle moving at ``speed * direction`` (what
     ``_surely_apart`` assumes)."""
-    cls = type(obj)
+    return _stock_box_class(type(obj))
+
+
+def _stock_box_class(cls: type) -> bool:
     ok = _stock_box_cache.get(cls)
     if ok is None:
         ok = (
@@ -42,6 +46,14 @@ def _stock_box(obj) -> bool:
         )
         _stock_box_cache[cls] = ok
     return ok
+
+
+def _collision_flags(cls: type) -> tuple[bool, bool]:
+    """(``_stock_collisions``, ``_stock_box``) of a vehicle class."""
+    flags = _flags_cache.get(cls)
+    if flags is None:
+        flags = _flags_cache[cls] = (_stock_collisions(cls), _stock_box_class(cls))
+    return flags
 
 
 def _surely_apart(a, b, dt: float) -> bool:
@@ -63,12 +75,13 @@ class CollisionBroadPhase:
         n, m = len(vehicles), len(objects)
         if n == 0:
             return
-        per_vehicle = np.array(
-            [(v.position[0], v.position[1], v.diagonal, v.speed) for v in vehicles], dtype=np.float64
-        ).reshape(n, 4)
+        per_vehicle = []  # flat: converts to an array faster than a list of tuples
+        for v in vehicles:
+            per_vehicle += (v.position[0], v.position[1], v.diagonal, v.speed)
+        per_vehicle = np.array(per_vehicle, dtype=np.float64).reshape(n, 4)
         x, y, diag, speed = per_vehicle.T
-        stock = [_stock_collisions(type(v)) for v in vehicles]
-        boxes = [_stock_box(v) for v in vehicles]
+        get = _flags_cache.get
+        flags = [get(cls) or _collision_flags(cls) for cls in map(type, vehicles)]
 
         def near(bx, by, b_diag):  # (vehicles, others)
             return may_touch(x[:, None], y[:, None], diag[:, None], speed[:, None], bx[None, :], by[None, :],
@@ -85,14 +98,15 @@ class CollisionBroadPhase:
             for i, j in zip(*np.nonzero(near(per_object[:, 0], per_object[:, 1], per_object[:, 2]))):
                 pairs_o[i].append(j)
         for i, vehicle in enumerate(vehicles):
-            if stock[i]:
+            stock, box = flags[i]
+            if stock:
                 for j in pairs_v[i]:
                     other = vehicles[j]
-                    if not (boxes[i] and boxes[j] and _surely_apart(vehicle, other, dt)):
+                    if not (box and flags[j][1] and _surely_apart(vehicle, other, dt)):
                         vehicle.handle_collisions(other, dt)
                 for j in pairs_o[i]:
                     other = objects[j]
-                    if not (boxes[i] and _stock_box(other) and _surely_apart(vehicle, other, dt)):
+                    if not (box and _stock_box(other) and _surely_apart(vehicle, other, dt)):
                         vehicle.handle_collisions(other, dt)
             else:
                 for other in vehicles[i + 1 :]:

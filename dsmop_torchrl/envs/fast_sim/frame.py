@@ -38,7 +38,10 @@ class _Frame:
         self.s = s
         self.s_list = s.tolist()
         self.r_list = r.tolist()
-        heading_speed = np.array([(o.heading, o.speed) for o in items], dtype=np.float64).reshape(n, 2)
+        heading_speed = []  # flat: converts to an array faster than a list of tuples
+        for o in items:
+            heading_speed += (o.heading, o.speed)
+        heading_speed = np.array(heading_speed, dtype=np.float64).reshape(n, 2)
         heading = heading_speed[:, 0].copy()  # contiguous, as the scalar ufunc calls see them
         direction = np.empty((n, 2))
         direction[:, 0] = np.cos(heading)

@@ -44,6 +44,12 @@ def _vehicle_kind(cls: type) -> int:
     return kind
 
 
+def _vehicle_kinds(vehicles: list) -> list:
+    """``[_vehicle_kind(type(v)) for v in vehicles]``, from the cache when every class is in it."""
+    kinds = [_kind_cache.get(cls) for cls in map(type, vehicles)]
+    return [_vehicle_kind(type(v)) for v in vehicles] if None in kinds else kinds
+
+
 def _stock_object_motion(obj) -> bool:
     """Whether ``obj.velocity``/``obj.direction`` are the stock ``speed * [cos h, sin h]``."""
     cls = type(obj)

@@ -30,10 +30,11 @@ class VectorizedKinematics:
                 hits.append(k)
             crashed = v.crashed
             steering, acceleration = (0.0, 0.0) if crashed else (float(a["steering"]), float(a["acceleration"]))
-            per_vehicle.append((steering, acceleration, v.speed, v.heading, v.LENGTH, position[0], position[1], crashed,
-                                v.MAX_SPEED, v.MIN_SPEED))
+            per_vehicle += (steering, acceleration, v.speed, v.heading, v.LENGTH, position[0], position[1], crashed,
+                            v.MAX_SPEED, v.MIN_SPEED)
+        # (a flat list converts to an array faster than a list of tuples)
         steering, acceleration, speed, heading, length, x, y, crashed, max_speed, min_speed = np.array(
-            per_vehicle, dtype=np.float64).T.copy()
+            per_vehicle, dtype=np.float64).reshape(n, 10).T.copy()
         steering, acceleration = clip_actions(steering, acceleration, speed, crashed != 0, max_speed, min_speed)
         hit = impact_x = impact_y = None
         if hits:

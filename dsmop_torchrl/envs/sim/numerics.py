@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import numpy as np
 
-_PI = np.pi
-_TWO_PI = 2 * np.pi
+# Constants as 0-d arrays: numpy combines them with arrays faster than Python floats (same values,
+# same rounding).
+ZERO, HALF, ONE, TWO = np.array(0.0), np.array(0.5), np.array(1.0), np.array(2.0)
+PI, TWO_PI, QUARTER_PI = np.array(np.pi), np.array(2 * np.pi), np.array(np.pi / 4)
+NOT_ZERO_EPS = np.array(1e-2)  # highway_env.utils.not_zero's default eps
 
 
 def batched_dot_is_np_dot() -> bool:
@@ -41,11 +44,11 @@ def rowwise_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([np.dot(a[k], b[k]) for k in range(len(a))], dtype=np.float64)
 
 
-def not_zero(x: np.ndarray, eps: float = 1e-2) -> np.ndarray:
+def not_zero(x: np.ndarray, eps=NOT_ZERO_EPS) -> np.ndarray:
     """``highway_env.utils.not_zero`` elementwise (x if |x| > eps, else eps for x >= 0 and -eps below):
     ``|x|`` or ``eps`` with the sign of ``x + 0.0``, which is x's sign except for -0.0 (then +0.0, as
     stock's ``x >= 0``)."""
-    return np.copysign(np.maximum(np.abs(x), eps), x + 0.0)
+    return np.copysign(np.maximum(np.abs(x), eps), x + ZERO)
 
 
 def clip(x, lo, hi):
@@ -59,4 +62,4 @@ def clip(x, lo, hi):
 
 def wrap_to_pi(x: np.ndarray) -> np.ndarray:
     """``highway_env.utils.wrap_to_pi`` on arrays (np.remainder == Python/np.float64 %)."""
-    return ((x + _PI) % _TWO_PI) - _PI
+    return ((x + PI) % TWO_PI) - PI

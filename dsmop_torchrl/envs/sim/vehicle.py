@@ -12,9 +12,19 @@ from __future__ import annotations
 import numpy as np
 
 from dsmop_torchrl.envs.sim.lanes import LaneTable
-from dsmop_torchrl.envs.sim.numerics import not_zero, rowwise_dot, wrap_to_pi
+from dsmop_torchrl.envs.sim.numerics import (
+    HALF,
+    NOT_ZERO_EPS,
+    ONE,
+    QUARTER_PI,
+    TWO,
+    ZERO,
+    not_zero,
+    rowwise_dot,
+    wrap_to_pi,
+)
 
-_QUARTER_PI = np.pi / 4
+_MINUS_ONE, _MINUS_QUARTER_PI = -ONE, -QUARTER_PI
 
 
 def desired_speed(target_speed, speed_floor, speed_limit) -> np.ndarray:
@@ -29,7 +39,7 @@ def desired_gap(speed, rel_velocity, direction, d0, time_wanted, acc_max, acc_mi
     front.velocity`` and ``direction`` ``ego.direction``, (k, 2) arrays."""
     ab = -acc_max * acc_min
     dv = rowwise_dot(rel_velocity, direction)
-    return d0 + speed * time_wanted + speed * dv / (2 * np.sqrt(ab))
+    return d0 + speed * time_wanted + speed * dv / (TWO * np.sqrt(ab))
 
 
 def idm_acceleration(speed, target_speed, speed_floor, speed_limit, distance, rel_velocity, direction, has_front,
@@ -38,12 +48,12 @@ def idm_acceleration(speed, target_speed, speed_floor, speed_limit, distance, re
     and the bounds of its lane's speed limit (see ``desired_speed``), ``distance`` = ``ego.lane_distance_to(front)``, the desired-gap
     inputs (see ``desired_gap``), whether there is a front vehicle (where not, ``distance`` and the
     velocities are ignored) and whether the ego is a ``Vehicle`` (else 0); the constants are those of
-    the IDM vehicle that asks."""
-    target = np.maximum(np.abs(desired_speed(target_speed, speed_floor, speed_limit)), 1e-2)  # abs(not_zero(.))
-    acc = acc_max * (1 - np.power(np.maximum(speed, 0) / target, delta))
+    the IDM vehicle that asks.  ``is_vehicle`` None: every ego is one."""
+    target = np.maximum(np.abs(desired_speed(target_speed, speed_floor, speed_limit)), NOT_ZERO_EPS)  # |not_zero|
+    acc = acc_max * (ONE - np.power(np.maximum(speed, ZERO) / target, delta))
     gap = desired_gap(speed, rel_velocity, direction, d0, time_wanted, acc_max, acc_min)
     acc = np.where(has_front, acc - acc_max * np.power(gap / not_zero(distance), 2), acc)
-    return np.where(is_vehicle, acc, 0.0)
+    return acc if is_vehicle is None else np.where(is_vehicle, acc, ZERO)
 
 
 def mobil_accepts(new_following_a, new_following_pred_a, self_pred_a, self_a, old_following_a, old_following_pred_a,
@@ -81,24 +91,24 @@ def steering_control(lanes: LaneTable, rows, s, r, speed, heading, tau_pursuit, 
     lane_next = s + speed * tau_pursuit
     future_heading = lanes.heading_at(rows, lane_next)
     lateral_speed_command = -kp_lateral * r
-    heading_command = np.arcsin(np.minimum(np.maximum(lateral_speed_command / nz_speed, -1), 1))
-    heading_ref = future_heading + np.minimum(np.maximum(heading_command, -_QUARTER_PI), _QUARTER_PI)
+    heading_command = np.arcsin(np.minimum(np.maximum(lateral_speed_command / nz_speed, _MINUS_ONE), ONE))
+    heading_ref = future_heading + np.minimum(np.maximum(heading_command, _MINUS_QUARTER_PI), QUARTER_PI)
     heading_rate_command = kp_heading * wrap_to_pi(heading_ref - heading)
-    slip_angle = np.arcsin(np.minimum(np.maximum(length / 2 / nz_speed * heading_rate_command, -1), 1))
-    steering = np.arctan(2 * np.tan(slip_angle))
+    slip_angle = np.arcsin(np.minimum(np.maximum(length / TWO / nz_speed * heading_rate_command, _MINUS_ONE), ONE))
+    steering = np.arctan(TWO * np.tan(slip_angle))
     return np.minimum(np.maximum(steering, -max_steering_angle), max_steering_angle)
 
 
 def clip_actions(steering, acceleration, speed, crashed, max_speed, min_speed) -> tuple[np.ndarray, np.ndarray]:
     """``Vehicle.clip_actions``: (steering, acceleration) as the step applies them."""
-    if crashed.any():
-        steering = np.where(crashed, 0.0, steering)
-        acceleration = np.where(crashed, -1.0 * speed, acceleration)
+    if np.count_nonzero(crashed):  # (count_nonzero: a fraction of .any()'s call overhead)
+        steering = np.where(crashed, ZERO, steering)
+        acceleration = np.where(crashed, _MINUS_ONE * speed, acceleration)
     over, under = speed > max_speed, speed < min_speed
-    if over.any():
-        acceleration = np.where(over, np.minimum(acceleration, 1.0 * (max_speed - speed)), acceleration)
-    if under.any():  # (stock's elif: no speed is both over and under)
-        acceleration = np.where(under & ~over, np.maximum(acceleration, 1.0 * (min_speed - speed)), acceleration)
+    if np.count_nonzero(over):
+        acceleration = np.where(over, np.minimum(acceleration, ONE * (max_speed - speed)), acceleration)
+    if np.count_nonzero(under):  # (stock's elif: no speed is both over and under)
+        acceleration = np.where(under & ~over, np.maximum(acceleration, ONE * (min_speed - speed)), acceleration)
     return steering, acceleration
 
 
@@ -107,12 +117,12 @@ def vehicle_step(x, y, heading, speed, steering, acceleration, length, dt: float
     """``Vehicle.step`` after ``clip_actions`` (the kinematic bicycle model): new (x, y, heading,
     speed).  ``hit``: slots with a pending impact, displaced by ``(impact_x, impact_y)`` (the caller
     sets their crash flag and clears the impact)."""
-    beta = np.arctan(1 / 2 * np.tan(steering))
+    beta = np.arctan(HALF * np.tan(steering))
     course = heading + beta
     x = x + (speed * np.cos(course)) * dt
     y = y + (speed * np.sin(course)) * dt
-    if hit is not None and hit.any():
+    if hit is not None and np.count_nonzero(hit):
         x = np.where(hit, x + impact_x, x)
         y = np.where(hit, y + impact_y, y)
-    new_heading = heading + speed * np.sin(beta) / (length / 2) * dt
+    new_heading = heading + speed * np.sin(beta) / (length / TWO) * dt
     return x, y, new_heading, speed + acceleration * dt
