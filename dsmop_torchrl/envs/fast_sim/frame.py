@@ -15,7 +15,7 @@ import numpy as np
 from highway_env.vehicle.objects import Landmark, RoadObject
 
 from dsmop_torchrl.envs.fast_sim.kinds import _same_methods
-from dsmop_torchrl.envs.fast_sim.lanes import _LaneTable
+from dsmop_torchrl.envs.sim.lanes import LaneTable
 
 if TYPE_CHECKING:
     from dsmop_torchrl.envs.fast_road import FastRoad
@@ -24,10 +24,11 @@ if TYPE_CHECKING:
 class _Frame:
     """The road's state at the start of ``act()``: positions do not change until ``step()``."""
 
-    def __init__(self, road: FastRoad, lanes: _LaneTable, coordinates=None) -> None:
+    def __init__(self, road: FastRoad, lanes: LaneTable, coordinates=None) -> None:
         items = road.vehicles + road.objects
         n = len(items)
         self.items = items
+        self.n_vehicles = len(road.vehicles)
         self.index = {id(o): k for k, o in enumerate(items)}
         if coordinates is None:
             xy = np.array([o.position for o in items], dtype=np.float64).reshape(n, 2)
@@ -37,13 +38,17 @@ class _Frame:
         self.s = s
         self.s_list = s.tolist()
         self.r_list = r.tolist()
-        heading_speed = np.array([(o.heading, o.speed) for o in items], dtype=np.float64).reshape(n, 2)
+        heading_speed = []  # flat: converts to an array faster than a list of tuples
+        for o in items:
+            heading_speed += (o.heading, o.speed)
+        heading_speed = np.array(heading_speed, dtype=np.float64).reshape(n, 2)
         heading = heading_speed[:, 0].copy()  # contiguous, as the scalar ufunc calls see them
         direction = np.empty((n, 2))
         direction[:, 0] = np.cos(heading)
         direction[:, 1] = np.sin(heading)
         self.dir = direction  # RoadObject.direction, row by row
         self.vel = direction * heading_speed[:, 1:2]  # speed * direction
+        self.speed = heading_speed[:, 1].copy()
         self.on_lane = lanes.on_lane(s, r, margin=1)
         landmarks = [k for k, o in enumerate(items) if isinstance(o, Landmark)]
         if landmarks:  # neighbour_vehicles skips landmarks
