@@ -43,8 +43,7 @@ def test_multihead_soft_targets_and_actor_objectives_match_a_hand_computation():
     loss = MultiHeadDiscreteSACLoss(actor, [tabular_q(q1), tabular_q(q2)], target_entropy=0.7, alpha_init=0.3,
                                     gamma=0.9)
     with torch.no_grad():  # targets differ from the online nets, as after some training
-        for net in loss.target_qvalue_networks:
-            net[0].weight.mul_(0.5)
+        loss.target_qvalue_network.weight0.mul_(0.5)
     batch = one_hot_batch([0, 1, 0], [2, 0, 1], [1, 0, 1], [[0.2, -0.1], [1.0, 0.5], [0.0, 0.3]],
                           [False, False, True])
     probs = actor.get_dist(TensorDict(observation=torch.eye(2), batch_size=[2])).probs.detach()
@@ -67,7 +66,7 @@ def test_multihead_soft_targets_and_actor_objectives_match_a_hand_computation():
         assert f[h].item() == pytest.approx(float(by_hand), rel=1e-5)
     # the actor objectives train the actor only, the Q loss the Q networks only
     f.sum().backward()
-    assert all(p.grad is None for p in loss.qvalue_networks.parameters())
+    assert all(p.grad is None for p in loss.qvalue_network.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
 
 

@@ -318,3 +318,102 @@ class LatentPredictor(nn.Module):
                 f"got {tuple(z.shape)} and {tuple(u.shape)}"
             )
         return self.net(torch.cat([z, u], dim=-1))
+
+
+#: parameter-free elementwise layers a :class:`StackedMLP` member may have between its Linear layers
+_ELEMENTWISE = (nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.GELU, nn.SiLU, nn.Sigmoid, nn.Identity)
+
+
+def _leaf_layers(module: nn.Module) -> list[nn.Module]:
+    """The layers of an MLP in call order (``nn.Sequential`` / ``TensorDictModule`` wrappers opened)."""
+    if isinstance(module, TensorDictModule):
+        return _leaf_layers(module.module)
+    if isinstance(module, nn.Sequential):
+        return [leaf for child in module for leaf in _leaf_layers(child)]
+    return [module]
+
+
+class StackedMLP(nn.Module):
+    """``E`` MLPs of one architecture as one module: each Linear layer's weights stacked ``[E, out, in]``
+    and applied to all members by one batched matmul, so an ensemble (SAC's twin critics) costs one
+    forward and one backward of ``E``-fold width instead of ``E`` of each.
+
+    Built from the members themselves (their current weights, so a seeded initialisation is kept):
+    each an optional :class:`ObservationFlatten`, then ``nn.Linear`` layers with parameter-free
+    elementwise activations between them (``nn.ReLU``, ``nn.Tanh``, ...), then an optional
+    ``nn.Unflatten`` of the last dimension, wrapped in any ``nn.Sequential`` / ``TensorDictModule``.
+    ``forward(x)`` feeds the same input ``[*, in]`` (or ``[*, *obs_shape]``) to every member and returns
+    ``[E, *, out]`` (``[E, *, *unflattened]``). Parameters ``weight{i}`` ``[E, out, in]`` and ``bias{i}``
+    ``[E, out]`` (``None`` for a bias-free layer), in layer order.
+
+    Examples:
+        >>> nets = [nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2)) for _ in range(2)]
+        >>> stacked = StackedMLP(nets)
+        >>> x = torch.randn(5, 3)
+        >>> out = stacked(x)
+        >>> out.shape, torch.allclose(out[1], nets[1](x), atol=1e-6)
+        (torch.Size([2, 5, 2]), True)
+    """
+
+    def __init__(self, members: Sequence[nn.Module]) -> None:
+        super().__init__()
+        if len(members) < 1:
+            raise ValueError("StackedMLP needs at least one member network")
+        plans = [self._plan(m) for m in members]
+        first = plans[0]
+        for i, plan in enumerate(plans[1:], 1):
+            if self._signature(plan) != self._signature(first):
+                raise ValueError(f"StackedMLP: member {i} ({self._signature(plan)}) differs from member 0 "
+                                 f"({self._signature(first)})")
+        self.num_members = len(members)
+        self.flatten = first["flatten"]
+        self.unflatten = first["unflatten"]
+        self.activations = nn.ModuleList(nn.Sequential(*acts) for acts in first["activations"])
+        for i in range(len(first["linears"])):
+            layers = [p["linears"][i] for p in plans]
+            self.register_parameter(f"weight{i}", nn.Parameter(torch.stack([lin.weight.detach() for lin in layers])))
+            bias = None if layers[0].bias is None else nn.Parameter(torch.stack([lin.bias.detach() for lin in layers]))
+            self.register_parameter(f"bias{i}", bias)
+
+    @staticmethod
+    def _plan(member: nn.Module) -> dict:
+        layers = _leaf_layers(member)
+        plan = {"flatten": None, "unflatten": None, "linears": [], "activations": []}
+        if layers and isinstance(layers[0], ObservationFlatten):
+            plan["flatten"] = layers.pop(0)
+        if layers and isinstance(layers[-1], nn.Unflatten):
+            if layers[-1].dim != -1:
+                raise ValueError(f"StackedMLP: the final nn.Unflatten must unflatten dim -1, got dim {layers[-1].dim}")
+            plan["unflatten"] = layers.pop()
+        for layer in layers:
+            if isinstance(layer, nn.Linear):
+                plan["linears"].append(layer)
+                plan["activations"].append([])
+            elif isinstance(layer, _ELEMENTWISE) and plan["linears"]:
+                plan["activations"][-1].append(layer)
+            else:
+                raise ValueError(f"StackedMLP: unsupported layer {type(layer).__name__} (supported: an "
+                                 "ObservationFlatten first, Linear layers and elementwise activations, an "
+                                 "nn.Unflatten last)")
+        if not plan["linears"]:
+            raise ValueError("StackedMLP: a member has no Linear layer")
+        return plan
+
+    @staticmethod
+    def _signature(plan: dict) -> tuple:
+        return (None if plan["flatten"] is None else tuple(plan["flatten"].obs_shape),
+                None if plan["unflatten"] is None else tuple(plan["unflatten"].unflattened_size),
+                tuple((tuple(lin.weight.shape), lin.bias is not None) for lin in plan["linears"]),
+                tuple(tuple(type(a).__name__ for a in acts) for acts in plan["activations"]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.flatten is not None:
+            x = self.flatten(x)
+        lead = x.shape[:-1]
+        h = x.reshape(1, -1, x.shape[-1]).expand(self.num_members, -1, -1)
+        for i, act in enumerate(self.activations):
+            weight, bias = getattr(self, f"weight{i}"), getattr(self, f"bias{i}")
+            h = act(torch.bmm(h, weight.transpose(1, 2)) if bias is None
+                    else torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2)))
+        out = h.reshape(self.num_members, *lead, h.shape[-1])
+        return out if self.unflatten is None else out.unflatten(-1, self.unflatten.unflattened_size)

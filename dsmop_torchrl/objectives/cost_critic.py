@@ -104,19 +104,20 @@ class CostQValueLoss(LossModule):
         with params.to_module(self.cost_qvalue_network):
             return self.cost_qvalue_network(sub).get(self.tensor_keys.value)
 
-    def _expected_q(self, td: TensorDictBase, params, reparameterize: bool) -> Tensor:
-        dist = self.actor_network.get_dist(td.select(*self.actor_network.in_keys))
+    def _expected_q(self, td: TensorDictBase, params, reparameterize: bool, probs: Tensor | None = None) -> Tensor:
+        """``E_{a~pi}[Q_c(s, a)]`` ``[*, 1]`` at ``params``; discrete: ``probs`` (the actor's ``[*, n]``
+        at ``td``'s states) if already evaluated, else the actor's."""
         if self.discrete:
-            return (dist.probs * self._q(td, params)).sum(-1, keepdim=True)
+            probs = self.actor_network.get_dist(td.select(*self.actor_network.in_keys)).probs if probs is None else probs
+            return (probs * self._q(td, params)).sum(-1, keepdim=True)
+        dist = self.actor_network.get_dist(td.select(*self.actor_network.in_keys))
         action = dist.rsample() if reparameterize else dist.sample()
         return self._q(td, params, action)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """``loss_cost_qvalue``: MSE (``loss_function``) of Q_c(s, a) on its TD(0) target."""
+    def _cost_and_terminated(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         cost = _get_entry(self, tensordict, _next(self.tensor_keys.cost))
         terminated_key = _next(self.tensor_keys.terminated)
         terminated = _get_entry(self, tensordict, terminated_key)
-        nxt = tensordict.get("next")
         if not 0 <= self.cost_index < cost.shape[-1]:
             raise ValueError(f"cost_index {self.cost_index} is out of range for {_next(self.tensor_keys.cost)!r} "
                              f"{tuple(cost.shape)}")
@@ -124,18 +125,50 @@ class CostQValueLoss(LossModule):
         if terminated.numel() != cost.numel():
             raise ValueError(f"{terminated_key!r} has shape {tuple(terminated.shape)}, expected "
                              f"{tuple(cost.shape[:-1])} + [1]")
-        terminated = terminated.reshape(cost.shape)
+        return cost, terminated.reshape(cost.shape)
+
+    def _regression(self, tensordict: TensorDictBase, next_probs: Tensor | None) -> tuple[TensorDict, Tensor | None]:
+        """The loss entries and (discrete) ``Q_c(s, .)`` ``[*, n]`` of the same forward."""
+        cost, terminated = self._cost_and_terminated(tensordict)
         with torch.no_grad():
-            next_value = self._expected_q(nxt, self.target_cost_qvalue_network_params.detach(), False)
+            next_value = self._expected_q(tensordict.get("next"), self.target_cost_qvalue_network_params.detach(),
+                                          False, next_probs)
             target = cost + self.gamma * (~terminated).to(cost.dtype) * next_value
         action = _get_entry(self, tensordict, self.tensor_keys.action)
+        q_all = None
         if self.discrete:
-            q = (self._q(tensordict, self.cost_qvalue_network_params) * action.to(cost.dtype)).sum(-1, keepdim=True)
+            q_all = self._q(tensordict, self.cost_qvalue_network_params)
+            q = (q_all * action.to(cost.dtype)).sum(-1, keepdim=True)
         else:
             q = self._q(tensordict, self.cost_qvalue_network_params, action)
         loss = distance_loss(q, target, loss_function=self.loss_function).mean()
-        return TensorDict({"loss_cost_qvalue": loss, "cost_qvalue": q.detach().mean()}, batch_size=[])
+        return TensorDict({"loss_cost_qvalue": loss, "cost_qvalue": q.detach().mean()}, batch_size=[]), q_all
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_cost_qvalue``: MSE (``loss_function``) of Q_c(s, a) on its TD(0) target."""
+        return self._regression(tensordict, None)[0]
+
+    def losses(self, tensordict: TensorDictBase, probs: Tensor, next_probs: Tensor) -> TensorDict:
+        """Discrete: :meth:`forward`'s entries and ``penalty`` (:meth:`penalty`'s value, differentiable
+        through ``probs``), from the actor's probabilities at the states and the next states, already
+        evaluated: one forward of ``Q_c`` gives the taken action's value (the loss) and the penalty's
+        values (held fixed)."""
+        if not self.discrete:
+            raise ValueError("CostQValueLoss.losses is the discrete critic's (probabilities over the actions)")
+        out, q_all = self._regression(tensordict, next_probs)
+        out["penalty"] = (probs * q_all.detach()).sum(-1, keepdim=True).mean()
+        return out
 
     def penalty(self, tensordict: TensorDictBase) -> Tensor:
         """``E_{a~pi}[Q_c(s, a)]`` averaged over the batch; its gradient reaches the actor only."""
         return self._expected_q(tensordict, self.cost_qvalue_network_params.detach(), True).mean()
+
+    def target_pairs(self) -> tuple[list[Tensor], list[Tensor]]:
+        """``(targets, sources)``: the target network's parameters and the critic's, paired for a soft update
+        (``torch._foreach_lerp_(targets, sources, tau)``, TorchRL's ``SoftUpdate`` at ``eps = 1 - tau``):
+        the caller takes over the target's update, as a ``SoftUpdate`` would."""
+        self._has_update_associated["cost_qvalue_network"] = True
+        targets = self.target_cost_qvalue_network_params
+        sources = self.cost_qvalue_network_params
+        keys = list(sources.keys(True, True))
+        return [targets.get(k) for k in keys], [sources.get(k).detach() for k in keys]

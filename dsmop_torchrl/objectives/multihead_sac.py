@@ -21,6 +21,7 @@ from torchrl.objectives import LossModule
 from dsmop_torchrl.keys import check_key_names as _check_key_names
 from dsmop_torchrl.keys import next_key as _next
 from dsmop_torchrl.modules import ObservationFlatten
+from dsmop_torchrl.modules.networks import StackedMLP
 from dsmop_torchrl.objectives.value import _get_entry
 
 __all__ = ["MultiHeadDiscreteSACLoss", "make_multihead_qvalue_network"]
@@ -63,7 +64,9 @@ class MultiHeadDiscreteSACLoss(LossModule):
         actor_network: a ``ProbabilisticActor`` with a categorical distribution (its ``get_dist``; it
             is not trained by ``forward``).
         qvalue_networks: ``J`` modules ``observation -> [*, n, H]`` (:func:`make_multihead_qvalue_network`),
-            separately initialised; their lagged copies are made here and follow :meth:`soft_update`.
+            separately initialised, or a :class:`~dsmop_torchrl.modules.networks.StackedMLP` of them: held as
+            one stacked ensemble ``qvalue_network`` (``[J, *, n, H]``, one batched forward for the
+            twins) with its lagged copy ``target_qvalue_network``, which follows :meth:`soft_update`.
         target_entropy: :math:`\bar{\mathcal{H}}` in nats. alpha_init: the initial temperature (> 0).
         gamma: the discount. observation_key: the networks' input.
 
@@ -105,19 +108,19 @@ class MultiHeadDiscreteSACLoss(LossModule):
     #: the keys read at ``("next", key)``
     NEXT_KEYS = ("reward", "terminated")
 
-    def __init__(self, actor_network, qvalue_networks: Sequence[nn.Module], *, target_entropy: float,
+    def __init__(self, actor_network, qvalue_networks: Sequence[nn.Module] | StackedMLP, *, target_entropy: float,
                  alpha_init: float = 0.2, gamma: float = 0.99) -> None:
         super().__init__()
-        if len(qvalue_networks) < 1:
+        if not isinstance(qvalue_networks, StackedMLP) and len(qvalue_networks) < 1:
             raise ValueError("MultiHeadDiscreteSACLoss needs at least one Q network")
         if not (alpha_init > 0 and math.isfinite(alpha_init)):
             raise ValueError(f"alpha_init must be a finite number > 0, got {alpha_init!r}")
         if not 0 < gamma < 1:
             raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
         self.actor_network = actor_network
-        self.qvalue_networks = nn.ModuleList(qvalue_networks)
-        self.target_qvalue_networks = nn.ModuleList(copy.deepcopy(net) for net in qvalue_networks)
-        self.target_qvalue_networks.requires_grad_(False)
+        # the J twins as one stacked ensemble (their weights as given): one batched forward for all
+        self.qvalue_network = qvalue_networks if isinstance(qvalue_networks, StackedMLP) else StackedMLP(qvalue_networks)
+        self.target_qvalue_network = copy.deepcopy(self.qvalue_network).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
         self.target_entropy, self.gamma = float(target_entropy), float(gamma)
 
@@ -133,17 +136,29 @@ class MultiHeadDiscreteSACLoss(LossModule):
     def alpha(self) -> Tensor:
         return self.log_alpha.detach().exp()
 
-    def _policy(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """``(probs, log_probs)`` ``[*, n]`` of the actor at ``td``'s states."""
+    def policy(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """``(probs, log_probs)`` ``[*, n]`` of the actor at ``td``'s states (differentiable)."""
         dist = self.actor_network.get_dist(td.select(*self.actor_network.in_keys))
         return dist.probs, torch.log(dist.probs.clamp_min(1e-12))  # clamp: 0 * log 0 = 0, not nan
 
     @staticmethod
-    def _min_q(nets: nn.ModuleList, obs: Tensor) -> Tensor:
-        return torch.stack([net(obs) for net in nets]).amin(0)  # [*, n, H]
+    def _soft_value(probs: Tensor, log_probs: Tensor, q: Tensor, alpha: Tensor) -> Tensor:
+        """``sum_a pi(a|s) (q(s, a)_h - alpha log pi(a|s))`` ``[*, H]`` of ``q`` ``[*, n, H]``."""
+        return (probs[..., None] * (q - alpha * log_probs[..., None])).sum(-2)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """``loss_qvalue`` and ``loss_alpha``; ``alpha``, ``entropy`` and ``qvalue`` (mean Q of the taken actions) as metrics."""
+        with torch.no_grad():
+            policy, next_policy = self.policy(tensordict), self.policy(tensordict.get("next"))
+        return self.losses(tensordict, policy, next_policy).exclude("actor_objectives")
+
+    def losses(self, tensordict: TensorDictBase, policy: tuple[Tensor, Tensor],
+               next_policy: tuple[Tensor, Tensor]) -> TensorDict:
+        """:meth:`forward`'s entries and ``actor_objectives`` (:meth:`actor_objectives`'s ``[H]``), from
+        the actor's ``(probs, log_probs)`` at the states (:meth:`policy`; the objectives are differentiable
+        through them) and at the next states, so that a step evaluates the actor once at each and the
+        Q networks once: the same forward gives the taken actions' Q (the loss) and the min over the
+        twins (the objectives, held fixed)."""
         reward = _get_entry(self, tensordict, _next(self.tensor_keys.reward))
         terminated_key = _next(self.tensor_keys.terminated)
         terminated = _get_entry(self, tensordict, terminated_key)
@@ -156,39 +171,41 @@ class MultiHeadDiscreteSACLoss(LossModule):
         nxt = tensordict.get("next")
         alpha = self.alpha
         with torch.no_grad():
-            probs, log_probs = self._policy(nxt)
-            next_q = self._min_q(self.target_qvalue_networks, nxt.get(self.tensor_keys.observation))
+            next_q = self.target_qvalue_network(nxt.get(self.tensor_keys.observation)).amin(0)  # [*, n, H]
             if next_q.shape[-1] != reward.shape[-1]:
                 raise ValueError(f"the Q networks give {next_q.shape[-1]} heads, {_next(self.tensor_keys.reward)!r} "
                                  f"has {reward.shape[-1]}")
-            soft_value = (probs[..., None] * (next_q - alpha * log_probs[..., None])).sum(-2)  # [*, H]
-            target = reward + self.gamma * (~terminated).to(reward.dtype) * soft_value
-        qs = [(net(obs) * action[..., None]).sum(-2) for net in self.qvalue_networks]  # J x [*, H]
-        loss_qvalue = sum(((q - target) ** 2).mean(0).sum() for q in [q.reshape(-1, q.shape[-1]) for q in qs])
-        with torch.no_grad():
-            probs, log_probs = self._policy(tensordict)
-            entropy = -(probs * log_probs).sum(-1)
+            target = reward + self.gamma * (~terminated).to(reward.dtype) * self._soft_value(*next_policy, next_q, alpha)
+        q = self.qvalue_network(obs)  # [J, *, n, H]
+        taken = (q * action[..., None]).sum(-2)  # [J, *, H]
+        heads = reward.shape[-1]
+        loss_qvalue = ((taken - target) ** 2).reshape(q.shape[0], -1, heads).mean(1).sum()
+        probs, log_probs = policy
+        entropy = -(probs * log_probs).sum(-1).detach()
         loss_alpha = (self.log_alpha * (entropy - self.target_entropy)).mean()
-        return TensorDict({"loss_qvalue": loss_qvalue, "loss_alpha": loss_alpha, "alpha": alpha,
-                           "entropy": entropy.mean(), "qvalue": qs[0].detach().mean()}, batch_size=[])
+        objectives = self._soft_value(probs, log_probs, q.detach().amin(0), alpha).reshape(-1, heads).mean(0)
+        return TensorDict({"loss_qvalue": loss_qvalue, "loss_alpha": loss_alpha, "actor_objectives": objectives,
+                           "alpha": alpha, "entropy": entropy.mean(), "qvalue": taken[0].detach().mean()}, batch_size=[])
 
     def actor_objectives(self, tensordict: TensorDictBase) -> Tensor:
         """``[H]``: each head's soft objective ``E_s sum_a pi(a|s) (min_j Q_j(s, a)_h - alpha log pi(a|s))``
         (maximise it); the Q networks and alpha are held fixed."""
-        probs, log_probs = self._policy(tensordict)
+        probs, log_probs = self.policy(tensordict)
         with torch.no_grad():
-            q = self._min_q(self.qvalue_networks, _get_entry(self, tensordict, self.tensor_keys.observation))
-        soft = probs[..., None] * (q - self.alpha * log_probs[..., None])  # [*, n, H]
-        return soft.sum(-2).reshape(-1, q.shape[-1]).mean(0)
+            q = self.qvalue_network(_get_entry(self, tensordict, self.tensor_keys.observation)).amin(0)
+        return self._soft_value(probs, log_probs, q, self.alpha).reshape(-1, q.shape[-1]).mean(0)
 
-    def entropy_objective(self, tensordict: TensorDictBase) -> Tensor:
-        """``alpha * E_s H(pi(.|s))``, the entropy bonus alone (the rectification step keeps it)."""
-        probs, log_probs = self._policy(tensordict)
+    def entropy_objective(self, tensordict: TensorDictBase, policy: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """``alpha * E_s H(pi(.|s))``, the entropy bonus alone (the rectification step keeps it);
+        ``policy``: the actor's :meth:`policy` at ``tensordict``'s states, if already evaluated."""
+        probs, log_probs = self.policy(tensordict) if policy is None else policy
         return self.alpha * (-(probs * log_probs).sum(-1)).mean()
+
+    def target_pairs(self) -> tuple[list[Tensor], list[Tensor]]:
+        """``(targets, sources)``: the lagged copies' parameters and the twins', paired for :meth:`soft_update`."""
+        return list(self.target_qvalue_network.parameters()), [p.detach() for p in self.qvalue_network.parameters()]
 
     @torch.no_grad()
     def soft_update(self, tau: float) -> None:
         """``Q_bar <- (1 - tau) Q_bar + tau Q`` for every twin (TorchRL's ``SoftUpdate``, ``tau`` = 1 - eps)."""
-        for net, target in zip(self.qvalue_networks, self.target_qvalue_networks):
-            for p, p_targ in zip(net.parameters(), target.parameters()):
-                p_targ.lerp_(p, tau)
+        torch._foreach_lerp_(*self.target_pairs(), tau)

@@ -24,14 +24,14 @@ import math
 from collections.abc import Mapping, Sequence
 
 import torch
-from tensordict import TensorDictBase
-from torch import nn
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor, nn
 
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives.cost_critic import CostQValueLoss
 from dsmop_torchrl.objectives.functional import ncr_direction
 from dsmop_torchrl.objectives.multihead_sac import MultiHeadDiscreteSACLoss
-from dsmop_torchrl.train.baselines.sac import replay_gradient_steps
+from dsmop_torchrl.train.baselines.sac import replay_gradient_steps, sample_minibatch
 
 #: the entries the replay buffer keeps (the objectives' key is the head rewards')
 BUFFER_KEYS = ("observation", "action", ("next", "observation"), ("next", "cost"), ("next", "done"),
@@ -60,7 +60,6 @@ class NCRSACAgent:
                  target_entropy_weight: float = 0.5, max_grad_norm: float | None = 10.0,
                  warmup_frames: int = 0) -> None:
         from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-        from torchrl.objectives import SoftUpdate
 
         if check.num_constraints != 1:
             raise ValueError(f"NCR-SAC has one cost critic; the check has {check.num_constraints} constraints")
@@ -74,34 +73,52 @@ class NCRSACAgent:
                                              alpha_init=alpha_init, gamma=gamma)
         self.loss.set_keys(reward=head_rewards.key)
         self.cost_loss = CostQValueLoss(actor, cost_qvalue, discrete=True, gamma=gamma)
-        self.cost_target = SoftUpdate(self.cost_loss, tau=tau)
         self.actor_params = [p for p in actor.parameters() if p.requires_grad]
-        self.critic_params = [*self.loss.qvalue_networks.parameters(), self.loss.log_alpha,
+        self.critic_params = [*self.loss.qvalue_network.parameters(), self.loss.log_alpha,
                               *self.cost_loss.cost_qvalue_network_params.values(True, True)]
-        self.optimizer = torch.optim.Adam([*self.actor_params, *self.critic_params], lr=lr)
+        self.optimizer = torch.optim.Adam([*self.actor_params, *self.critic_params], lr=lr, fused=True)
+        # the target networks' soft update, both in one in-place lerp
+        (q_targets, q_sources), (c_targets, c_sources) = self.loss.target_pairs(), self.cost_loss.target_pairs()
+        self._targets, self._sources = [*q_targets, *c_targets], [*q_sources, *c_sources]
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size)
         self.batch_size, self.utd_ratio, self.tau, self.psi2 = int(batch_size), float(utd_ratio), float(tau), float(psi2)
         self.max_grad_norm, self.warmup_frames = max_grad_norm, int(warmup_frames)
         self._keys = (*BUFFER_KEYS, ("next", head_rewards.key))
+        self._eye = torch.eye(len(self.xi))
 
-    def _flat_grad(self, objective: torch.Tensor) -> torch.Tensor:
-        grads = torch.autograd.grad(objective, self.actor_params, retain_graph=True, allow_unused=True)
-        return torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1) for g, p in zip(grads, self.actor_params)])
+    def _step_losses(self, sample: TensorDictBase) -> tuple[TensorDict, TensorDict, tuple[Tensor, Tensor]]:
+        """``(critic entries, cost critic entries, the actor's (probs, log_probs) at the states)``: the
+        actor evaluated once at the states (differentiable) and once at the next states, shared."""
+        policy = self.loss.policy(sample)
+        with torch.no_grad():
+            next_policy = self.loss.policy(sample.get("next"))
+        return (self.loss.losses(sample, policy, next_policy), self.cost_loss.losses(sample, policy[0], next_policy[0]),
+                policy)
 
-    def actor_direction(self, sample: TensorDictBase, rectify: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``(d, lambda*)``: the ascent direction of the actor's flat parameters on ``sample``
-        (``lambda*`` is ``None`` for a rectification)."""
+    def _direction(self, out: TensorDict, cost_out: TensorDict, policy, rectify: bool):
         if rectify:
-            objective = self.loss.entropy_objective(sample) - self.cost_loss.penalty(sample)
-            return self._flat_grad(objective), None
-        objectives = self.loss.actor_objectives(sample)
-        grads = torch.stack([self._flat_grad(f) for f in objectives])
+            objective = self.loss.entropy_objective(None, policy) - cost_out["penalty"]
+            grads = torch.autograd.grad(objective, self.actor_params, allow_unused=True)
+            return torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1)
+                              for g, p in zip(grads, self.actor_params)]), None
+        objectives = out["actor_objectives"]
+        # the H heads' gradients by one batched backward (a vmap over the basis vectors' VJPs)
+        grads = torch.autograd.grad(objectives, self.actor_params, grad_outputs=self._eye.to(objectives.dtype),
+                                    is_grads_batched=True, allow_unused=True)
+        grads = torch.cat([(p.new_zeros(len(objectives), p.numel()) if g is None else g.reshape(len(objectives), -1))
+                           for g, p in zip(grads, self.actor_params)], 1)
         d, lam, _ = ncr_direction(grads, None, xi=self.xi.to(grads.dtype), psi1=0.0, psi2=self.psi2)
         # with psi1 = 0, d = (g_lambda + psi2 v0) / psi2: 1 / psi2 times a gradient. Scaled by
         # psi2 / (1 + psi2) it is the convex combination (g_lambda + psi2 v0) / (1 + psi2), of the
         # rectification gradient's size: the two branches share Adam's moment estimates, and a
         # 10x larger direction after a rectification epoch would take 10x larger steps
         return d * (self.psi2 / (1.0 + self.psi2)), lam
+
+    def actor_direction(self, sample: TensorDictBase, rectify: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(d, lambda*)``: the ascent direction of the actor's flat parameters on ``sample``
+        (``lambda*`` is ``None`` for a rectification)."""
+        out, cost_out, policy = self._step_losses(sample)
+        return self._direction(out, cost_out, policy, rectify)
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         self.head_rewards(batch)
@@ -114,11 +131,10 @@ class NCRSACAgent:
         rectify = report.any_violated
         steps = replay_gradient_steps(len(self.buffer), batch.numel(), batch_size=self.batch_size,
                                       warmup_frames=self.warmup_frames, utd_ratio=self.utd_ratio)
-        sums: dict[str, float] = {}
+        sums = None
         for _ in range(steps):
-            sample = self.buffer.sample()
-            out, cost_out = self.loss(sample), self.cost_loss(sample)
-            direction, lam = self.actor_direction(sample, rectify)
+            out, cost_out, policy = self._step_losses(sample_minibatch(self.buffer, self.batch_size))
+            direction, lam = self._direction(out, cost_out, policy, rectify)
             self.optimizer.zero_grad(set_to_none=True)
             (out["loss_qvalue"] + out["loss_alpha"] + cost_out["loss_cost_qvalue"]).backward()
             offset = 0
@@ -129,16 +145,18 @@ class NCRSACAgent:
                 torch.nn.utils.clip_grad_norm_(self.actor_params, self.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(self.critic_params, self.max_grad_norm)
             self.optimizer.step()
-            self.loss.soft_update(self.tau)
-            self.cost_target.step()
+            with torch.no_grad():
+                torch._foreach_lerp_(self._targets, self._sources, self.tau)
             values = {"critic/loss_qvalue": out["loss_qvalue"], "critic/loss_cost_qvalue": cost_out["loss_cost_qvalue"],
                       "critic/cost_qvalue": cost_out["cost_qvalue"], "policy/alpha": out["alpha"],
                       "policy/entropy": out["entropy"], "policy/direction_norm": direction.norm()}
             if lam is not None:
                 values.update({f"policy/lambda_{i}": v for i, v in enumerate(lam)})
-            for name, value in values.items():
-                sums[name] = sums.get(name, 0.0) + float(value.detach())
-        metrics.update({k: v / steps for k, v in sums.items()})
+            with torch.no_grad():
+                step_values = torch.stack([v.detach().to(torch.float64) for v in values.values()])
+            sums = step_values if sums is None else sums + step_values
+        if steps:
+            metrics.update({k: float(v) / steps for k, v in zip(values, sums)})
         metrics.update({"policy/branch": float(rectify), "sac/gradient_steps": float(steps),
                         "sac/buffer_frames": float(len(self.buffer))})
         return metrics

@@ -1,4 +1,4 @@
-"""SAC and SAC-Lagrangian (:class:`SACAgent`) with TorchRL's ``DiscreteSACLoss`` / ``SACLoss``.
+"""SAC and SAC-Lagrangian (:class:`SACAgent`): discrete SAC's losses (TorchRL's ``DiscreteSACLoss``, stacked) / TorchRL's ``SACLoss``.
 
 Off-policy: each ``update(batch)`` adds the collected frames to a replay buffer
 (``LazyTensorStorage``) and takes ``round(utd_ratio * batch.numel())`` gradient steps on sampled
@@ -14,13 +14,15 @@ from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
-from torch import nn
+from torch import Tensor, nn
 from torchrl.data import OneHot, TensorSpec
 
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.modules import ObservationFlatten
+from dsmop_torchrl.modules.networks import StackedMLP
 from dsmop_torchrl.objectives.cost_critic import CostQValueLoss
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
+from dsmop_torchrl.objectives.multihead_sac import MultiHeadDiscreteSACLoss
 from dsmop_torchrl.train.agent import optimizer_step
 from dsmop_torchrl.train.baselines.common import constraint_step
 
@@ -69,11 +71,40 @@ def replay_gradient_steps(buffer_frames: int, batch_frames: int, *, batch_size: 
     return max(1, round(utd_ratio * batch_frames))
 
 
+def torchrl_ensemble(qvalue, num_qvalue_nets: int, num_actions: int) -> StackedMLP:
+    """``num_qvalue_nets`` copies of the discrete Q network ``qvalue`` (``observation -> [*, n]``) as one
+    :class:`~dsmop_torchrl.modules.networks.StackedMLP` ``observation -> [E, *, n, 1]`` (one head),
+    initialised as TorchRL's ``DiscreteSACLoss`` initialises its ensemble from ``qvalue``: every
+    parameter expanded to the ``E`` copies and redrawn ``U(min, max)`` of ``qvalue``'s values, parameter
+    by parameter in ``qvalue``'s order (``LossModule.convert_to_functional``), so a seed gives the
+    critics it gave there."""
+    net = nn.Sequential(qvalue, nn.Unflatten(-1, (num_actions, 1)))
+    ensemble = StackedMLP([net] * num_qvalue_nets)
+    with torch.no_grad():
+        for p in ensemble.parameters():
+            p.uniform_(p.min().item(), p.max().item())
+    return ensemble
+
+
+def sample_minibatch(buffer, batch_size: int) -> TensorDictBase:
+    """``buffer.sample()`` of a buffer without transforms: its sampler's draw (the same indices from the
+    same seed), read from its storage at once, without the sample's bookkeeping (the index entry,
+    the locks: two thirds of ``sample()``'s cost at a 256-frame minibatch)."""
+    index, _ = buffer.sampler.sample(buffer.storage, batch_size)
+    return buffer.storage.get(index)
+
+
 class SACAgent:
-    """SAC (and SAC-Lag when ``lagrange`` and ``cost_qvalues`` are given) on TorchRL's losses.
+    """SAC (and SAC-Lag when ``lagrange`` and ``cost_qvalues`` are given).
+
+    Discrete actions: the critics and temperature of
+    :class:`~dsmop_torchrl.objectives.multihead_sac.MultiHeadDiscreteSACLoss` with one head (TorchRL's
+    ``DiscreteSACLoss`` with its twin critics stacked: one forward and one backward for both, the actor
+    evaluated once at the states and once at the next states per step, shared with the cost critics).
+    Continuous actions: TorchRL's ``SACLoss``.
 
     Args:
-        actor: the ``ProbabilisticActor`` (``OneHotCategorical`` -> ``DiscreteSACLoss``; a
+        actor: the ``ProbabilisticActor`` (``OneHotCategorical`` -> the discrete losses; a
             reparameterisable continuous distribution -> ``SACLoss``).
         qvalue: the reward Q network (:func:`make_qvalue_module`); the loss holds ``num_qvalue_nets`` copies.
         action_spec: the env's action spec.
@@ -91,7 +122,7 @@ class SACAgent:
                  target_entropy_weight: float = 0.5, max_grad_norm: float | None = 10.0,
                  warmup_frames: int = 0) -> None:
         from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-        from torchrl.objectives import DiscreteSACLoss, SACLoss, SoftUpdate, ValueEstimators
+        from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
         if (lagrange is None) != (cost_qvalues is None):
             raise ValueError("SAC-Lagrangian needs both lagrange and cost_qvalues (plain SAC neither)")
@@ -101,25 +132,59 @@ class SACAgent:
         self.discrete = isinstance(action_spec, OneHot)
         if self.discrete:
             n = action_spec.shape[-1]
-            self.loss = DiscreteSACLoss(actor, qvalue, action_space=action_spec, num_actions=n,
-                                        num_qvalue_nets=num_qvalue_nets, alpha_init=alpha_init,
-                                        target_entropy=target_entropy_weight * math.log(n), loss_function="l2")
+            self.loss = MultiHeadDiscreteSACLoss(actor, torchrl_ensemble(qvalue, num_qvalue_nets, n),
+                                                 target_entropy=target_entropy_weight * math.log(n),
+                                                 alpha_init=alpha_init, gamma=gamma)
+            qvalue_params = list(self.loss.qvalue_network.parameters())
         else:
             self.loss = SACLoss(actor, qvalue, num_qvalue_nets=num_qvalue_nets, alpha_init=alpha_init,
                                 action_spec=action_spec, loss_function="l2")
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+            self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+            qvalue_params = list(self.loss.qvalue_network_params.values(True, True))
         self.cost_losses = nn.ModuleList(
             CostQValueLoss(actor, net, discrete=self.discrete, gamma=gamma, cost_index=j)
             for j, net in enumerate(cost_qvalues or ())
         )
-        self.targets = [SoftUpdate(self.loss, tau=tau), *(SoftUpdate(c, tau=tau) for c in self.cost_losses)]
-        params = [*actor.parameters(), *self.loss.qvalue_network_params.values(True, True), self.loss.log_alpha,
+        # the target networks' soft update, all of them in one in-place lerp
+        pairs = [self.loss.target_pairs()] if self.discrete else []
+        pairs += [c.target_pairs() for c in self.cost_losses]
+        self._targets = [t for targets, _ in pairs for t in targets]
+        self._sources = [s for _, sources in pairs for s in sources]
+        self._soft_update = None if self.discrete else SoftUpdate(self.loss, tau=tau)
+        self.tau = float(tau)
+        params = [*actor.parameters(), *qvalue_params, self.loss.log_alpha,
                   *(p for c in self.cost_losses for p in c.cost_qvalue_network_params.values(True, True))]
         self.params = [p for p in dict.fromkeys(params) if p.requires_grad]
-        self.optimizer = torch.optim.Adam(self.params, lr=lr)
+        self.optimizer = torch.optim.Adam(self.params, lr=lr, fused=True)
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size)
         self.batch_size, self.utd_ratio, self.max_grad_norm = int(batch_size), float(utd_ratio), max_grad_norm
         self.warmup_frames = int(warmup_frames)
+
+    def _losses(self, sample: TensorDictBase, lams: Tensor | None) -> tuple[Tensor, dict[str, Tensor]]:
+        """``(loss, metrics)`` of one gradient step on ``sample``: the critics', the temperature's and the
+        actor's ``(L_SAC + sum_j lambda_j E_pi[Q_c_j]) / (1 + sum_j lambda_j)`` (SAC-Lag) or ``L_SAC``."""
+        if self.discrete:
+            policy = self.loss.policy(sample)
+            with torch.no_grad():
+                next_policy = self.loss.policy(sample.get("next"))
+            out = self.loss.losses(sample, policy, next_policy)
+            actor_loss = -out["actor_objectives"][0]  # L_SAC = E_s sum_a pi (alpha log pi - min_j Q_j)
+            cost_out = [c.losses(sample, policy[0], next_policy[0]) for c in self.cost_losses]
+            penalties = [o["penalty"] for o in cost_out]
+        else:
+            out = self.loss(sample)
+            actor_loss = out["loss_actor"]
+            cost_out = [c(sample) for c in self.cost_losses]
+            penalties = [c.penalty(sample) for c in self.cost_losses]
+        loss = out["loss_qvalue"] + out["loss_alpha"]
+        metrics = {"policy/loss_actor": actor_loss, "critic/loss_qvalue": out["loss_qvalue"],
+                   "policy/alpha": out["alpha"], "policy/entropy": out["entropy"]}
+        if cost_out:
+            actor_loss = (actor_loss + sum(l * p for l, p in zip(lams, penalties))) / (1 + lams.sum())
+            loss = loss + sum(o["loss_cost_qvalue"] for o in cost_out)
+            metrics["critic/loss_cost_qvalue"] = sum(o["loss_cost_qvalue"] for o in cost_out)
+            metrics["critic/cost_qvalue"] = cost_out[0]["cost_qvalue"]
+        return loss + actor_loss, metrics
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         missing = [k for k in BUFFER_KEYS if k not in batch.keys(include_nested=True)]
@@ -129,27 +194,19 @@ class SACAgent:
         _, metrics = constraint_step(self.check, self.lagrange, batch)
         steps = replay_gradient_steps(len(self.buffer), batch.numel(), batch_size=self.batch_size,
                                       warmup_frames=self.warmup_frames, utd_ratio=self.utd_ratio)
-        sums: dict[str, float] = {}
+        lams = None if self.lagrange is None else self.lagrange.value.to(torch.get_default_dtype())
+        sums = None
         for _ in range(steps):
-            sample = self.buffer.sample()
-            out = self.loss(sample)
-            actor_loss, loss = out["loss_actor"], out["loss_qvalue"] + out["loss_alpha"]
-            if self.cost_losses:
-                lams = self.lagrange.value.to(actor_loss.dtype)
-                penalty = sum(l * c.penalty(sample) for l, c in zip(lams, self.cost_losses))
-                actor_loss = (actor_loss + penalty) / (1 + lams.sum())
-                cost_out = [c(sample) for c in self.cost_losses]
-                loss = loss + sum(o["loss_cost_qvalue"] for o in cost_out)
-                sums["critic/loss_cost_qvalue"] = sums.get("critic/loss_cost_qvalue", 0.0) + sum(
-                    float(o["loss_cost_qvalue"].detach()) for o in cost_out)
-                sums["critic/cost_qvalue"] = sums.get("critic/cost_qvalue", 0.0) + float(cost_out[0]["cost_qvalue"])
-            optimizer_step(self.optimizer, loss + actor_loss, self.params, self.max_grad_norm)
-            for target in self.targets:
-                target.step()
-            for key, name in (("loss_actor", "policy/loss_actor"), ("loss_qvalue", "critic/loss_qvalue"),
-                              ("alpha", "policy/alpha"), ("entropy", "policy/entropy")):
-                sums[name] = sums.get(name, 0.0) + float(out[key].detach())
-        metrics.update({k: v / steps for k, v in sums.items()})
+            loss, values = self._losses(sample_minibatch(self.buffer, self.batch_size), lams)
+            optimizer_step(self.optimizer, loss, self.params, self.max_grad_norm)
+            if self._soft_update is not None:
+                self._soft_update.step()
+            with torch.no_grad():
+                torch._foreach_lerp_(self._targets, self._sources, self.tau)
+                step_values = torch.stack([v.detach().to(torch.float64) for v in values.values()])
+            sums = step_values if sums is None else sums + step_values
+        if steps:
+            metrics.update({k: float(v) / steps for k, v in zip(values, sums)})
         metrics.update({"sac/gradient_steps": float(steps), "sac/buffer_frames": float(len(self.buffer))})
         return metrics
 
