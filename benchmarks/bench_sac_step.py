@@ -56,7 +56,7 @@ BEFORE_MODULES = ("dsmop_torchrl.objectives.cost_critic", "dsmop_torchrl.objecti
 
 def load_before(tree: Path) -> dict:
     """The ``BEFORE_MODULES`` of another checkout, loaded beside this checkout's (the rest is this one's)."""
-    saved = {name: sys.modules.get(name) for name in BEFORE_MODULES}
+    saved = {name: importlib.import_module(name) for name in BEFORE_MODULES}  # (their packages imported first)
     loaded = {}
     try:
         for name in BEFORE_MODULES:
@@ -69,11 +69,7 @@ def load_before(tree: Path) -> dict:
             spec.loader.exec_module(module)
             loaded[name.rsplit(".", 1)[-1]] = module
     finally:
-        for name, module in saved.items():
-            if module is None:
-                sys.modules.pop(name, None)
-            else:
-                sys.modules[name] = module
+        sys.modules.update(saved)
     return loaded
 
 
