@@ -11,12 +11,14 @@ batch 256, Adam at lr 1e-3, global gradient norm clipped at 10). Variants:
   sampling its minibatch by ``torch.randint`` from plain tensors. It is the same SAC-Lag update
   (soft TD(0) targets over the twins' min, the cost critic's expected-value target, the actor's
   ``(L_SAC + lambda E_pi[Q_c]) / (1 + lambda)``, the temperature's loss).
-* ``sac_lag``, ``ncr_sac``: this checkout's agents (``SACAgent``, ``NCRSACAgent``), built as the
-  recipe builds them; timed through ``agent.update(batch)`` on a batch of ``4 x --steps`` frames
+* ``sac_lag``, ``ncr_sac_ncrpg``, ``ncr_sac_rectify``: this checkout's agents (``SACAgent``,
+  ``NCRSACAgent``), built as the recipe builds them, NCR-SAC once with a cost limit that always
+  holds (every step takes the NCR-PG direction of the three heads' gradients) and once with one that
+  is always violated (every step takes the rectification direction); timed through ``agent.update(batch)`` on a batch of ``4 x --steps`` frames
   (``utd_ratio`` 0.25: ``--steps`` gradient steps per update), i.e. everything an epoch's update pays per step:
   the replay buffer's sampling, the step, the target updates, the metrics (and the buffer's extend
   and the constraint check, once per update).
-* ``sac_lag@before``, ``ncr_sac@before`` (with ``--before TREE``): the same agents from another
+* ``<variant>@before`` (with ``--before TREE``): the same agents from another
   checkout's ``dsmop_torchrl/objectives/{cost_critic,multihead_sac}.py`` and
   ``train/baselines/{sac,ncr_sac}.py`` (e.g. ``git worktree add /tmp/sac-old 05cf0b7``), loaded
   beside this checkout's in the same process; every other module is this checkout's.
@@ -73,13 +75,23 @@ def load_before(tree: Path) -> dict:
     return loaded
 
 
-def recipe_config(algo: str, frames: int) -> dict:
+#: variant -> (recipe algo, extra overrides, the NCR-SAC branch it must take (policy/branch) or None)
+VARIANTS = {
+    "sac_lag": ("sac_lag", [], None),
+    # the check's limit decides NCR-SAC's branch for the whole update: the two are timed apart
+    "ncr_sac_ncrpg": ("ncr_sac", ["constraint.cost_limit=1000000"], 0.0),  # the constraint holds: NCR-PG
+    "ncr_sac_rectify": ("ncr_sac", ["constraint.cost_limit=0", "constraint.tolerance=0"], 1.0),  # violated
+}
+
+
+def recipe_config(algo: str, frames: int, overrides=()) -> dict:
     sys.path.insert(0, str(ROOT / "recipes"))
     import merge_baselines
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base=None):
-        cfg = compose(config_name="merge_baselines", overrides=[f"algo={algo}", f"collector.frames_per_epoch={frames}"])
+        cfg = compose(config_name="merge_baselines",
+                      overrides=[f"algo={algo}", f"collector.frames_per_epoch={frames}", *overrides])
     return merge_baselines.validate(cfg)
 
 
@@ -187,7 +199,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=64, help="gradient steps per timed update (its batch: 4x frames)")
     parser.add_argument("--reps", type=int, default=5, help="interleaved repetitions (medians reported)")
     parser.add_argument("--before", type=Path, help="another checkout whose SAC-family files to time beside this one's")
-    parser.add_argument("--variants", nargs="+", default=["sac_lag", "ncr_sac"], choices=["sac_lag", "ncr_sac"])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     args = parser.parse_args()
     if args.steps < 1 or args.reps < 1:
         parser.error("--steps and --reps must be >= 1")
@@ -195,7 +207,7 @@ def main() -> None:
     versions = {"": {name.rsplit(".", 1)[-1]: importlib.import_module(name) for name in BEFORE_MODULES}}
     if args.before is not None:
         versions["@before"] = load_before(args.before.resolve())
-    configs = {algo: recipe_config(algo, 4 * args.steps) for algo in ("sac_lag", "ncr_sac")}
+    configs = {v: recipe_config(algo, 4 * args.steps, extra) for v, (algo, extra, _) in VARIANTS.items()}
     batch, obs_shape, spec = collect(configs["sac_lag"], max(4 * args.steps, configs["sac_lag"]["sac"]["batch_size"]))
     if batch.numel() < configs["sac_lag"]["sac"]["batch_size"]:
         raise RuntimeError(f"the collected batch has {batch.numel()} frames, fewer than a minibatch")
@@ -214,22 +226,26 @@ def main() -> None:
             floor.step()
         return (time.perf_counter() - start) / args.steps * 1e3
 
-    def agent_runner(agent):
+    def agent_runner(agent, name, branch):
         def run() -> float:
             work = batch.clone()  # outside the timed region
             start = time.perf_counter()
-            steps = agent.update(work)["sac/gradient_steps"]
-            return (time.perf_counter() - start) / steps * 1e3
+            metrics = agent.update(work)
+            seconds = time.perf_counter() - start
+            if branch is not None and metrics["policy/branch"] != branch:
+                raise RuntimeError(f"{name} took the branch {metrics['policy/branch']}, not {branch}")
+            return seconds / metrics["sac/gradient_steps"] * 1e3
         return run
 
     runners = {"floor": floor_run}
 
     for suffix, modules in versions.items():
-        for algo in args.variants:
-            agent = build_agent(algo, configs[algo], obs_shape, spec, modules)
-            while len(agent.buffer) < configs[algo]["sac"]["batch_size"]:  # warm-up: the buffer holds a minibatch
+        for variant in args.variants:
+            algo, _, branch = VARIANTS[variant]
+            agent = build_agent(algo, configs[variant], obs_shape, spec, modules)
+            while len(agent.buffer) < configs[variant]["sac"]["batch_size"]:  # warm-up: the buffer holds a minibatch
                 agent.update(batch.clone())
-            runners[algo + suffix] = agent_runner(agent)
+            runners[variant + suffix] = agent_runner(agent, variant + suffix, branch)
     names = list(runners)
     times: dict[str, list[float]] = {name: [] for name in names}
     print(f"{len(data['obs'])}-frame batch, {args.steps} gradient steps per timed call, {args.reps} interleaved "

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.objectives import LossModule
@@ -36,6 +37,17 @@ def make_multihead_qvalue_network(obs_shape, num_actions: int, num_heads: int,
     return nn.Sequential(flatten, MLP(in_features=flatten.in_features, out_features=num_actions * num_heads,
                                       num_cells=list(hidden), activation_class=nn.ReLU),
                          nn.Unflatten(-1, (num_actions, num_heads)))
+
+
+def _logits_key(actor) -> NestedKey | None:
+    """The key of the logits that alone parameterise ``actor``'s categorical distribution, else ``None``."""
+    last = actor[-1] if isinstance(actor, ProbabilisticTensorDictSequential) else None
+    if not isinstance(last, ProbabilisticTensorDictModule) or last.distribution_kwargs:
+        return None
+    if not issubclass(last.distribution_class, (torch.distributions.Categorical, torch.distributions.OneHotCategorical)):
+        return None
+    keys = dict(zip(last.dist_keys, last.in_keys))
+    return keys["logits"] if list(keys) == ["logits"] else None
 
 
 class MultiHeadDiscreteSACLoss(LossModule):
@@ -137,9 +149,17 @@ class MultiHeadDiscreteSACLoss(LossModule):
         return self.log_alpha.detach().exp()
 
     def policy(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """``(probs, log_probs)`` ``[*, n]`` of the actor at ``td``'s states (differentiable)."""
-        dist = self.actor_network.get_dist(td.select(*self.actor_network.in_keys))
-        return dist.probs, torch.log(dist.probs.clamp_min(1e-12))  # clamp: 0 * log 0 = 0, not nan
+        """``(probs, log_probs)`` ``[*, n]`` of the actor at ``td``'s states (differentiable).
+
+        An actor whose distribution is a categorical over logits alone (``make_actor``'s) gives
+        ``log_softmax`` of its logits, without building the distribution object; any other the
+        distribution's ``probs`` (and their log, clamped: ``0 * log 0 = 0``, not nan)."""
+        actor, key = self.actor_network, _logits_key(self.actor_network)
+        if key is not None:
+            log_probs = torch.log_softmax(actor.get_dist_params(td.select(*actor.in_keys)).get(key), -1)
+            return log_probs.exp(), log_probs
+        dist = actor.get_dist(td.select(*actor.in_keys))
+        return dist.probs, torch.log(dist.probs.clamp_min(1e-12))
 
     @staticmethod
     def _soft_value(probs: Tensor, log_probs: Tensor, q: Tensor, alpha: Tensor) -> Tensor:
