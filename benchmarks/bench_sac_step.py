@@ -24,10 +24,11 @@ batch 256, Adam at lr 1e-3, global gradient norm clipped at 10). Variants:
   beside this checkout's in the same process; every other module is this checkout's.
 
 The batch is one collection of the recipe's env at seed 0 (the head rewards added for NCR-SAC); every
-agent's buffer is filled with one warm-up update first. The repetitions are interleaved (each
-repetition times every variant once, in an order rotated per repetition), one CPU thread. Printed: the
-median ms per step of each variant and the median over repetitions of its ratio to the floor of
-the same repetition (a load change on a shared machine moves both alike).
+agent's buffer is filled by warm-up updates first. The repetitions are interleaved: each times every
+variant once, in an order rotated per repetition, each variant between two runs of the floor, one
+CPU thread. Printed: the median ms per step of each variant and the median over repetitions of its
+ratio to the mean of the two floor runs around it (on a shared machine a load change moves a
+variant and its neighbouring floor runs alike).
 
 Usage::
 
@@ -250,18 +251,27 @@ def main() -> None:
     times: dict[str, list[float]] = {name: [] for name in names}
     print(f"{len(data['obs'])}-frame batch, {args.steps} gradient steps per timed call, {args.reps} interleaved "
           f"repetitions, 1 thread, torch {torch.__version__}; load average {os.getloadavg()[0]:.2f}", flush=True)
+    variants = names[1:]
+    ratios: dict[str, list[float]] = {name: [] for name in variants}
     for r in range(-1, args.reps):  # r = -1: warm-up round, not counted
-        order = names[r % len(names):] + names[: r % len(names)]
+        # each variant between two floor runs (its ratio: to their mean, the load of its own moment);
+        # the variants' order rotates from one repetition to the next
+        order = variants[r % len(variants):] + variants[: r % len(variants)]
+        floor_before = runners["floor"]()
         for name in order:
             ms = runners[name]()
+            floor_after = runners["floor"]()
             if r >= 0:
                 times[name].append(ms)
-    print("\n| variant | ms per step (median) | / floor (median of repetitions) | range of ratios |")
+                times["floor"].append(floor_after)
+                ratios[name].append(ms / ((floor_before + floor_after) / 2))
+            floor_before = floor_after
+    print("\n| variant | ms per step (median) | / floor (median over repetitions) | range of ratios |")
     print("|---|---:|---:|---:|")
-    for name in names:
-        ratios = [a / b for a, b in zip(times[name], times["floor"])]
-        print(f"| {name} | {statistics.median(times[name]):.2f} | {statistics.median(ratios):.2f}x | "
-              f"{min(ratios):.2f}-{max(ratios):.2f} |")
+    print(f"| floor | {statistics.median(times['floor']):.2f} | 1.00x | |")
+    for name in variants:
+        print(f"| {name} | {statistics.median(times[name]):.2f} | {statistics.median(ratios[name]):.2f}x | "
+              f"{min(ratios[name]):.2f}-{max(ratios[name]):.2f} |")
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
 
 if __name__ == "__main__":

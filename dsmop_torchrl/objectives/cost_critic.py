@@ -101,8 +101,17 @@ class CostQValueLoss(LossModule):
         sub = td.select(*self.obs_keys)
         if not self.discrete:
             sub.set(self.tensor_keys.action, action)
+        if params is self.cost_qvalue_network_params and self._module_holds_its_params():
+            return self.cost_qvalue_network(sub).get(self.tensor_keys.value)  # no swap needed
         with params.to_module(self.cost_qvalue_network):
             return self.cost_qvalue_network(sub).get(self.tensor_keys.value)
+
+    def _module_holds_its_params(self) -> bool:
+        """Whether the network's own parameters are ``cost_qvalue_network_params``' tensors (as
+        ``convert_to_functional`` leaves them), so that running it on them needs no ``to_module``."""
+        mine = list(self.cost_qvalue_network.parameters())
+        params = list(self.cost_qvalue_network_params.values(True, True))
+        return len(mine) == len(params) and all(a is b for a, b in zip(mine, params))
 
     def _expected_q(self, td: TensorDictBase, params, reparameterize: bool, probs: Tensor | None = None) -> Tensor:
         """``E_{a~pi}[Q_c(s, a)]`` ``[*, 1]`` at ``params``; discrete: ``probs`` (the actor's ``[*, n]``
