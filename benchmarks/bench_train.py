@@ -383,7 +383,7 @@ def env_spec_of_recipes() -> dict:
     """The env both recipes train on by default (their composed ``env`` section), as the raw
     gymnasium id and config that ``make_merge_env`` gives the gymnasium env."""
     from dsmop_torchrl.envs import env_id_of_config
-    from dsmop_torchrl.envs.factory import resolve_density
+    from dsmop_torchrl.envs.registry import resolve_density
     from dsmop_torchrl.train.config import compose_config
 
     config_dir = ROOT / "recipes" / "config"

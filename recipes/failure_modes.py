@@ -33,7 +33,8 @@ import gymnasium as gym
 
 import dsmop_torchrl  # noqa: F401  (registers the env id)
 from dsmop_torchrl.checkpoint import checkpoint_path, env_id_from_checkpoint
-from dsmop_torchrl.envs.merge_ramp import ACCEL_LANE, MAIN_ROAD_EDGES, SPEED_TOL
+from dsmop_torchrl.envs.geometry import ACCEL_LANE, MAIN_ROAD_EDGES
+from dsmop_torchrl.envs.merge_ramp import SPEED_TOL
 from dsmop_torchrl.eval.protocol import (
     CheckpointPolicy, env_config_from_checkpoint, eval_seeds, load_checkpoint, make_eval_env, run_episode,
 )

@@ -1,51 +1,13 @@
 """The merge-ramp environment: gymnasium registration and the TorchRL factory."""
-from dsmop_torchrl.envs.merge_ramp import DENSITY_LEVELS, INFO_KEYS, ZONES, MergeRampEnv, MergeRampV1Env
-
-#: the first scenario, kept unchanged so that its checkpoints and results stay reproducible
-ENV_ID_V0 = "dsmop/MergeRamp-v0"
-#: the calibrated scenario (docs/environment.md): the default of every recipe
-ENV_ID_V1 = "dsmop/MergeRamp-v1"
-ENV_IDS = {
-    ENV_ID_V0: "dsmop_torchrl.envs.merge_ramp:MergeRampEnv",
-    ENV_ID_V1: "dsmop_torchrl.envs.merge_ramp:MergeRampV1Env",
-}
-#: the library functions' default id (v0, so that code and checkpoints written before v1 keep their
-#: meaning); the recipes default to ENV_ID_V1 (recipes/config/*.yaml, env.id)
-ENV_ID = ENV_ID_V0
-
-
-def check_env_id(env_id: str) -> str:
-    """``env_id`` if it is one of this package's merge-ramp ids, else a ValueError naming them."""
-    if env_id not in ENV_IDS:
-        raise ValueError(f"env id must be one of {sorted(ENV_IDS)}, got {env_id!r}")
-    return env_id
-
-
-def env_id_of_config(config) -> str:
-    """The env id of a recipe config (a checkpoint's ``config``): ``config["env"]["id"]``; configs
-    written before v1 existed have none and ran on ``dsmop/MergeRamp-v0``."""
-    env = (config or {}).get("env") or {}
-    env_id = env.get("id") if hasattr(env, "get") else None
-    return check_env_id(ENV_ID_V0 if env_id is None else env_id)
-
-
-def register_envs() -> None:
-    """Register ``dsmop/MergeRamp-v0`` and ``dsmop/MergeRamp-v1`` with gymnasium (idempotent)."""
-    import gymnasium
-
-    for env_id, entry_point in ENV_IDS.items():
-        if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=entry_point)
-
-
-def make_merge_env(*args, **kwargs):
-    """See :func:`dsmop_torchrl.envs.factory.make_merge_env`."""
-    from dsmop_torchrl.envs.factory import make_merge_env as _make
-
-    return _make(*args, **kwargs)
-
+from dsmop_torchrl.envs.factory import make_merge_env
+from dsmop_torchrl.envs.merge_ramp import INFO_KEYS, ZONES, MergeRampEnv, MergeRampV1Env
+from dsmop_torchrl.envs.registry import (
+    DENSITY_LEVELS, ENV_ID, ENV_ID_V0, ENV_ID_V1, ENV_IDS, check_env_id, env_id_of_config, register_envs,
+    resolve_density,
+)
 
 __all__ = [
     "DENSITY_LEVELS", "ENV_ID", "ENV_IDS", "ENV_ID_V0", "ENV_ID_V1", "INFO_KEYS", "ZONES",
     "MergeRampEnv", "MergeRampV1Env", "check_env_id", "env_id_of_config", "make_merge_env", "register_envs",
+    "resolve_density",
 ]

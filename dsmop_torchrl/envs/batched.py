@@ -39,7 +39,10 @@ from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 from torchrl._utils import seed_generator
 
+from dsmop_torchrl.envs.registry import ENV_ID, check_env_id, register_envs, resolve_density
 from dsmop_torchrl.info import INFO_KEYS
+from dsmop_torchrl.transforms import MultiObjectiveReward
+from dsmop_torchrl.transforms.info_reader import MERGE_INFO_DTYPES
 
 __all__ = ["MergeRampBatchEnv", "SIMULATORS"]
 
@@ -87,11 +90,6 @@ class MergeRampBatchEnv(EnvBase):
         if simulator not in SIMULATORS:
             raise ValueError(f"simulator must be one of {list(SIMULATORS)}, got {simulator!r}")
         import gymnasium
-
-        from dsmop_torchrl.envs import ENV_ID, check_env_id, register_envs
-        from dsmop_torchrl.envs.factory import resolve_density
-        from dsmop_torchrl.transforms import MultiObjectiveReward
-        from dsmop_torchrl.transforms.info_reader import MERGE_INFO_DTYPES
 
         num_envs = int(num_envs)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))

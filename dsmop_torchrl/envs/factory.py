@@ -4,22 +4,9 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from dsmop_torchrl.envs.merge_ramp import DENSITY_LEVELS
+from dsmop_torchrl.envs.registry import ENV_ID, check_env_id, register_envs, resolve_density
 
 EPISODE_KEYS = {"reward": "episode_reward", "objectives": "episode_objectives", "cost": "episode_cost"}
-
-
-def resolve_density(density: str | Sequence[float]) -> tuple[float, float]:
-    """A density level name (``DENSITY_LEVELS``) or an explicit ``(lo, hi)`` pair."""
-    if isinstance(density, str):
-        try:
-            return DENSITY_LEVELS[density]
-        except KeyError:
-            raise ValueError(
-                f"unknown density level {density!r}; valid: {sorted(DENSITY_LEVELS)} or a (lo, hi) pair"
-            ) from None
-    lo, hi = density
-    return float(lo), float(hi)
 
 
 def make_merge_env(
@@ -63,17 +50,17 @@ def make_merge_env(
         >>> sorted(k for k in td["next"].keys() if k in ("cost", "objectives", "reward"))
         ['cost', 'objectives', 'reward']
     """
-    import dsmop_torchrl  # noqa: F401  (registers the gymnasium id inside spawned workers)
+    # torch and TorchRL load on the first env made, not with the package (which spawned evaluation
+    # workers import)
     from torchrl.envs import Compose, GymEnv, RewardSum, StepCounter, TransformedEnv
 
-    from dsmop_torchrl.envs import ENV_ID, check_env_id
+    from dsmop_torchrl.envs.batched import MergeRampBatchEnv
     from dsmop_torchrl.transforms import MultiObjectiveReward, ScalarInfoReader
 
+    register_envs()  # inside spawned workers too
     env_id = check_env_id(ENV_ID if env_id is None else env_id)
     episode_sums = [StepCounter(), RewardSum(in_keys=list(EPISODE_KEYS), out_keys=list(EPISODE_KEYS.values()))]
     if num_envs is not None:
-        from dsmop_torchrl.envs.batched import MergeRampBatchEnv
-
         if render_mode is not None:
             raise ValueError("render_mode needs the GymEnv path (num_envs=None); the batched env does not render")
         env = TransformedEnv(MergeRampBatchEnv(num_envs, density, config=config, reward=reward, env_id=env_id,

@@ -21,25 +21,19 @@ import math
 
 import numpy as np
 from highway_env import utils
-from highway_env.envs.common.action import ContinuousAction, DiscreteMetaAction
+from highway_env.envs.common.action import ContinuousAction, DiscreteMetaAction, action_factory
 from highway_env.envs.merge_env import MergeEnv
 from highway_env.road.lane import LineType, SineLane, StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.objects import Obstacle
 
 from dsmop_torchrl import rewards
+from dsmop_torchrl.envs.geometry import (
+    ACCEL_LANE, MAIN_LANES_Y, MAIN_ROAD_EDGES, RAMP_AMPLITUDE, RAMP_EDGES, RAMP_Y, SECTION_LENGTHS, main_road_edge,
+)
+from dsmop_torchrl.envs.observation import make_observation
+from dsmop_torchrl.envs.registry import DENSITY_LEVELS
 from dsmop_torchrl.info import INFO_KEYS  # noqa: F401  (part of this module's interface)
-
-DENSITY_LEVELS: dict[str, tuple[float, float]] = {
-    "low": (0.5, 0.7),
-    "medium": (0.5, 0.9),
-    "high": (0.8, 1.0),
-}
-
-# Lane edges of the road network.
-MAIN_ROAD_EDGES = (("a", "b"), ("b", "c"), ("c", "d"))
-RAMP_EDGES = (("j", "k"), ("k", "b"))
-ACCEL_LANE = ("b", "c", 2)
 
 #: Restricted zones S_zone (Eq. 14).  "ramp": the on-ramp before the merge section (barriers on both
 #: sides); "accel_lane": the acceleration lane (barrier on its right); "accel_lane_end": the last
@@ -204,9 +198,6 @@ class MergeRampEnv(MergeEnv):
 
     # ----------------------------------------------------------------------------------- spaces
     def define_spaces(self) -> None:
-        from dsmop_torchrl.envs.observation import make_observation
-        from highway_env.envs.common.action import action_factory
-
         self.observation_type = make_observation(self, self.config["observation"])
         self.action_type = action_factory(self, self.config["action"])
         self.observation_space = self.observation_type.space()
@@ -221,11 +212,12 @@ class MergeRampEnv(MergeEnv):
         self._last_info_x = float(self.vehicle.position[0])
 
     def _make_road(self) -> None:
-        # Same network as MergeEnv._make_road; only the Road class differs (fast_simulation).
+        # Same network as MergeEnv._make_road (envs/geometry.py has its numbers); only the Road class
+        # differs (fast_simulation).
         net = RoadNetwork()
-        ends = [150, 80, 80, 150]
+        ends = list(SECTION_LENGTHS)
         c, s, n = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
-        y = [0, StraightLane.DEFAULT_WIDTH]
+        y = list(MAIN_LANES_Y)
         line_type = [[c, s], [n, c]]
         line_type_merge = [[c, s], [n, s]]
         for i in range(2):
@@ -235,8 +227,8 @@ class MergeRampEnv(MergeEnv):
                 StraightLane([sum(ends[:2]), y[i]], [sum(ends[:3]), y[i]], line_types=line_type_merge[i]),
             )
             net.add_lane("c", "d", StraightLane([sum(ends[:3]), y[i]], [sum(ends), y[i]], line_types=line_type[i]))
-        amplitude = 3.25
-        ljk = StraightLane([0, 6.5 + 4 + 4], [ends[0], 6.5 + 4 + 4], line_types=[c, c], forbidden=True)
+        amplitude = RAMP_AMPLITUDE
+        ljk = StraightLane([0, RAMP_Y], [ends[0], RAMP_Y], line_types=[c, c], forbidden=True)
         lkb = SineLane(
             ljk.position(ends[0], -amplitude), ljk.position(sum(ends[:2]), -amplitude), amplitude,
             2 * np.pi / (2 * ends[1]), np.pi / 2, line_types=[c, c], forbidden=True,
@@ -287,8 +279,7 @@ class MergeRampEnv(MergeEnv):
             x += offset * self.np_random.uniform(0.9, 1.1)
             if x > self.config["traffic_end"]:
                 break
-            edge = ("a", "b") if x < 230 else ("b", "c") if x < 310 else ("c", "d")
-            lane = road.network.get_lane((*edge, lane_id))
+            lane = road.network.get_lane((*main_road_edge(x), lane_id))
             s = x - lane.start[0]
             vehicle = other_cls(road, lane.position(s, 0.0), lane.heading_at(s), speed)
             road.vehicles.append(vehicle)

@@ -34,6 +34,8 @@ from highway_env.road.lane import AbstractLane
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
+from dsmop_torchrl.envs.geometry import ACCEL_LANE, RAMP_EDGES
+
 __all__ = [
     "FAST_KINEMATICS",
     "MERGE_KINEMATICS",
@@ -349,8 +351,6 @@ class MergeKinematicObservation(FastKinematicObservation):
         )
 
     def context_row(self) -> np.ndarray:
-        from dsmop_torchrl.envs.merge_ramp import ACCEL_LANE, RAMP_EDGES
-
         env, ego = self.env, self.observer_vehicle
         row = np.zeros(len(self.features))
         x_end = float(env.road.network.get_lane(ACCEL_LANE).end[0])

@@ -39,7 +39,7 @@ import math
 
 import numpy as np
 
-from dsmop_torchrl.envs.merge_ramp import ACCEL_LANE, MAIN_ROAD_EDGES, RAMP_EDGES
+from dsmop_torchrl.envs.geometry import ACCEL_LANE, MAIN_ROAD_EDGES, RAMP_EDGES
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 

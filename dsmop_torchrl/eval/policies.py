@@ -22,13 +22,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from dsmop_torchrl.envs.geometry import ACCEL_LANE_START_X, ACCEL_LANE_Y, LANE_WIDTH
+
 # DiscreteMetaAction indices of highway-env.
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
-
-#: x [m] past which the ego is on the acceleration lane ("b", "c", 2) of MergeRampEnv.
-ACCEL_LANE_START_X = 230.0
-#: y [m] of the acceleration lane centre is 8; the main-road lanes are at 0 and 4.
-ACCEL_LANE_MIN_Y = 6.0
 
 
 class ConstantPolicy:
@@ -74,7 +71,9 @@ class ScriptedMergePolicy:
                     "ScriptedMergePolicy needs un-normalized observations: set "
                     "env config observation={'type': 'FastKinematics', 'normalize': False}"
                 )
-            return LANE_LEFT if x > ACCEL_LANE_START_X and y > ACCEL_LANE_MIN_Y else IDLE
+            # on the acceleration lane: past its start, and nearer its centre than the main road's
+            on_accel_lane = x > ACCEL_LANE_START_X and y > ACCEL_LANE_Y - LANE_WIDTH / 2
+            return LANE_LEFT if on_accel_lane else IDLE
 
         return policy
 
@@ -136,8 +135,6 @@ def make_linear_actor(
 
 
 __all__ = [
-    "ACCEL_LANE_MIN_Y",
-    "ACCEL_LANE_START_X",
     "ConstantPolicy",
     "FASTER",
     "IDLE",
