@@ -1,9 +1,10 @@
-"""dsmop_torchrl.eval.step_effect: coupled sampling, paired differences, the branches' steps from one
-state, and recipes/step_effect.py on a tiny training checkpoint."""
+"""The step-effect study (recipes/studies/step_effect.py): coupled sampling, paired differences, the
+branches' steps from one state, and its command line on a tiny training checkpoint."""
 import copy
 import importlib.util
 import json
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -11,14 +12,26 @@ import torch
 from test_agent import build_agent, fixed_batch, small_config
 from recipe_helpers import ROOT, run_recipe
 
-from dsmop_torchrl.eval.step_effect import (
-    SampledActorPolicy, coupled_uniform, inverse_cdf_action, paired_difference, summarize_effects, take_steps,
-)
+from dsmop_torchrl.checkpoint import coupled_uniform, inverse_cdf_action
 from dsmop_torchrl.modules import make_actor
 from dsmop_torchrl.train.checkpoint import (
     KEYS_ADDED_LATER, check_settings_outside_state, parse_settings, state_differences, with_keys_added_later,
     with_settings,
 )
+
+
+def _load_study():
+    """recipes/studies/step_effect.py as the module ``step_effect`` (studies are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location("step_effect", ROOT / "recipes" / "studies" / "step_effect.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["step_effect"] = module  # its policy factories pickle by module name
+    spec.loader.exec_module(module)
+    return module
+
+
+study = _load_study()
+SampledActorPolicy, paired_difference = study.SampledActorPolicy, study.paired_difference
+summarize_effects, take_steps = study.summarize_effects, study.take_steps
 
 
 def test_coupled_uniform_is_a_deterministic_uniform_of_the_observation():
@@ -230,7 +243,7 @@ def test_fork_run_continues_under_other_settings(tiny_run, tmp_path):
 
 def test_step_effect_recipe_on_a_tiny_checkpoint(tiny_run, tmp_path):
     run_dir = tiny_run
-    recipe = _load("step_effect")
+    recipe = study
     out = tmp_path / "effect.json"
     assert recipe.main([str(run_dir), "--batches", "1", "--episodes", "3", "--frames", "64",
                         "--set", "updater.rectify_max_kl=0.002", "--out", str(out)]) == 0
