@@ -3,6 +3,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+# the linter first (pyproject.toml's [tool.ruff]): seconds, before minutes of tests
+.venv/bin/ruff check .
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 # -n: pytest-xdist, one worker per logical CPU (DSMOP_TEST_WORKERS overrides; 0 runs in this process);
 # loadgroup keeps the Ray tests on one worker (tests/conftest.py)

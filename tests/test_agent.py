@@ -168,6 +168,7 @@ def test_cost_lmbda_gives_the_cost_head_its_own_gae_lambda():
     assert not torch.allclose(batches[0][..., 3], batches[1][..., 3])
 
 
+@pytest.mark.slow
 def test_agent_in_a_custom_loop_matches_the_recipe_epoch(tmp_path):
     """The library agent driven by hand (seeded collector, one batch, update) logs exactly what
     recipes/merge_dsmop.py logged for that epoch, and leaves the same weights in the checkpoint."""

@@ -118,6 +118,7 @@ def train(algo, epochs=40, seed=0):
     return history
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo, constrained", [
     ("ppo_lag", True), ("sac_lag", True), ("crpo", True), ("ppo", False), ("sac", False), ("npg", False),
 ])
@@ -135,6 +136,7 @@ def test_constrained_methods_end_under_the_limit_unconstrained_ones_do_not(algo,
         assert h["constraint/j_cost_0"] >= 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ppo_lag", "sac_lag"])
 def test_multiplier_rises_while_violated_and_falls_once_satisfied(algo):
     history = train(algo)
@@ -325,6 +327,7 @@ def run(args, timeout=300, check=True):
 CONTINUOUS = "+env.config.action={type: ContinuousAction}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo, continuous", [(algo, False) for algo in ALGO_METRICS] + [("sac_lag", True)])
 def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path, algo, continuous):
     from dsmop_torchrl.checkpoint import env_id_from_checkpoint
@@ -357,6 +360,7 @@ def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path
         assert json.loads((out / "results.json").read_text())["levels"]["high"]["n_episodes"] == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ppo_lag", "sac_lag"])
 def test_success_end_absorbing_trains_and_logs_the_utility_itself(tmp_path, algo):
     run([*tiny(algo), "epochs=1", f"output_dir={tmp_path / 'terminal'}"])
@@ -368,6 +372,7 @@ def test_success_end_absorbing_trains_and_logs_the_utility_itself(tmp_path, algo
         assert a[key] == b[key], key
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ppo_lag", "sac_lag", "ncr_sac"])
 def test_resume_reproduces_uninterrupted_run(tmp_path, algo):
     full, split = tmp_path / "full", tmp_path / "split"
@@ -379,6 +384,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, algo):
     assert_same_metrics(metrics(full), metrics(split))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo, args, message", [
     ("dsmop", [], "algo=dsmop is DSMOP-Drive: run it with recipes/merge_dsmop.py"),
     ("sac", ["+sac.bogus=1"], "unknown config key 'sac.bogus'"),

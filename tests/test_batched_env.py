@@ -102,6 +102,7 @@ def _load_recipe(name):
     return module
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("recipe,algo", [("merge_dsmop", "dsmop"), ("merge_baselines", "sac_lag")])
 def test_training_on_one_slot_is_training_on_the_gym_path(recipe, algo, tmp_path, monkeypatch):
     """``collector.envs_per_worker=1`` trains on the same data as the GymEnv path:
@@ -356,6 +357,7 @@ def test_bad_simulator_settings_name_the_key_before_training(override, message):
         _load_recipe("merge_dsmop").validate(OmegaConf.create(cfg))
 
 
+@pytest.mark.slow
 def test_training_with_the_batched_simulator_is_training_with_the_serial_one(tmp_path):
     """The batched simulator is exact, so a run is the same run with either: every logged metric of 2
     epochs of 2 episode slots is equal, and each run logs its simulator."""

@@ -99,6 +99,7 @@ def test_one_episode_equals_stock(env_id, level):
     assert ends >= 1  # whole episodes, resets included
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", [ENV_ID_V1, ENV_ID_V0])
 @pytest.mark.parametrize("level", sorted(DENSITY_LEVELS))
 def test_each_episode_of_a_batch_equals_its_stock_env(env_id, level):

@@ -253,6 +253,7 @@ def test_a_section_set_to_a_value_is_refused_naming_its_keys():
         validate("merge_dsmop", ["updater=x"])
 
 
+@pytest.mark.slow
 def test_the_recipe_exits_2_with_the_suggestion(tmp_path):
     import subprocess
     import sys

@@ -59,6 +59,7 @@ def test_bad_spec_names_the_key(change, message):
         check_spec({**SPEC, **change})
 
 
+@pytest.mark.slow
 def test_every_trial_config_is_checked_before_anything_runs(tmp_path):
     spec = check_spec({**SPEC, "overrides": ["critic.lr=-1"]})
     with pytest.raises(GridError, match=r"trial DSMOP-Drive/seed0: critic.lr must be a finite number > 0"):

@@ -17,6 +17,7 @@ def _modules_after_import(name: str) -> set[str]:
     return set(out.split())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SUBPACKAGES)
 def test_subpackage_imports_alone(name):
     assert name in _modules_after_import(name)

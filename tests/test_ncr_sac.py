@@ -162,6 +162,7 @@ class CostlyObjectivesEnv(CostlyChoiceEnv):
         return out
 
 
+@pytest.mark.slow
 def test_ncr_sac_ends_under_the_cost_limit_without_giving_up_the_objectives():
     agent = make_agent(limit=LIMIT)
     collector = Collector(CostlyObjectivesEnv(), agent.actor, frames_per_batch=N_ENVS * HORIZON, total_frames=-1,

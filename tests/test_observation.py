@@ -165,6 +165,7 @@ def _rollout(env_id, env_config, seeds, steps, configs_per_step):
     return stats
 
 
+@pytest.mark.slow
 def test_merge_v0_matches_stock():
     stats = _rollout(
         "merge-v0",
@@ -182,6 +183,7 @@ def test_merge_v0_matches_stock():
     assert stats["intentions"] > 0, "observe_intentions never produced cos_d/sin_d"
 
 
+@pytest.mark.slow
 def test_highway_v0_dense_matches_stock():
     stats = _rollout(
         "highway-v0",

@@ -63,6 +63,7 @@ def ray_run(tmp_path_factory, ray_tmpdir):
     return out
 
 
+@pytest.mark.slow
 @needs_ray
 def test_ray_run_trains_and_leaves_no_ray_process(ray_run, ray_tmpdir):
     rows = metrics(ray_run)
@@ -76,6 +77,7 @@ def test_ray_run_trains_and_leaves_no_ray_process(ray_run, ray_tmpdir):
         assert not ray_processes(ray_tmpdir)
 
 
+@pytest.mark.slow
 @needs_ray
 def test_ray_runs_are_reproducible_and_collect_what_local_collects(ray_run, ray_tmpdir, tmp_path):
     """The per-epoch seeds reach the remote collectors' envs and RNGs: a second Ray run, and a run

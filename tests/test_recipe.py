@@ -21,6 +21,7 @@ def run(args, timeout=300, check=True):
     return run_recipe(RECIPE, args, timeout=timeout, check=check)
 
 
+@pytest.mark.slow
 def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
     out = tmp_path / "run"
     run([*TINY, f"output_dir={out}", "logger.backend=csv", "logger.video=true",
@@ -68,6 +69,7 @@ def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
     assert "|" in (out / "results.md").read_text()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["dsmop_no_jepa", "dsmop_no_dsrmopo"])
 def test_ablations_and_normalized_heads_run(tmp_path, algo):
     out = tmp_path / "run"
@@ -88,6 +90,7 @@ ISSUE_11_OPTIONS = ["constraint.window=3", "constraint.z=0.5", "updater.entropy_
 CRITIC_REUSE = ["updater.reuse_batches=1", "critic.reuse_batches=3"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("options", [[], ISSUE_11_OPTIONS, ["collector.frames_per_epoch=512"], ["updater.reuse_batches=1"],
                                      CRITIC_REUSE],
                          ids=["defaults", "window_entropy_absorbing", "auto_two_episode_slots", "one_batch", "critic_reuse"])
@@ -126,6 +129,7 @@ def wait_for_first_epoch(out, timeout: float, poll: float) -> None:
         time.sleep(poll)
 
 
+@pytest.mark.slow
 def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
     out = tmp_path / "run"
     proc = start_recipe([*TINY, "epochs=500", f"output_dir={out}"])
@@ -143,6 +147,7 @@ def test_sigterm_writes_checkpoint_and_resume_continues(tmp_path):
     assert (f"note: resuming at epoch {done}, between the epochs that restart the episodes" in proc.stderr) == bool(done % 10)
 
 
+@pytest.mark.slow
 def test_sigterm_to_the_process_group_checkpoints_without_waiting_for_the_workers(tmp_path):
     """A stop that signals the whole process group (Ctrl-C in a shell, Slurm, Kubernetes) kills the
     collector's workers with the main process. Signalled in its update (a long one: K_v = 150), the
@@ -171,6 +176,7 @@ def test_sigterm_to_the_process_group_checkpoints_without_waiting_for_the_worker
     assert torch.load(out / "checkpoint.pt", weights_only=False)["epoch"] == done - 1
 
 
+@pytest.mark.slow
 def test_resume_re_exports_a_stale_actor(tmp_path):
     """A kill between the checkpoint's write and actor.pt's leaves the previous epoch's actor beside the
     new checkpoint: resume re-exports it from the checkpoint (and leaves a current one alone)."""
@@ -195,6 +201,7 @@ def test_resume_re_exports_a_stale_actor(tmp_path):
     assert "re-exported" not in proc.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, message", [
     (["+bogus=1"], "unknown config key 'bogus'"),
     (["+critic.bogus=1"], "unknown config key 'critic.bogus'"),
@@ -217,6 +224,7 @@ def test_invalid_config_fails_before_training(tmp_path, args, message):
     assert not (tmp_path / "run" / "metrics.jsonl").exists()
 
 
+@pytest.mark.slow
 def test_incompatible_checkpoint_is_refused(tmp_path):
     out = tmp_path / "run"
     run([*TINY, "epochs=1", f"output_dir={out}"])
@@ -267,6 +275,7 @@ def default_config():
     return recipe_config("merge_dsmop")
 
 
+@pytest.mark.slow
 def test_absorbing_head_rewards_in_the_recipe(tmp_path):
     """critic.head_rewards=absorbing: normalized objectives plus the absorbing end, over the env's horizon."""
     from tensordict import TensorDict

@@ -39,6 +39,7 @@ def _files(root):
     return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("recipe", [DSMOP, BASELINES], ids=["merge_dsmop", "merge_baselines"])
 def test_existing_run_resume_and_overwrite(tmp_path, recipe):
     """In a scratch working directory: the default output_dir, refusals, resume=, overwrite=true."""
@@ -74,6 +75,7 @@ def test_existing_run_resume_and_overwrite(tmp_path, recipe):
     assert [r["epoch"] for r in rows] == [0] and rows[0]["seed"] == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("recipe", [DSMOP, BASELINES], ids=["merge_dsmop", "merge_baselines"])
 def test_resume_with_a_changed_cost_limit_is_refused(tmp_path, recipe):
     """The config wins or the run refuses: a resumed run would keep the checkpoint's learned state
@@ -112,6 +114,7 @@ def test_resolve_output_dir_rules(tmp_path):
         resolve_output_dir({**c, "output_dir": str(tmp_path / "x")}, True)
 
 
+@pytest.mark.slow
 def test_a_default_run_leaves_git_status_clean():
     """`bash scripts/train.sh` at a tiny budget (default output_dir, every writer on: csv logger,
     video, final evaluation) from the repository root writes only to ignored paths."""

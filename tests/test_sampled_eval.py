@@ -75,6 +75,7 @@ def test_sampled_policy_refuses_a_continuous_actor(tmp_path):
     assert CheckpointPolicy(path)().sampled is False  # the deterministic one still loads
 
 
+@pytest.mark.slow
 def test_sampled_evaluation_is_reproducible_batched_and_marked(tmp_path):
     actor, kwargs = _wide_actor()
     path = _save(tmp_path / "a.pt", actor, kwargs, env={"id": "dsmop/MergeRamp-v1"})

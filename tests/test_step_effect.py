@@ -216,6 +216,7 @@ def _load(name):
     return module
 
 
+@pytest.mark.slow
 def test_fork_run_continues_under_other_settings(tiny_run, tmp_path):
     fork = _load("fork_run")
     target = tmp_path / "fork"
@@ -241,6 +242,7 @@ def test_fork_run_continues_under_other_settings(tiny_run, tmp_path):
     assert not (tmp_path / "cost_lmbda").exists()
 
 
+@pytest.mark.slow
 def test_step_effect_recipe_on_a_tiny_checkpoint(tiny_run, tmp_path):
     run_dir = tiny_run
     recipe = study

@@ -72,6 +72,7 @@ def test_unknown_density_level():
         make_merge_env("extreme")
 
 
+@pytest.mark.slow
 def test_parallel_env_and_collectors_under_spawn():
     from torchrl.collectors import Collector, MultiSyncCollector
 

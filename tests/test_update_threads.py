@@ -37,6 +37,7 @@ def test_a_resume_may_change_the_threads():
     check_resume_compatible({"collector": saved["collector"]}, saved)  # a checkpoint from before the key
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_the_update_runs_with_the_threads_set_and_the_run_restores_them(tmp_path, monkeypatch, workers):
     """With 2 workers TorchRL's MultiSyncCollector lowers this process to max(1, threads - workers)
