@@ -16,7 +16,7 @@ import torch
 
 from dsmop_torchrl.envs import env_id_of_config, register_envs
 from dsmop_torchrl.envs.batched_sim import check_supported
-from dsmop_torchrl.envs.factory import resolve_density
+from dsmop_torchrl.envs.registry import resolve_density
 from dsmop_torchrl.envs.merge_ramp import MergeRampEnv, _check_config
 from dsmop_torchrl.train.spec.schema import ConfigError, DSMOPRun, ranges
 
