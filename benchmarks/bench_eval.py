@@ -36,8 +36,9 @@ def main() -> None:
 
     import torch
 
-    from dsmop_torchrl.eval import CheckpointPolicy, env_config_from_checkpoint, env_id_from_checkpoint, evaluate
-    from dsmop_torchrl.eval.protocol import load_checkpoint
+    from dsmop_torchrl.checkpoint import env_config_from_checkpoint, env_id_from_checkpoint, load_checkpoint
+    from dsmop_torchrl.eval import evaluate
+    from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy
 
     torch.set_num_threads(1)
     path = args.run / "actor.pt" if args.run.is_dir() else args.run

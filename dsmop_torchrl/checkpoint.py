@@ -1,59 +1,49 @@
-"""The checkpoint format: training checkpoints, actor-only exports, checksums, and the loaders.
+"""The checkpoint format: training checkpoints, actor-only exports, their checksums and their loader.
 
-Two kinds of file, both a ``torch.save`` of a dict of plain data (str, int, float, bool, None,
-lists, tuples, dicts and tensors: no TensorSpec, numpy array or other Python object), so both load
-with ``torch.load(weights_only=True)``:
+Two kinds of file, both a ``torch.save`` of a dict of plain data (str, int, float, bool, None, lists,
+tuples, dicts and tensors: no TensorSpec, numpy array or other Python object), so both load with
+``torch.load(weights_only=True)``, which is how :func:`load_checkpoint` reads every file.
 
-Training checkpoint (``checkpoint.pt``, written by the recipes every ``checkpoint.every`` epochs)::
+Training checkpoint (``checkpoint.pt``, written every ``checkpoint.every`` epochs)::
 
     {
-        "format": "dsmop-torchrl/2",
+        "format": "dsmop-torchrl/3",
         "algo": str,                 # e.g. "dsmop", "ppo_lag"
-        "config": dict,              # the full resolved recipe config (config["env"]: {"density",
-                                     # "config", "id"}; config["reward"]: the MultiObjectiveReward kwargs)
+        "config": dict,              # the run spec: the run's composed, resolved config
+        "env": dict,                 # the env spec (below): what evaluation builds the env from
         "actor": actor.state_dict(),
         "actor_builder": "module.path:function",   # e.g. "dsmop_torchrl.modules:make_actor"
         "actor_kwargs": dict,        # plain data: actor = builder(**actor_kwargs)
         "epoch": int, "frames": int,
         "rng": {"torch": ByteTensor, "numpy": (str, [int], int, int, float), "python": tuple},
         "logger_run_id": str | None,
-        "state": {name: state_dict},  # the recipe's learned state (critics, optimizers, multipliers, buffer)
+        "state": {name: state_dict},  # the run's learned state (critics, optimizers, multipliers, buffer)
         "sha256": str,               # payload_sha256 of every other entry
     }
 
 Actor-only export (``actor.pt``: kilobytes; what ships in ``reference/``)::
 
     {
-        "format": "dsmop-torchrl/actor-1",
-        "algo": str, "epoch": int, "frames": int, "config": dict,   # as in the training checkpoint
-        "actor": ..., "actor_builder": ..., "actor_kwargs": ...,   # as in the training checkpoint
-        "discrete": bool, "obs_key": str,
-        "env_id": str,               # the gymnasium id the actor was trained on
-        "env_config": dict,          # the evaluation env config (env_config_from_checkpoint)
+        "format": "dsmop-torchrl/actor-2",
+        "algo", "epoch", "frames", "config", "env",              # as in the training checkpoint
+        "actor", "actor_builder", "actor_kwargs",                # as in the training checkpoint
         "source_sha256": str | None, # the training checkpoint it was exported from
         "sha256": str,
     }
 
+Env spec (``"env"``, :func:`env_spec`): ``{"id": str, "config": dict, "discrete": bool, "obs_key":
+str}``: the gymnasium id, the env config the env is made with (``gym.make(id, config=...)``; the
+evaluation replaces its ``density_range`` by each level's), whether the actions are discrete meta-actions
+(the actor's one-hot output becomes an index) or a continuous vector, and the observation key the
+actor reads.  Evaluation reads this and nothing of the run spec.
+
 Checksums.  ``sha256`` is :func:`payload_sha256` of the dict without its ``sha256`` entry: a SHA-256
 over a canonical, type-tagged encoding of the data (dict keys in order, tensors as dtype, shape and
 raw bytes), so it does not depend on how torch laid the file out.  :func:`load_checkpoint` refuses a
-file whose checksum does not match (a damaged or bit-flipped file) or that lacks one.
+file whose checksum does not match (a damaged or bit-flipped file) or that lacks one, and a file of
+another format than :data:`CHECKPOINT_FORMAT` / :data:`ACTOR_FORMAT`, naming both.
 
-Files of the earlier format ``dsmop-torchrl/1`` (no checksum; a TensorSpec in ``actor_kwargs`` and a
-numpy RNG state, so only a full unpickle reads them) still load with ``trusted=True``, unverified;
-``python recipes/export_actor.py`` turns one into a checksummed actor export.  Checkpoints written
-before ``env.id`` existed were trained on ``dsmop/MergeRamp-v0`` (:data:`LEGACY_ENV_ID`).
-
-The actor is a TensorDict module (TorchRL ``ProbabilisticActor``) reading ``obs_key`` -- the raw
-env observation, as the gymnasium env returns it (as float32) -- and writing ``"action"``
-(one-hot for ``DiscreteMetaAction``, converted to the integer index with argmax; a real vector for
-``ContinuousAction``, passed as a float32 numpy array).  :class:`ActorPolicy` runs it under
-``set_exploration_type(ExplorationType.DETERMINISTIC)`` and ``torch.no_grad()``; with
-``sampled=True`` (discrete actors only) it draws the action from the actor's probabilities instead,
-by :func:`inverse_cdf_action` at :func:`coupled_uniform` of the observation, so the draw is a
-function of the observation and a salt: the same episodes whatever the worker, the batching or the
-run.
-
+The policy wrappers that run an actor (``CheckpointPolicy``) are :mod:`dsmop_torchrl.eval.checkpoint_policy`'s.
 torch is imported only when a checkpoint is read or written.
 """
 from __future__ import annotations
@@ -63,6 +53,7 @@ import importlib
 import os
 import pickle
 import random
+import re
 import struct
 import zipfile
 from collections.abc import Callable, Mapping
@@ -71,20 +62,17 @@ from typing import Any
 
 import numpy as np
 
-CHECKPOINT_FORMAT = "dsmop-torchrl/2"
-ACTOR_FORMAT = "dsmop-torchrl/actor-1"
-LEGACY_FORMAT = "dsmop-torchrl/1"
-FORMATS = (CHECKPOINT_FORMAT, ACTOR_FORMAT, LEGACY_FORMAT)
-REQUIRED_CHECKPOINT_KEYS = ("format", "algo", "config", "actor", "actor_builder", "actor_kwargs")
-#: the gymnasium id of every checkpoint whose config has no ``env.id`` (they predate it)
-LEGACY_ENV_ID = "dsmop/MergeRamp-v0"
-#: ``config["reward"]`` keys that are also MergeRampEnv config keys (the env's own utility / cost)
-REWARD_ENV_KEYS = ("w_steer", "lambda_c", "xi", "v_max", "flow_scale")
+CHECKPOINT_FORMAT = "dsmop-torchrl/3"
+ACTOR_FORMAT = "dsmop-torchrl/actor-2"
+FORMATS = (CHECKPOINT_FORMAT, ACTOR_FORMAT)
+REQUIRED_KEYS = ("format", "algo", "config", "env", "actor", "actor_builder", "actor_kwargs", "sha256")
 CHECKPOINT_NAME, ACTOR_NAME = "checkpoint.pt", "actor.pt"
+#: the command that turns an actor export of an older format into one of :data:`ACTOR_FORMAT`
+REEXPORT_COMMAND = "python recipes/studies/reexport_actors.py"
 
 
 class CheckpointError(ValueError):
-    """A file that is not a valid checkpoint of this package (unreadable, damaged, incomplete)."""
+    """A file that is not a valid checkpoint of this package (unreadable, damaged, incomplete, another format)."""
 
 
 # ---------------------------------------------------------------------------------------- checksums
@@ -110,9 +98,6 @@ def _update(h, obj: Any, where: str) -> None:
         t = obj.detach().cpu().contiguous()
         tag(b"T", f"{t.dtype}{tuple(t.shape)}".encode())
         tag(b"D", t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    elif isinstance(obj, np.ndarray):  # only in dsmop-torchrl/1 files
-        tag(b"A", f"{obj.dtype.str}{obj.shape}".encode())
-        tag(b"D", np.ascontiguousarray(obj).tobytes())
     elif isinstance(obj, Mapping):
         tag(b"{", str(len(obj)).encode())
         for key, value in obj.items():
@@ -179,6 +164,32 @@ def plain_actor_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def env_spec(env_id: str, config: Mapping[str, Any], *, discrete: bool, obs_key: str = "observation") -> dict:
+    """The env spec a checkpoint stores (module docstring), checked (:func:`check_env_spec`)."""
+    return check_env_spec({"id": env_id, "config": dict(config), "discrete": discrete, "obs_key": obs_key})
+
+
+def check_env_spec(spec: Any, where: str = "env spec") -> dict:
+    """``spec`` as a dict if it is an env spec (module docstring); ValueError naming the entry otherwise."""
+    from dsmop_torchrl.envs import check_env_id
+
+    if not isinstance(spec, Mapping):
+        raise ValueError(f"{where} must be a dict {{id, config, discrete, obs_key}}, got {type(spec).__name__}")
+    missing = [k for k in ("id", "config", "discrete", "obs_key") if k not in spec]
+    if missing:
+        raise ValueError(f"{where} lacks {missing}")
+    if not isinstance(spec["id"], str):
+        raise ValueError(f"{where}.id must be a gymnasium id string, got {spec['id']!r}")
+    check_env_id(spec["id"])
+    if not isinstance(spec["config"], Mapping):
+        raise ValueError(f"{where}.config must be a dict, got {type(spec['config']).__name__}")
+    if not isinstance(spec["discrete"], bool):
+        raise ValueError(f"{where}.discrete must be a bool, got {spec['discrete']!r}")
+    if not isinstance(spec["obs_key"], str) or not spec["obs_key"]:
+        raise ValueError(f"{where}.obs_key must be a non-empty string, got {spec['obs_key']!r}")
+    return {"id": spec["id"], "config": dict(spec["config"]), "discrete": spec["discrete"], "obs_key": spec["obs_key"]}
+
+
 # ----------------------------------------------------------------------------------------- writing
 def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any], fmt: str = CHECKPOINT_FORMAT) -> Path:
     """Write ``{"format": fmt, **state, "sha256": ...}`` to ``path`` atomically (a kill mid-write
@@ -192,7 +203,7 @@ def _save(path: Path, state: Mapping[str, Any], fmt: str) -> dict[str, Any]:
     """Write atomically; returns the payload written (with its ``sha256``)."""
     import torch
 
-    if fmt not in (CHECKPOINT_FORMAT, ACTOR_FORMAT):
+    if fmt not in FORMATS:
         raise ValueError(f"fmt must be {CHECKPOINT_FORMAT!r} or {ACTOR_FORMAT!r}, got {fmt!r}")
     payload = {"format": fmt, **{k: v for k, v in state.items() if k not in ("format", "sha256")}}
     payload["sha256"] = payload_sha256(payload)
@@ -202,15 +213,17 @@ def _save(path: Path, state: Mapping[str, Any], fmt: str) -> dict[str, Any]:
     return payload
 
 
-def save_run_checkpoint(path: str | os.PathLike, c: Mapping[str, Any], epoch: int, frames: int, actor,
-                        actor_builder: str, actor_kwargs: Mapping[str, Any], stateful: Mapping[str, Any],
-                        logger_run_id: str | None = None, actor_path: str | os.PathLike | None = None) -> Path:
-    """A recipe's training checkpoint: the actor, the recipe's ``stateful`` objects' state dicts and
-    the RNGs; with ``actor_path``, also its actor-only export there.  Returns ``path``."""
+def save_run_checkpoint(path: str | os.PathLike, *, algo: str, config: Mapping[str, Any], env: Mapping[str, Any],
+                        epoch: int, frames: int, actor, actor_builder: str, actor_kwargs: Mapping[str, Any],
+                        stateful: Mapping[str, Any], logger_run_id: str | None = None,
+                        actor_path: str | os.PathLike | None = None) -> Path:
+    """A training checkpoint: the run spec ``config``, the env spec ``env`` (:func:`env_spec`), the
+    actor, the ``stateful`` objects' state dicts and the RNGs; with ``actor_path``, also its actor-only
+    export there.  Returns ``path``."""
     path = Path(path)
     payload = _save(path, {
-        "algo": c["algo"], "config": dict(c), "epoch": int(epoch), "frames": int(frames),
-        "actor": actor.state_dict(), "actor_builder": actor_builder,
+        "algo": str(algo), "config": dict(config), "env": check_env_spec(env), "epoch": int(epoch),
+        "frames": int(frames), "actor": actor.state_dict(), "actor_builder": actor_builder,
         "actor_kwargs": plain_actor_kwargs(actor_kwargs), "rng": rng_state(), "logger_run_id": logger_run_id,
         "state": {name: obj.state_dict() for name, obj in stateful.items()},
     }, CHECKPOINT_FORMAT)
@@ -220,27 +233,21 @@ def save_run_checkpoint(path: str | os.PathLike, c: Mapping[str, Any], epoch: in
 
 
 def actor_export(ckpt: Mapping[str, Any]) -> dict[str, Any]:
-    """The actor-only export (without ``format`` / ``sha256``) of a loaded checkpoint."""
-    env_id = env_id_from_checkpoint(ckpt)
-    config = dict(ckpt["config"])
-    if isinstance(config.get("env"), Mapping) and "id" not in config["env"]:
-        config["env"] = {**config["env"], "id": env_id}  # recorded: checkpoints without env.id trained on v0
+    """The actor-only export (without ``format`` / ``sha256``) of a loaded checkpoint or export."""
     return {
-        "algo": str(ckpt["algo"]), "epoch": ckpt.get("epoch"), "frames": ckpt.get("frames"), "config": config,
+        "algo": str(ckpt["algo"]), "epoch": ckpt.get("epoch"), "frames": ckpt.get("frames"),
+        "config": dict(ckpt["config"]), "env": check_env_spec(ckpt["env"]),
         "actor": dict(ckpt["actor"]), "actor_builder": ckpt["actor_builder"],
         "actor_kwargs": plain_actor_kwargs(ckpt["actor_kwargs"]),
-        "discrete": checkpoint_is_discrete(ckpt), "obs_key": str(ckpt.get("obs_key", "observation")),
-        "env_id": env_id, "env_config": env_config_from_checkpoint(ckpt),
         "source_sha256": ckpt.get("sha256") if ckpt.get("format") != ACTOR_FORMAT else ckpt.get("source_sha256"),
     }
 
 
-def export_actor(checkpoint: str | os.PathLike | Mapping[str, Any], out: str | os.PathLike, *,
-                 trusted: bool = True) -> Path:
+def export_actor(checkpoint: str | os.PathLike | Mapping[str, Any], out: str | os.PathLike) -> Path:
     """Write the actor-only export of ``checkpoint`` (a path, a run directory or a loaded dict) to
     ``out`` (a file, or a directory: ``<out>/actor.pt``); returns its path.  The export rebuilds
     before it is written, so a checkpoint whose actor does not load is refused here."""
-    ckpt = checkpoint if isinstance(checkpoint, Mapping) else load_checkpoint(checkpoint, trusted=trusted)
+    ckpt = checkpoint if isinstance(checkpoint, Mapping) else load_checkpoint(checkpoint)
     build_actor(ckpt)
     out = Path(out)
     if out.is_dir() or not out.suffix:
@@ -259,7 +266,7 @@ def refresh_actor_export(ckpt: Mapping[str, Any], path: str | os.PathLike) -> bo
     path = Path(path)
     try:
         current = load_checkpoint(path)
-        if current.get("format") == ACTOR_FORMAT and current.get("source_sha256") == ckpt.get("sha256"):
+        if current["format"] == ACTOR_FORMAT and current.get("source_sha256") == ckpt.get("sha256"):
             return False
     except (FileNotFoundError, ValueError):  # CheckpointError is a ValueError
         pass
@@ -290,16 +297,9 @@ def checkpoint_path(path: str | os.PathLike) -> Path:
     return path
 
 
-def load_checkpoint(path: str | os.PathLike, *, trusted: bool = True) -> dict:
-    """Load, verify and validate a checkpoint (module docstring): a training checkpoint, an actor
-    export, or a ``dsmop-torchrl/1`` file.
-
-    A directory means its ``checkpoint.pt`` (else its ``actor.pt``).  The load is weights-only
-    (plain data and tensors); only a ``dsmop-torchrl/1`` file, which holds other Python objects, is
-    then unpickled in full, and only when ``trusted`` (``recipes/evaluate.py`` without
-    ``--weights-only``).  Raises ``FileNotFoundError``, or :class:`CheckpointError` (a ``ValueError``)
-    naming the file for anything unreadable, damaged (checksum mismatch) or incomplete.
-    """
+def read_payload(path: str | os.PathLike) -> dict:
+    """The dict a checkpoint file holds, read weights-only (plain data and tensors), unchecked.
+    Raises ``FileNotFoundError``, or :class:`CheckpointError` naming the file for anything unreadable."""
     import torch
 
     path = checkpoint_path(path)
@@ -307,56 +307,71 @@ def load_checkpoint(path: str | os.PathLike, *, trusted: bool = True) -> dict:
         raise CheckpointError(f"{path}: not a torch checkpoint: torch.save writes a zip archive and this file is "
                               "none (a text file? a truncated or damaged copy?)")
     try:
-        try:
-            with torch.serialization.safe_globals(_safe_classes()):
-                ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:
-            if not trusted:
-                raise CheckpointError(
-                    f"{path}: the checkpoint holds Python objects a weights-only load refuses ({exc}); "
-                    "if you trust it, load it with trusted=True (recipes/evaluate.py without --weights-only), "
-                    "or export its actor as plain data with recipes/export_actor.py"
-                ) from exc
-            ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except CheckpointError:
-        raise
+        with torch.serialization.safe_globals(_safe_classes()):
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+        what = found.group(1) if found else str(exc).splitlines()[0]
+        raise CheckpointError(
+            f"{path}: the file holds a Python object a weights-only load refuses ({what}): not a checkpoint of a "
+            f"supported format ({CHECKPOINT_FORMAT!r} or {ACTOR_FORMAT!r}; the dsmop-torchrl/1 files of the "
+            "first releases held such objects)") from exc
     except Exception as exc:  # a damaged zip, a truncated file, a pickle of something else
         raise CheckpointError(f"{path}: not a readable torch checkpoint (damaged or not a checkpoint): "
                               f"{type(exc).__name__}: {exc}") from exc
-    return validate_checkpoint(ckpt, path)
+    if not isinstance(ckpt, Mapping):
+        raise CheckpointError(f"{path}: a checkpoint must be a dict, got {type(ckpt).__name__}")
+    return dict(ckpt)
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """Load, verify and validate a training checkpoint or an actor export (module docstring).
+
+    A directory means its ``checkpoint.pt`` (else its ``actor.pt``).  The load is weights-only.
+    Raises ``FileNotFoundError``, or :class:`CheckpointError` (a ``ValueError``) naming the file for
+    anything unreadable, damaged (checksum mismatch), incomplete or of another format.
+    """
+    path = checkpoint_path(path)
+    return validate_checkpoint(read_payload(path), path)
+
+
+def verify_checksum(ckpt: Mapping[str, Any], path: str | os.PathLike = "<checkpoint>") -> None:
+    """Refuse (:class:`CheckpointError`) a payload without a ``sha256`` or whose content does not match it."""
+    stored = ckpt.get("sha256")
+    if not isinstance(stored, str):
+        raise CheckpointError(f"{path}: a checkpoint must carry its 'sha256' checksum; this one has none")
+    try:
+        actual = payload_sha256(ckpt)
+    except TypeError as exc:
+        raise CheckpointError(f"{path}: {exc}") from None
+    if actual != stored:
+        raise CheckpointError(f"{path}: checksum mismatch (stored sha256 {stored[:16]}..., content "
+                              f"{actual[:16]}...): the file is damaged or was modified; refusing to load it")
 
 
 def validate_checkpoint(ckpt: Any, path: str | os.PathLike = "<checkpoint>") -> dict:
-    """The checks of :func:`load_checkpoint` on a loaded dict: format, checksum, required keys."""
+    """The checks of :func:`load_checkpoint` on a loaded dict: checksum, format, required keys, env spec."""
     if not isinstance(ckpt, Mapping):
         raise CheckpointError(f"{path}: a checkpoint must be a dict, got {type(ckpt).__name__}")
-    fmt = ckpt.get("format")
     if "sha256" in ckpt:  # first: a damaged entry (even the format) is reported as damage
-        stored = ckpt["sha256"]
-        try:
-            actual = payload_sha256(ckpt)
-        except TypeError as exc:
-            raise CheckpointError(f"{path}: {exc}") from None
-        if actual != stored:
-            raise CheckpointError(f"{path}: checksum mismatch (stored sha256 {str(stored)[:16]}..., content "
-                                  f"{actual[:16]}...): the file is damaged or was modified; refusing to load it")
+        verify_checksum(ckpt, path)
+    fmt = ckpt.get("format")
     if fmt not in FORMATS:
-        raise CheckpointError(f"{path}: checkpoint 'format' is {fmt!r}, expected one of {list(FORMATS)}")
-    if fmt != LEGACY_FORMAT and not isinstance(ckpt.get("sha256"), str):
-        raise CheckpointError(f"{path}: a {fmt} checkpoint must carry its 'sha256' checksum; this one has none")
-    missing = [k for k in REQUIRED_CHECKPOINT_KEYS if k not in ckpt]
+        raise CheckpointError(
+            f"{path}: checkpoint format {fmt!r} is not supported: this version reads {CHECKPOINT_FORMAT!r} (training "
+            f"checkpoints) and {ACTOR_FORMAT!r} (actor exports); an actor export of an older format converts with "
+            f"{REEXPORT_COMMAND} (a training checkpoint of an older format cannot be resumed)")
+    verify_checksum(ckpt, path)
+    missing = [k for k in REQUIRED_KEYS if k not in ckpt]
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks the key(s) {missing}")
-    if not isinstance(ckpt["config"], Mapping):
-        raise CheckpointError(f"{path}: checkpoint 'config' must be a dict, got {type(ckpt['config']).__name__}")
-    if not isinstance(ckpt["config"].get("env", {}), Mapping):
-        raise CheckpointError(f"{path}: checkpoint 'config.env' must be a dict")
-    if not isinstance(ckpt["actor_kwargs"], Mapping):
-        raise CheckpointError(f"{path}: checkpoint 'actor_kwargs' must be a dict")
-    if not isinstance(ckpt["actor"], Mapping):
-        raise CheckpointError(f"{path}: checkpoint 'actor' must be a state dict")
-    if fmt == ACTOR_FORMAT and not isinstance(ckpt.get("env_config"), Mapping):
-        raise CheckpointError(f"{path}: an actor export must hold its 'env_config' dict")
+    for key in ("config", "actor_kwargs", "actor"):
+        if not isinstance(ckpt[key], Mapping):
+            raise CheckpointError(f"{path}: checkpoint {key!r} must be a dict, got {type(ckpt[key]).__name__}")
+    try:
+        check_env_spec(ckpt["env"], "checkpoint 'env'")
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: {exc}") from None
     return dict(ckpt)
 
 
@@ -395,179 +410,26 @@ def build_actor(ckpt: Mapping[str, Any], path: str | os.PathLike = "<checkpoint>
     return actor
 
 
-def _config_of(ckpt_or_config: Mapping[str, Any]) -> Mapping[str, Any]:
-    config = ckpt_or_config.get("config", ckpt_or_config) if "format" in ckpt_or_config else ckpt_or_config
-    if not isinstance(config, Mapping):
-        raise ValueError(f"checkpoint 'config' must be a dict, got {type(config).__name__}")
-    return config
+def env_config_from_checkpoint(ckpt: Mapping[str, Any]) -> dict:
+    """The env config of a loaded checkpoint's env spec (a copy; evaluation replaces its ``density_range``)."""
+    return dict(check_env_spec(ckpt["env"], "checkpoint 'env'")["config"])
 
 
-def env_config_from_checkpoint(ckpt_or_config: Mapping[str, Any]) -> dict:
-    """The evaluation env config of a checkpoint (or of its ``config``).
-
-    An actor export's ``env_config``; else ``config["env"]["config"]`` (recipes' layout) or
-    ``config["env"]``, plus the ``REWARD_ENV_KEYS`` of ``config["reward"]`` that it does not set, so
-    that the evaluation's step utility is the one the run was trained and logged with.
-    ``density_range`` is kept here; ``evaluate`` replaces it."""
-    if ckpt_or_config.get("format") == ACTOR_FORMAT:
-        return dict(ckpt_or_config["env_config"])
-    config = _config_of(ckpt_or_config)
-    env = config.get("env", {})
-    if env is None:
-        env = {}
-    if not isinstance(env, Mapping):
-        raise ValueError(f"checkpoint 'config.env' must be a dict, got {type(env).__name__}")
-    if isinstance(env.get("config"), Mapping) or (env.get("config") is None and "config" in env):
-        env_config = dict(env.get("config") or {})
-    else:
-        env_config = {k: v for k, v in env.items() if k != "id"}
-    reward = config.get("reward") or {}
-    if not isinstance(reward, Mapping):
-        raise ValueError(f"checkpoint 'config.reward' must be a dict, got {type(reward).__name__}")
-    for key in REWARD_ENV_KEYS:
-        if key in reward and key not in env_config:
-            env_config[key] = reward[key]
-    return env_config
-
-
-def env_id_from_checkpoint(ckpt_or_config: Mapping[str, Any]) -> str:
-    """The gymnasium id the checkpoint was trained on: an actor export's ``env_id``, else
-    ``config["env"]["id"]`` (:func:`dsmop_torchrl.envs.env_id_of_config`: none recorded means
-    :data:`LEGACY_ENV_ID`, checkpoints from before ``env.id``); an unknown id is a ValueError."""
-    from dsmop_torchrl.envs import check_env_id, env_id_of_config
-
-    if ckpt_or_config.get("env_id") is not None:
-        env_id = ckpt_or_config["env_id"]
-        if not isinstance(env_id, str):
-            raise ValueError(f"checkpoint 'env_id' must be a string, got {env_id!r}")
-        return check_env_id(env_id)
-    config = _config_of(ckpt_or_config)
-    env = config.get("env") or {}
-    if isinstance(env, Mapping) and env.get("id") is not None and not isinstance(env["id"], str):
-        raise ValueError(f"checkpoint 'config.env.id' must be a string, got {env['id']!r}")
-    return env_id_of_config(config)
+def env_id_from_checkpoint(ckpt: Mapping[str, Any]) -> str:
+    """The gymnasium id of a loaded checkpoint's env spec."""
+    return check_env_spec(ckpt["env"], "checkpoint 'env'")["id"]
 
 
 def checkpoint_is_discrete(ckpt: Mapping[str, Any]) -> bool:
-    """``ckpt["discrete"]`` if given, else whether the env config's ``action.type`` is
-    DiscreteMetaAction (the env default when absent)."""
-    if "discrete" in ckpt:
-        return bool(ckpt["discrete"])
-    action = env_config_from_checkpoint(ckpt).get("action", {}) or {}
-    action_type = action.get("type", "DiscreteMetaAction")
-    if action_type not in ("DiscreteMetaAction", "ContinuousAction"):
-        raise ValueError(f"config.env.action.type must be DiscreteMetaAction or ContinuousAction, got {action_type!r}")
-    return action_type == "DiscreteMetaAction"
-
-
-# ------------------------------------------------------------------------------------------ policy
-def coupled_uniform(obs: np.ndarray, salt: bytes = b"") -> float:
-    """A uniform in [0, 1) that is a function of the observation's bytes (and ``salt``).
-
-    Two policies that see the same observation get the same number, so their inverse-CDF samples
-    coincide unless their probabilities straddle it; different observations (positions are
-    continuous, so an episode never repeats one) get independent-looking numbers.
-    """
-    digest = hashlib.blake2b(np.ascontiguousarray(obs, dtype=np.float32).tobytes(), digest_size=8,
-                             key=bytes(salt)[:64]).digest()
-    return int.from_bytes(digest, "little") / 2.0**64
-
-
-def inverse_cdf_action(probs: np.ndarray, u: float) -> int:
-    """The action ``a`` with ``P(A < a) <= u < P(A <= a)`` (the last action for rounding at u ~ 1)."""
-    cdf = np.cumsum(np.asarray(probs, dtype=np.float64))
-    return int(min(np.searchsorted(cdf, u * cdf[-1], side="right"), len(cdf) - 1))
-
-
-def _check_categorical(actor) -> None:
-    """Refuses an actor whose distribution is not categorical (a sampled policy needs its probabilities)."""
-    from torch.distributions import Categorical, OneHotCategorical
-
-    dist_class = getattr(getattr(actor, "module", [None])[-1], "distribution_class", None)
-    if not (isinstance(dist_class, type) and issubclass(dist_class, (Categorical, OneHotCategorical))):
-        raise ValueError(f"a sampled policy needs a discrete (categorical) actor, got distribution_class={dist_class!r}")
-
-
-class ActorPolicy:
-    """``policy(obs) -> action`` around a TensorDict actor, without gradients.
-
-    ``sampled=False`` (default): the deterministic action (the mode; the evaluation protocol's).
-    ``sampled=True``: a draw from the actor's categorical probabilities, at the uniform
-    :func:`coupled_uniform` ``(obs, salt)`` -- the policy that training collects with, reproducible
-    per observation. Needs a ``Categorical`` / ``OneHotCategorical`` actor (a ValueError otherwise).
-    """
-
-    def __init__(self, actor, discrete: bool, obs_key: str = "observation", *, sampled: bool = False,
-                 salt: bytes = b"") -> None:
-        self.actor, self.discrete, self.obs_key = actor, bool(discrete), obs_key
-        self.sampled, self.salt = bool(sampled), bytes(salt)
-        if self.sampled:
-            _check_categorical(actor)
-
-    def __call__(self, obs: np.ndarray):
-        import torch
-        from tensordict import TensorDict
-        from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-        td = TensorDict({self.obs_key: torch.as_tensor(np.asarray(obs), dtype=torch.float32)}, batch_size=[])
-        if self.sampled:
-            with torch.no_grad():
-                probs = self.actor.get_dist(td).probs.reshape(-1).double().numpy()
-            return inverse_cdf_action(probs, coupled_uniform(obs, self.salt))
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            action = self.actor(td).get("action")
-        if self.discrete:
-            flat = action.reshape(-1)
-            if flat.numel() == 1 and not flat.dtype.is_floating_point and flat.dtype != torch.bool:
-                return int(flat.item())  # already an index (Categorical)
-            return int(torch.argmax(flat.to(torch.float32)).item())
-        return action.detach().cpu().numpy().astype(np.float32)
-
-
-class CheckpointPolicy:
-    """Picklable policy factory: ``CheckpointPolicy(path)()`` loads the checkpoint and returns the
-    deterministic :class:`ActorPolicy` (``sampled=True``: the sampled one, at ``salt``).
-    ``discrete`` overrides :func:`checkpoint_is_discrete`. ``deterministic`` says which it is
-    (:func:`dsmop_torchrl.eval.evaluate` records it in the protocol)."""
-
-    def __init__(self, path: str | os.PathLike, *, trusted: bool = True, discrete: bool | None = None,
-                 sampled: bool = False, salt: bytes = b"") -> None:
-        self.path = str(path)
-        self.trusted = bool(trusted)
-        self.discrete = discrete
-        self.sampled, self.salt = bool(sampled), bytes(salt)
-
-    @property
-    def deterministic(self) -> bool:
-        return not self.sampled
-
-    def __call__(self) -> ActorPolicy:
-        ckpt = load_checkpoint(self.path, trusted=self.trusted)
-        actor = build_actor(ckpt, self.path)
-        discrete = checkpoint_is_discrete(ckpt) if self.discrete is None else bool(self.discrete)
-        if self.sampled and not discrete:
-            raise ValueError(f"{self.path}: sampled=True needs a DiscreteMetaAction actor; this one is continuous")
-        return ActorPolicy(actor, discrete, str(ckpt.get("obs_key", "observation")), sampled=self.sampled,
-                           salt=self.salt)
-
-    def __repr__(self) -> str:
-        if self.sampled:
-            return f"CheckpointPolicy({self.path!r}, sampled=True, salt={self.salt!r})"
-        return f"CheckpointPolicy({self.path!r})"
-
-
-def policy_from_checkpoint(path: str | os.PathLike, *, trusted: bool = True) -> CheckpointPolicy:
-    """The picklable policy factory of a checkpoint (checks the file exists now; a directory means
-    its ``checkpoint.pt``, else its ``actor.pt``)."""
-    return CheckpointPolicy(checkpoint_path(path), trusted=trusted)
+    """Whether a loaded checkpoint's actor picks discrete meta-actions (its env spec's ``discrete``)."""
+    return check_env_spec(ckpt["env"], "checkpoint 'env'")["discrete"]
 
 
 __all__ = [
-    "ACTOR_FORMAT", "ACTOR_NAME", "CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "FORMATS", "LEGACY_ENV_ID", "LEGACY_FORMAT",
-    "REQUIRED_CHECKPOINT_KEYS", "REWARD_ENV_KEYS", "ActorPolicy", "CheckpointError", "CheckpointPolicy",
-    "actor_export", "build_actor", "checkpoint_is_discrete", "checkpoint_path", "coupled_uniform",
-    "env_config_from_checkpoint", "env_id_from_checkpoint", "export_actor", "inverse_cdf_action", "load_checkpoint",
-    "payload_sha256", "plain_actor_kwargs",
-    "policy_from_checkpoint", "resolve_callable", "rng_state", "save_checkpoint", "save_run_checkpoint",
-    "set_rng_state", "validate_checkpoint",
+    "ACTOR_FORMAT", "ACTOR_NAME", "CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "FORMATS", "REEXPORT_COMMAND",
+    "REQUIRED_KEYS", "CheckpointError", "actor_export", "build_actor", "check_env_spec", "checkpoint_is_discrete",
+    "checkpoint_path", "env_config_from_checkpoint", "env_id_from_checkpoint", "env_spec", "export_actor",
+    "load_checkpoint", "payload_sha256", "plain_actor_kwargs", "read_payload", "refresh_actor_export",
+    "resolve_callable", "rng_state", "save_checkpoint", "save_run_checkpoint", "set_rng_state",
+    "validate_checkpoint", "verify_checksum",
 ]

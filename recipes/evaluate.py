@@ -2,28 +2,27 @@
 
     python recipes/evaluate.py outputs/dsmop/seed0/checkpoint.pt              # 400 episodes x 3 levels
     python recipes/evaluate.py outputs/dsmop/seed0 --episodes 50 --levels high --workers 2
-    python recipes/evaluate.py reference/dsmop/seed0 --weights-only --out outputs/eval/dsmop   # a shipped actor
+    python recipes/evaluate.py reference/dsmop/seed0 --out outputs/eval/dsmop   # a shipped actor
     python recipes/evaluate.py --aggregate outputs/dsmop/seed*/results.json --name DSMOP --out outputs/dsmop
     python recipes/evaluate.py --expert --env-id dsmop/MergeRamp-v1 --out outputs/expert_v1
     python recipes/evaluate.py outputs/dsmop/seed0 --sampled --out outputs/eval/dsmop_sampled/seed0
 
 ``--sampled`` evaluates the *sampled* policy (the one training collects with) instead of the
 deterministic one: each action is drawn from the actor's probabilities at a uniform that is a hash of
-the observation (``dsmop_torchrl.checkpoint.coupled_uniform``; ``--salt`` varies it), so the same
+the observation (``dsmop_torchrl.eval.checkpoint_policy.coupled_uniform``; ``--salt`` varies it), so the same
 seeds give the same episodes on any worker. Discrete actors only. results.json records
 ``protocol.deterministic: false`` (so ``--out`` is required); ``--aggregate`` refuses to mix the two kinds. It is not the
 Table I protocol: it measures how much of a method's gap is its argmax.
 
 ``--expert`` evaluates the privileged gap-acceptance expert (``dsmop_torchrl.eval.expert``, no
 checkpoint) on ``--env-id``: the ceiling row "Expert (privileged)" of Table I.  A checkpoint is
-evaluated on the env id its config records (``env.id``; none: ``dsmop/MergeRamp-v0``).
+evaluated on the env of its env spec (``dsmop_torchrl.checkpoint``): its gymnasium id and env config.
 
 Evaluation writes ``results.json`` (levels -> metrics, plus the checkpoint path, algo, epoch,
 frames, the seeds and episodes) and ``results.md`` (a markdown table row) into ``--out`` (default:
 the checkpoint's directory, refused if it already holds a results.json, e.g. a shipped
-``reference/`` run: give ``--out``).  The env config is the checkpoint's training env config (with the
-utility settings of its reward config, see ``dsmop_torchrl.eval.env_config_from_checkpoint``);
-each level's density range replaces the training one.  Seeds: ``dsmop_torchrl.eval.protocol``.
+``reference/`` run: give ``--out``).  The env config is the env spec's (the run's env config with the
+utility and cost settings of its reward config); each level's density range replaces the training one.  Seeds: ``dsmop_torchrl.eval.protocol``.
 
 ``--aggregate`` reads several ``results.json`` (one per training seed) and writes the
 mean ± std over them to ``results.json`` / ``results.md`` in ``--out``.
@@ -37,20 +36,22 @@ import sys
 import time
 from pathlib import Path
 
-from dsmop_torchrl.checkpoint import checkpoint_path
-from dsmop_torchrl.checkpoint import env_id_from_checkpoint
+from dsmop_torchrl.checkpoint import (
+    checkpoint_path,
+    env_config_from_checkpoint,
+    env_id_from_checkpoint,
+    load_checkpoint,
+)
 from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V1, ENV_IDS
 from dsmop_torchrl.eval import (
     DEFAULT_ENVS_PER_WORKER,
     DEFAULT_EPISODES,
-    CheckpointPolicy,
     aggregate_runs,
-    env_config_from_checkpoint,
     evaluate,
     format_markdown_table,
-    load_checkpoint,
     write_results,
 )
+from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -68,9 +69,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--name", default=None, help="row name in results.md (default: the checkpoint's algo)")
     parser.add_argument("--env-override", default=None, metavar="JSON",
                         help='JSON dict of env config keys to override, e.g. \'{"xi": [1, 1, 1]}\'')
-    parser.add_argument("--weights-only", action="store_true",
-                        help="refuse files that a weights-only torch.load cannot read (untrusted files; the "
-                             "checkpoints and actor exports this package writes all load so)")
     parser.add_argument("--sampled", action="store_true",
                         help="evaluate the sampled policy instead of the deterministic one (discrete actors; "
                              "not the Table I protocol)")
@@ -160,7 +158,7 @@ def run_expert(args: argparse.Namespace) -> dict:
 
 def run_evaluate(args: argparse.Namespace) -> dict:
     ckpt_path = checkpoint_path(args.checkpoint)  # a directory: its checkpoint.pt, else its actor.pt
-    ckpt = load_checkpoint(ckpt_path, trusted=not args.weights_only)
+    ckpt = load_checkpoint(ckpt_path)  # weights-only
     env_config = env_config_from_checkpoint(ckpt)
     env_config.update(_env_override(args))
     config = ckpt["config"]
@@ -171,8 +169,7 @@ def run_evaluate(args: argparse.Namespace) -> dict:
         # e.g. reference/<run>/seed0: a default must never overwrite what ships
         raise ValueError(f"{out / 'results.json'} exists; pass --out (the same directory to replace it)")
     t0 = time.perf_counter()
-    policy = CheckpointPolicy(str(ckpt_path), trusted=not args.weights_only, sampled=args.sampled,
-                              salt=args.salt.encode())
+    policy = CheckpointPolicy(str(ckpt_path), sampled=args.sampled, salt=args.salt.encode())
     results = evaluate(policy, env_config,
                        levels=tuple(args.levels), episodes=args.episodes, workers=args.workers,
                        max_steps=args.max_steps, env_id=env_id, envs_per_worker=args.envs_per_worker)

@@ -3,13 +3,11 @@
     python recipes/export_actor.py outputs/dsmop/seed0                       # -> outputs/dsmop/seed0/actor.pt
     python recipes/export_actor.py outputs/dsmop/seed0 --out reference/dsmop/seed0 --with-results
 
-The export holds the actor's state dict, its builder and plain builder kwargs, the env id and env
-config it was trained on (with the utility settings of its reward config), the run's config, and a
-SHA-256 checksum (``dsmop_torchrl.checkpoint``); ``recipes/evaluate.py <dir or actor.pt>
---weights-only`` evaluates it on that env.  The training runs write one beside every checkpoint;
-this recipe makes one from any checkpoint, including ``dsmop-torchrl/1`` files (which load only
-trusted: export only checkpoints you trust).  ``--with-results`` also copies the run's
-``results.json`` and ``metrics.jsonl`` next to the export.
+The export holds the actor's state dict, its builder and plain builder kwargs, the env spec and the
+run spec of its training checkpoint, and a SHA-256 checksum (``dsmop_torchrl.checkpoint``);
+``recipes/evaluate.py <dir or actor.pt>`` evaluates it on that env.  The training runs write one
+beside every checkpoint; this recipe makes one from any checkpoint of the current format.
+``--with-results`` also copies the run's ``results.json`` and ``metrics.jsonl`` next to the export.
 """
 from __future__ import annotations
 
@@ -35,7 +33,7 @@ def main(argv=None) -> Path:
         if target.resolve() == src.resolve():
             raise ValueError(f"{src} is already the export: give --out another path")
         path = export_actor(src, out)
-        export = load_checkpoint(path, trusted=False)  # reads back weights-only, checksum verified
+        export = load_checkpoint(path)  # read back, checksum verified
         if args.with_results:
             for name in ("results.json", "metrics.jsonl"):
                 if (src.parent / name).is_file() and (src.parent / name).resolve() != (path.parent / name).resolve():
@@ -44,7 +42,7 @@ def main(argv=None) -> Path:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
     print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB): {export['algo']}, epoch {export['epoch']}, "
-          f"env {export['env_id']}, sha256 {export['sha256'][:16]}...")
+          f"env {export['env']['id']}, sha256 {export['sha256'][:16]}...")
     return path
 
 

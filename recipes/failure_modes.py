@@ -32,11 +32,10 @@ from pathlib import Path
 import gymnasium as gym
 
 import dsmop_torchrl  # noqa: F401  (registers the env id)
-from dsmop_torchrl.checkpoint import checkpoint_path, env_id_from_checkpoint
+from dsmop_torchrl.checkpoint import checkpoint_path, env_config_from_checkpoint, env_id_from_checkpoint, load_checkpoint
 from dsmop_torchrl.envs.merge_ramp import ACCEL_LANE, MAIN_ROAD_EDGES, SPEED_TOL
-from dsmop_torchrl.eval.protocol import (
-    CheckpointPolicy, env_config_from_checkpoint, eval_seeds, load_checkpoint, make_eval_env, run_episode,
-)
+from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy
+from dsmop_torchrl.eval.protocol import eval_seeds, make_eval_env, run_episode
 
 KINDS = ("success", "dead_end", "vehicle_ramp", "vehicle_main_road", "other")
 #: the kinds of a prohibited step (prohibited_kind)

@@ -28,9 +28,7 @@ import sys
 from pathlib import Path
 
 from dsmop_torchrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
-from dsmop_torchrl.train.checkpoint import (
-    check_settings_outside_state, parse_settings, with_keys_added_later, with_settings,
-)
+from dsmop_torchrl.train.checkpoint import check_settings_outside_state, parse_settings, run_env_spec, with_settings
 
 
 def _built_state(c: dict) -> dict:
@@ -57,11 +55,11 @@ def fork(source, target, settings: dict) -> dict:
         raise ValueError(f"{source}: an actor-only export holds no training state to continue from")
     if target.exists() and any(target.iterdir()):
         raise FileExistsError(f"{target} exists and is not empty: the fork goes into a new directory")
-    saved = with_keys_added_later(ckpt["config"])
+    saved = ckpt["config"]
     config = with_settings(saved, settings)
     check_settings_outside_state(_built_state, saved, config)  # e.g. critic.lr: the optimizer's is loaded back
     target.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(target / CHECKPOINT_NAME, {**ckpt, "config": config})
+    save_checkpoint(target / CHECKPOINT_NAME, {**ckpt, "config": config, "env": run_env_spec(config)})
     if (src_dir / "metrics.jsonl").is_file():
         shutil.copyfile(src_dir / "metrics.jsonl", target / "metrics.jsonl")
     (target / "forked_from.json").write_text(json.dumps(

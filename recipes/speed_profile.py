@@ -15,9 +15,9 @@ import argparse
 
 import numpy as np
 
-from dsmop_torchrl.checkpoint import env_id_from_checkpoint
+from dsmop_torchrl.checkpoint import env_config_from_checkpoint, env_id_from_checkpoint, load_checkpoint
 from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V1, ENV_IDS
-from dsmop_torchrl.eval import CheckpointPolicy, env_config_from_checkpoint, load_checkpoint
+from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy
 from dsmop_torchrl.eval.protocol import eval_seeds, make_eval_env, run_episode
 
 BIN_CENTRES = np.arange(0.0, 31.0, 5.0)

@@ -327,8 +327,9 @@ CONTINUOUS = "+env.config.action={type: ContinuousAction}"
 
 @pytest.mark.parametrize("algo, continuous", [(algo, False) for algo in ALGO_METRICS] + [("sac_lag", True)])
 def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path, algo, continuous):
-    from dsmop_torchrl.checkpoint import env_id_from_checkpoint
-    from dsmop_torchrl.eval import CheckpointPolicy, make_eval_env
+    from dsmop_torchrl.checkpoint import CHECKPOINT_FORMAT, env_config_from_checkpoint, env_id_from_checkpoint
+    from dsmop_torchrl.eval import make_eval_env
+    from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy
 
     out = tmp_path / algo
     evaluate = algo == "ppo_lag"  # the final evaluation once
@@ -340,11 +341,12 @@ def test_tiny_run_writes_an_evaluable_checkpoint_and_the_shared_metrics(tmp_path
         assert key in rows[1], key
     assert rows[1]["algo"] == algo and 0 <= rows[1]["train/step_reward"] <= 1  # the utility, penalty or not
     ckpt = torch.load(out / "checkpoint.pt", weights_only=True)  # plain data (the SAC replay buffer too)
-    assert ckpt["format"] == "dsmop-torchrl/2" and ckpt["epoch"] == 1 and ckpt["algo"] == algo
+    assert ckpt["format"] == CHECKPOINT_FORMAT and ckpt["epoch"] == 1 and ckpt["algo"] == algo
     assert ckpt["actor_builder"] == "dsmop_torchrl.modules:make_actor"
     assert ckpt["config"]["reward"]["crash_penalty"] == (1.0 if algo in ("ppo", "sac", "npg") else 0.0)
-    assert ckpt["config"]["env"]["id"] == "dsmop/MergeRamp-v1"  # the recipes' default scenario, recorded
-    env = make_eval_env(ckpt["config"]["env"]["config"], "high", env_id_from_checkpoint(ckpt))
+    assert ckpt["env"]["id"] == "dsmop/MergeRamp-v1"  # the recipes' default scenario, in the env spec
+    assert ckpt["env"]["discrete"] == (not continuous)
+    env = make_eval_env(env_config_from_checkpoint(ckpt), "high", env_id_from_checkpoint(ckpt))
     obs, _ = env.reset(seed=0)
     action = CheckpointPolicy(str(out / "checkpoint.pt"))()(obs)
     if continuous:  # SACLoss on a Gaussian actor (acceleration, steering)

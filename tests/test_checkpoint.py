@@ -7,11 +7,10 @@ import torch
 from dsmop_torchrl.checkpoint import (
     ACTOR_FORMAT,
     CHECKPOINT_FORMAT,
-    LEGACY_ENV_ID,
     CheckpointError,
-    CheckpointPolicy,
     env_config_from_checkpoint,
     env_id_from_checkpoint,
+    env_spec,
     export_actor,
     load_checkpoint,
     payload_sha256,
@@ -21,9 +20,10 @@ from dsmop_torchrl.checkpoint import (
     save_run_checkpoint,
     set_rng_state,
 )
+from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
-from dsmop_torchrl.train.checkpoint import KEYS_ADDED_LATER, check_resume_compatible, resume_config_diff
+from dsmop_torchrl.train.checkpoint import check_resume_compatible, resume_config_diff, run_env_spec
 
 CONFIG = {"algo": "dsmop", "seed": 0, "epochs": 3, "output_dir": "x",
           "env": {"id": "dsmop/MergeRamp-v1", "density": "medium", "config": {"vehicles_count": 3}},
@@ -31,6 +31,7 @@ CONFIG = {"algo": "dsmop", "seed": 0, "epochs": 3, "output_dir": "x",
                      "crash_penalty": 0.0},
           "model": {"actor_hidden": [8]}, "constraint": {"cost_limit": 0.2, "tolerance": 0.05}}
 PLAIN = (str, int, float, bool, type(None), torch.Tensor)
+CONTINUOUS = {"id": "dsmop/MergeRamp-v1", "density": "high", "config": {"action": {"type": "ContinuousAction"}}}
 
 
 def _actor(discrete=True):
@@ -48,8 +49,10 @@ def _run_checkpoint(tmp_path, discrete=True, config=CONFIG):
     actor, kwargs = _actor(discrete)
     check = ConstraintCheck(cost_limits=0.2, tolerance=0.05)
     opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
-    path = save_run_checkpoint(tmp_path / "checkpoint.pt", config, 4, 640, actor, "dsmop_torchrl.modules:make_actor",
-                               kwargs, {"actor": actor, "check": check, "optimizer": opt}, logger_run_id=None,
+    path = save_run_checkpoint(tmp_path / "checkpoint.pt", algo=config["algo"], config=config,
+                               env=run_env_spec(config), epoch=4, frames=640, actor=actor,
+                               actor_builder="dsmop_torchrl.modules:make_actor", actor_kwargs=kwargs,
+                               stateful={"actor": actor, "check": check, "optimizer": opt},
                                actor_path=tmp_path / "actor.pt")
     return path, actor
 
@@ -74,55 +77,119 @@ def test_training_checkpoint_and_actor_export_are_plain_data(tmp_path):
         _assert_plain(raw)
         assert raw["format"] == fmt and raw["sha256"] == payload_sha256(raw)
         assert raw["actor_kwargs"] == {"obs_shape": [5, 5], "n_actions": 5, "hidden": [8]}
-        assert load_checkpoint(tmp_path / name, trusted=False)["epoch"] == 4
-    export = load_checkpoint(tmp_path / "actor.pt", trusted=False)
-    # the export records the env it was trained on, its env config and the reward settings
-    assert export["env_id"] == "dsmop/MergeRamp-v1" and export["config"]["env"] == CONFIG["env"]
-    assert export["env_config"] == {"vehicles_count": 3, "w_steer": 0.5, "lambda_c": 1.0, "xi": [1.0, 1.0, 1.0],
-                                    "v_max": 30.0, "flow_scale": 10.0}
-    assert export["config"]["reward"] == CONFIG["reward"] and export["discrete"] is True
+        assert load_checkpoint(tmp_path / name)["epoch"] == 4
+        # the env spec: the id, the env config with the reward's env settings, the action kind, the observation
+        assert raw["env"] == {"id": "dsmop/MergeRamp-v1", "discrete": True, "obs_key": "observation",
+                              "config": {"vehicles_count": 3, "w_steer": 0.5, "lambda_c": 1.0, "xi": [1.0, 1.0, 1.0],
+                                         "v_max": 30.0, "flow_scale": 10.0}}
+        assert raw["config"] == CONFIG  # the run spec, as composed
+    export = load_checkpoint(tmp_path / "actor.pt")
+    assert env_id_from_checkpoint(export) == "dsmop/MergeRamp-v1"
+    assert env_config_from_checkpoint(export) == export["env"]["config"]
     assert export["source_sha256"] == load_checkpoint(path)["sha256"]
     assert "state" not in export and "rng" not in export
     assert (tmp_path / "actor.pt").stat().st_size < 100_000
-    # the weights-only policy acts as the actor does
+    # the policy acts as the actor does
     obs = np.random.default_rng(0).normal(size=(5, 5)).astype(np.float32)
     from tensordict import TensorDict
 
     logits = actor.module[0](TensorDict(observation=torch.as_tensor(obs), batch_size=[]))["logits"]
-    assert CheckpointPolicy(tmp_path / "actor.pt", trusted=False)()(obs) == int(torch.argmax(logits))
-    assert CheckpointPolicy(tmp_path, trusted=False)()(obs) == int(torch.argmax(logits))  # a dir: its checkpoint.pt
+    assert CheckpointPolicy(tmp_path / "actor.pt")()(obs) == int(torch.argmax(logits))
+    assert CheckpointPolicy(tmp_path)()(obs) == int(torch.argmax(logits))  # a dir: its checkpoint.pt
+    # an export of the export is the same export
+    again = load_checkpoint(export_actor(tmp_path / "actor.pt", tmp_path / "again"))
+    assert {k: v for k, v in again.items() if k != "sha256"}.keys() == {k for k in export if k != "sha256"}
+    assert again["sha256"] == export["sha256"]
 
 
 def test_continuous_actor_export(tmp_path):
-    _, actor = _run_checkpoint(tmp_path, discrete=False,
-                               config={**CONFIG, "env": {"density": "high", "config": {"action": {"type": "ContinuousAction"}}}})
-    export = load_checkpoint(tmp_path / "actor.pt", trusted=False)
-    assert export["actor_kwargs"]["action_dim"] == 2 and export["discrete"] is False
-    assert export["env_id"] == LEGACY_ENV_ID  # a config without env.id: the scenario of that time
+    _run_checkpoint(tmp_path, discrete=False, config={**CONFIG, "env": CONTINUOUS})
+    export = load_checkpoint(tmp_path / "actor.pt")
+    assert export["actor_kwargs"]["action_dim"] == 2 and export["env"]["discrete"] is False
     obs = np.ones((5, 5), np.float32)
-    action = CheckpointPolicy(tmp_path / "actor.pt", trusted=False)()(obs)
+    action = CheckpointPolicy(tmp_path / "actor.pt")()(obs)
     assert action.shape == (2,) and action.dtype == np.float32
+    with pytest.raises(ValueError, match="continuous"):
+        CheckpointPolicy(tmp_path / "actor.pt", sampled=True)()
 
 
-def test_export_of_a_legacy_checkpoint(tmp_path):
-    """A dsmop-torchrl/1 file (TensorSpec in actor_kwargs, numpy RNG state) loads only trusted; its
-    export loads weights-only, records env v0, and acts identically."""
+def test_run_env_spec_reads_the_recipe_layout():
+    spec = run_env_spec({**CONFIG, "env": {**CONFIG["env"], "config": {"xi": [1.0, 0.0, 0.0]}}})
+    assert spec["config"]["xi"] == [1.0, 0.0, 0.0]  # the env config's own value wins over the reward's
+    assert spec["config"]["lambda_c"] == 1.0 and "crash_penalty" not in spec["config"]  # not an env key
+    assert spec["discrete"] is True  # the env's default action type
+    assert run_env_spec({**CONFIG, "env": CONTINUOUS})["discrete"] is False
+    with pytest.raises(ValueError, match="action.type"):
+        run_env_spec({**CONFIG, "env": {**CONFIG["env"], "config": {"action": {"type": "Teleport"}}}})
+    with pytest.raises(ValueError, match="env id must be one of"):
+        env_spec("highway-v0", {}, discrete=True)
+    with pytest.raises(ValueError, match="discrete must be a bool"):
+        env_spec("dsmop/MergeRamp-v1", {}, discrete="yes")
+
+
+def _old_payload(fmt, actor, kwargs):
+    """A file of an older format, as those versions wrote it (loose env entries, the config's layout)."""
+    from dsmop_torchrl.checkpoint import plain_actor_kwargs
+
+    payload = {"format": fmt, "algo": "ppo", "epoch": 9, "frames": 99, "config": {"env": {"density": "medium"}},
+               "actor": actor.state_dict(), "actor_builder": "dsmop_torchrl.modules:make_actor",
+               "actor_kwargs": plain_actor_kwargs(kwargs), "discrete": True, "obs_key": "observation",
+               "env_id": "dsmop/MergeRamp-v0", "env_config": {"xi": [1.0, 0.0, 0.0]}, "source_sha256": None}
+    payload["sha256"] = payload_sha256(payload)
+    return payload
+
+
+def test_older_formats_are_refused_naming_the_file_its_format_and_the_supported_ones(tmp_path):
     actor, kwargs = _actor()
+    for fmt in ("dsmop-torchrl/2", "dsmop-torchrl/actor-1"):
+        path = tmp_path / f"{fmt.replace('/', '_')}.pt"
+        torch.save(_old_payload(fmt, actor, kwargs), path)
+        with pytest.raises(CheckpointError) as err:
+            load_checkpoint(path)
+        message = str(err.value)
+        assert str(path) in message and repr(fmt) in message
+        assert repr(CHECKPOINT_FORMAT) in message and repr(ACTOR_FORMAT) in message
+        assert "reexport_actors.py" in message
+    # the first format held Python objects (a TensorSpec, a numpy RNG state): not even read
     legacy = tmp_path / "old.pt"
-    torch.save({"format": "dsmop-torchrl/1", "algo": "ppo", "config": {"env": {"density": "medium", "config": {}},
-                                                                       "reward": {"xi": [1.0, 0.0, 0.0]}, "seed": 0},
-                "actor": actor.state_dict(), "actor_builder": "dsmop_torchrl.modules:make_actor",
-                "actor_kwargs": kwargs, "epoch": 9, "frames": 99, "rng": {"numpy": np.random.get_state()}}, legacy)
-    with pytest.raises(CheckpointError, match="weights-only"):
-        load_checkpoint(legacy, trusted=False)
-    out = export_actor(legacy, tmp_path / "exported")
-    assert out == tmp_path / "exported" / "actor.pt"
-    export = load_checkpoint(out, trusted=False)
-    assert export["env_id"] == LEGACY_ENV_ID == env_id_from_checkpoint(load_checkpoint(legacy))
-    assert export["config"]["env"]["id"] == LEGACY_ENV_ID
-    assert export["env_config"] == env_config_from_checkpoint(load_checkpoint(legacy)) == {"xi": [1.0, 0.0, 0.0]}
+    torch.save({"format": "dsmop-torchrl/1", "algo": "ppo", "config": {}, "actor": actor.state_dict(),
+                "actor_builder": "dsmop_torchrl.modules:make_actor", "actor_kwargs": kwargs,
+                "rng": {"numpy": np.random.get_state()}}, legacy)
+    with pytest.raises(CheckpointError, match=r"old.pt: .*weights-only.*not a checkpoint of a supported format"):
+        load_checkpoint(legacy)
+
+
+def test_reexport_turns_an_actor_1_export_into_the_current_format(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "reexport_actors", Path(__file__).parents[1] / "recipes" / "studies" / "reexport_actors.py")
+    reexport = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reexport)
+    actor, kwargs = _actor()
+    path = tmp_path / "actor.pt"
+    old = _old_payload("dsmop-torchrl/actor-1", actor, kwargs)
+    torch.save(old, path)
+    assert reexport.main([str(path)]) == 0
+    new = load_checkpoint(path)
+    assert new["format"] == ACTOR_FORMAT
+    assert new["env"] == {"id": "dsmop/MergeRamp-v0", "config": {"xi": [1.0, 0.0, 0.0]}, "discrete": True,
+                          "obs_key": "observation"}
+    assert new["config"] == old["config"] and new["epoch"] == 9 and new["algo"] == "ppo"
+    assert all(torch.equal(new["actor"][k], v) for k, v in old["actor"].items())
     obs = np.random.default_rng(1).normal(size=(5, 5)).astype(np.float32)
-    assert CheckpointPolicy(out, trusted=False)()(obs) == CheckpointPolicy(legacy)()(obs)
+    from tensordict import TensorDict
+
+    logits = actor.module[0](TensorDict(observation=torch.as_tensor(obs), batch_size=[]))["logits"]
+    assert CheckpointPolicy(path)()(obs) == int(torch.argmax(logits))
+    assert not reexport.reexport(path)  # already current: left alone
+    # a damaged old file is refused, not converted
+    damaged = {**old, "epoch": 10}
+    torch.save(damaged, tmp_path / "damaged.pt")
+    assert reexport.main([str(tmp_path / "damaged.pt")]) == 2
+    torch.save(_old_payload("dsmop-torchrl/2", actor, kwargs), tmp_path / "ckpt2.pt")
+    assert reexport.main([str(tmp_path / "ckpt2.pt")]) == 2  # a training checkpoint does not convert
 
 
 def test_save_refuses_objects_that_are_not_plain_data(tmp_path):
@@ -164,10 +231,8 @@ def test_damaged_files_are_refused(tmp_path, name):
         bad = tmp_path / f"bad_{name}"
         bad.write_bytes(_flip(data, pos))
         with pytest.raises(CheckpointError, match="bad_") as err:
-            load_checkpoint(bad, trusted=False)
+            load_checkpoint(bad)
         assert "checksum mismatch" in str(err.value) or "not a readable" in str(err.value), what
-        with pytest.raises(CheckpointError):
-            load_checkpoint(bad, trusted=True)  # trusting a file does not skip its checksum
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match="truncated.pt"):
@@ -197,7 +262,7 @@ def test_text_and_other_files_give_a_clear_error(tmp_path):
         load_checkpoint(tmp_path / "empty")
 
 
-def test_evaluate_recipe_weights_only_reads_an_export_and_refuses_damage(tmp_path, capsys):
+def test_evaluate_recipe_reads_an_export_and_refuses_damage(tmp_path, capsys):
     import importlib.util
     import json
     from pathlib import Path
@@ -207,15 +272,15 @@ def test_evaluate_recipe_weights_only_reads_an_export_and_refuses_damage(tmp_pat
     spec.loader.exec_module(recipe)
     run = tmp_path / "run"
     run.mkdir()
-    _run_checkpoint(run, config={**CONFIG, "env": {"density": "medium", "config": {"vehicles_count": 0}}})
+    _run_checkpoint(run, config={**CONFIG, "env": {"id": "dsmop/MergeRamp-v0", "density": "medium", "config": {"vehicles_count": 0}}})
     (run / "checkpoint.pt").unlink()
-    recipe.main([str(run), "--weights-only", "--episodes", "1", "--levels", "low", "--workers", "1",
+    recipe.main([str(run), "--episodes", "1", "--levels", "low", "--workers", "1",
                  "--out", str(tmp_path / "eval")])
     data = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert data["checkpoint"].endswith("actor.pt") and data["levels"]["low"]["n_episodes"] == 1
     (tmp_path / "text.pt").write_text("hello")
     with pytest.raises(SystemExit):
-        recipe.main([str(tmp_path / "text.pt"), "--weights-only", "--workers", "1"])
+        recipe.main([str(tmp_path / "text.pt"), "--workers", "1"])
     assert "not a torch checkpoint" in capsys.readouterr().err
 
 
@@ -257,41 +322,13 @@ def test_resume_refuses_changed_settings_and_names_them():
     assert resume_config_diff({k: v for k, v in CONFIG.items() if k != "seed"}, CONFIG) == {"seed": ("<absent>", 0)}
 
 
-def test_resume_of_a_checkpoint_from_before_a_key_existed():
-    """Keys added later (env.id, constraint.window, ...) mean what their absence meant: a v0-era
-    checkpoint resumes with env.id=dsmop/MergeRamp-v0 and the single-batch check, and is refused,
-    naming env.id, with the v1 default."""
-    old = {**CONFIG, "env": {"density": "medium", "config": {"vehicles_count": 3}}}
-    now_v0 = {**CONFIG, "env": {**CONFIG["env"], "id": "dsmop/MergeRamp-v0"},
-              "constraint": {**CONFIG["constraint"], "window": 1, "z": 0.0},
-              "updater": {"entropy_coef": 0.0, "policy_steps": 1, "max_total_kl": None, "reuse_batches": 1}}
-    check_resume_compatible(old, now_v0)
-    # a checkpoint from before policy_steps / reuse_batches: one step on this epoch's batch
-    for key, value in (("policy_steps", 3), ("max_total_kl", 0.01), ("reuse_batches", 4)):
-        assert resume_config_diff(old, {**now_v0, "updater": {**now_v0["updater"], key: value}}) == {
-            f"updater.{key}": (KEYS_ADDED_LATER[f"updater.{key}"], value)}
-    assert resume_config_diff(old, CONFIG) == {"env.id": ("dsmop/MergeRamp-v0", "dsmop/MergeRamp-v1")}
-    changed = {**now_v0, "constraint": {**now_v0["constraint"], "window": 5}}
-    assert resume_config_diff(old, changed) == {"constraint.window": (1, 5)}
-
-    # a baseline checkpoint from before success_end: its success ended the return
-    baseline = {**CONFIG, "algo": "sac_lag"}
-    check_resume_compatible(baseline, {**baseline, "success_end": "terminal"})
-    assert resume_config_diff(baseline, {**baseline, "success_end": "absorbing"}) == {
-        "success_end": ("terminal", "absorbing")}
-
-
-def test_resume_of_a_checkpoint_from_before_the_per_algorithm_configs():
-    """Before the config groups every baseline config carried every algorithm's sections and
-    env.config {fast_simulation: true}: a PPO checkpoint of that time resumes under algo/ppo.yaml's
-    config (no sac / trpo / lagrangian section, env.config {}), and a real difference is still named."""
-    now = {**CONFIG, "algo": "ppo", "env": {**CONFIG["env"], "config": {}}, "ppo": {"lr": 3e-4}}
-    old = {**now, "env": {**now["env"], "config": {"fast_simulation": True}}, "sac": {"lr": 1e-3},
-           "trpo": {"max_kl": 0.01}, "lagrangian": {"lr": 0.035}}
-    check_resume_compatible(old, now)
-    assert resume_config_diff(old, {**now, "ppo": {"lr": 1e-3}}) == {"ppo.lr": (3e-4, 1e-3)}
-    # an env.config entry differs only where it is not the env's default
-    assert resume_config_diff(old, {**now, "env": {**now["env"], "config": {"fast_simulation": False}}}) == {
+def test_resume_ignores_env_config_entries_equal_to_the_env_default():
+    """{} and {fast_simulation: true} build the same env: no difference; anything else is named."""
+    now = {**CONFIG, "env": {**CONFIG["env"], "config": {}}}
+    check_resume_compatible({**now, "env": {**now["env"], "config": {"fast_simulation": True}}}, now)
+    assert resume_config_diff(now, {**now, "env": {**now["env"], "config": {"fast_simulation": False}}}) == {
         "env.config.fast_simulation": ("<absent>", False)}
-    # a section the current config has is compared in full: a key only the checkpoint has counts
-    assert resume_config_diff({**old, "ppo": {"lr": 3e-4, "epochs": 10}}, now) == {"ppo.epochs": (10, "<absent>")}
+    # a section is compared in full: a key only the checkpoint has counts, as one only the run has
+    assert resume_config_diff({**now, "ppo": {"lr": 3e-4, "epochs": 10}}, {**now, "ppo": {"lr": 3e-4}}) == {
+        "ppo.epochs": (10, "<absent>")}
+    assert resume_config_diff(now, {**now, "sac": {"lr": 1e-3}}) == {"sac.lr": ("<absent>", 1e-3)}

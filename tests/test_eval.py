@@ -12,21 +12,20 @@ import torch
 
 import dsmop_torchrl  # noqa: F401
 from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID
+from dsmop_torchrl.checkpoint import ACTOR_FORMAT, payload_sha256, save_checkpoint
 from dsmop_torchrl.eval import (
     EVAL_SEED_BASE,
-    CheckpointPolicy,
     aggregate_runs,
     check_training_seed,
-    env_config_from_checkpoint,
     eval_seed,
     eval_seeds,
     evaluate,
     format_markdown_row,
     format_markdown_table,
     format_table_i,
-    policy_from_checkpoint,
     write_results,
 )
+from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy, policy_from_checkpoint
 from dsmop_torchrl.eval.policies import IDLE, LANE_LEFT, ConstantPolicy, ScriptedMergePolicy, make_linear_actor
 from dsmop_torchrl.eval.tables import TABLE_METRICS
 
@@ -157,13 +156,19 @@ def test_unpicklable_factory_with_workers_is_refused():
 
 
 # ------------------------------------------------------------------------------------- checkpoints
-def _save_ckpt(path, actor, builder, kwargs, env=None, **extra):
-    ckpt = {
-        "format": "dsmop-torchrl/1", "algo": "test", "config": {"env": env or {}, "model": {}, "seed": 3},
-        "actor": actor.state_dict(), "actor_builder": builder, "actor_kwargs": kwargs, "epoch": 7, "frames": 1234,
-    }
-    ckpt.update(extra)
-    torch.save(ckpt, path)
+def _save_ckpt(path, actor, builder, kwargs, env=None):
+    """An actor export of a run whose config's ``env`` section is ``env`` (the recipes' layout)."""
+    from dsmop_torchrl.train.checkpoint import run_env_spec
+
+    config = {"env": env or {}, "model": {}, "seed": 3}
+    return save_checkpoint(path, {"algo": "test", "config": config, "env": run_env_spec(config),
+                                  "actor": actor.state_dict(), "actor_builder": builder, "actor_kwargs": kwargs,
+                                  "epoch": 7, "frames": 1234}, fmt=ACTOR_FORMAT)
+
+
+def _resave(path, ckpt):
+    """``ckpt`` written as it is, with a valid checksum (a file of another writer)."""
+    torch.save({**ckpt, "sha256": payload_sha256(ckpt)}, path)
     return path
 
 
@@ -194,34 +199,13 @@ def test_checkpoint_policy_round_trip(tmp_path):
 def test_checkpoint_policy_continuous(tmp_path):
     kwargs = {"obs_shape": [5, 5], "action_dim": 2}
     actor = make_linear_actor(**kwargs)
-    env = {"action": {"type": "ContinuousAction"}}
+    env = {"config": {"action": {"type": "ContinuousAction"}}}
     path = _save_ckpt(tmp_path / "c.pt", actor, "dsmop_torchrl.eval.policies:make_linear_actor", kwargs, env=env)
     obs = np.ones((5, 5), np.float32)
     action = CheckpointPolicy(path)()(obs)
     expected = actor.module[0].module.body(torch.as_tensor(obs)[None])[0].detach().numpy()
     assert isinstance(action, np.ndarray) and action.dtype == np.float32
     np.testing.assert_allclose(action, expected, rtol=1e-6)
-
-
-def test_checkpoint_with_make_actor_and_recipe_layout(tmp_path):
-    """The recipes' layout: make_actor with a OneHot spec in actor_kwargs (needs the full unpickle),
-    config.env = {"density", "config"}, utility settings in config.reward."""
-    from torchrl.data import OneHot
-
-    from dsmop_torchrl.modules import make_actor
-
-    kwargs = {"obs_shape": (5, 5), "action_spec": OneHot(5), "hidden": (8,)}
-    actor = make_actor(**kwargs)
-    env = {"density": "medium", "config": {"vehicles_count": 0}}
-    path = _save_ckpt(tmp_path / "m.pt", actor, "dsmop_torchrl.modules:make_actor", kwargs, env=env)
-    ckpt = torch.load(path, weights_only=False)
-    ckpt["config"]["reward"] = {"xi": [1.0, 0.0, 0.0], "crash_penalty": 1.0}
-    torch.save(ckpt, path)
-    obs = np.zeros((5, 5), np.float32)
-    assert 0 <= CheckpointPolicy(path)()(obs) < 5
-    assert env_config_from_checkpoint(torch.load(path, weights_only=False)) == {"vehicles_count": 0, "xi": [1.0, 0.0, 0.0]}
-    with pytest.raises(ValueError, match="weights-only"):
-        CheckpointPolicy(path, trusted=False)()
 
 
 def test_checkpoint_errors(tmp_path):
@@ -232,15 +216,16 @@ def test_checkpoint_errors(tmp_path):
     kwargs = {"obs_shape": 25, "n_actions": 5}
     actor = make_linear_actor(**kwargs)
     builder = "dsmop_torchrl.eval.policies:make_linear_actor"
-    bad = _save_ckpt(tmp_path / "bad.pt", actor, builder, kwargs, format="other/0")
-    with pytest.raises(ValueError, match="format"):
+    ckpt = torch.load(_save_ckpt(tmp_path / "ok.pt", actor, builder, kwargs))
+    bad = _resave(tmp_path / "bad.pt", {**ckpt, "format": "other/0"})
+    with pytest.raises(ValueError, match="format 'other/0' is not supported"):
         CheckpointPolicy(bad)()
-    no_builder = tmp_path / "nb.pt"
-    ckpt = torch.load(_save_ckpt(no_builder, actor, builder, kwargs))
-    del ckpt["actor_builder"]
-    torch.save(ckpt, no_builder)
+    no_builder = _resave(tmp_path / "nb.pt", {k: v for k, v in ckpt.items() if k != "actor_builder"})
     with pytest.raises(ValueError, match="actor_builder"):
         CheckpointPolicy(no_builder)()
+    no_env = _resave(tmp_path / "ne.pt", {**ckpt, "env": {**ckpt["env"], "discrete": None}})
+    with pytest.raises(ValueError, match="ne.pt: checkpoint 'env'.discrete must be a bool"):
+        CheckpointPolicy(no_env)()
     for spec, match in (("nocolon", "module.path:function"), ("no_such_mod_xyz:f", "cannot import"),
                         ("dsmop_torchrl.eval.policies:nope", "no attribute")):
         with pytest.raises(ValueError, match=match):

@@ -11,6 +11,9 @@ import pytest
 import torch
 from recipe_helpers import ROOT, assert_same_metrics, metrics, run_recipe
 
+from dsmop_torchrl.checkpoint import ACTOR_FORMAT, CHECKPOINT_FORMAT
+from dsmop_torchrl.train.checkpoint import run_env_spec
+
 RECIPE = ROOT / "recipes" / "merge_dsmop.py"
 TINY = ["epochs=2", "collector.frames_per_epoch=128", "collector.workers=1", "logger.backend=none",
         "logger.video=false", "progress=false", "model.critic_hidden=[64]", "model.latent_dim=32",
@@ -49,8 +52,10 @@ def test_tiny_run_writes_checkpoint_and_metrics(tmp_path):
                            "policy/entropy"}
     assert (tmp_path / "ncrpg.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     ckpt = torch.load(out / "checkpoint.pt", weights_only=True)  # plain data, checksummed
-    assert ckpt["format"] == "dsmop-torchrl/2" and ckpt["epoch"] == 1 and ckpt["frames"] == 256
-    assert torch.load(out / "actor.pt", weights_only=True)["format"] == "dsmop-torchrl/actor-1"
+    assert ckpt["format"] == CHECKPOINT_FORMAT and ckpt["epoch"] == 1 and ckpt["frames"] == 256
+    export = torch.load(out / "actor.pt", weights_only=True)
+    assert export["format"] == ACTOR_FORMAT and export["env"] == ckpt["env"] == run_env_spec(ckpt["config"])
+    assert ckpt["env"]["id"] == "dsmop/MergeRamp-v1" and ckpt["env"]["discrete"] is True
     assert set(ckpt["state"]) == {"actor", "agent"}  # the agent protocol: the actor, and DSMOPAgent.state_dict()
     # "kept": the batches updater.reuse_batches=4 (the default) keeps, epochs 0 and 1's here
     assert set(ckpt["state"]["agent"]) == {"value_loss", "jepa_loss", "optimizer", "updater", "check", "kept"}
@@ -241,7 +246,7 @@ def test_every_algorithm_shares_the_setting():
     for name, algo in algos:
         c = recipe_config(name, algo)
         assert c["algo"] == algo and c["output_dir"] == f"outputs/{algo}/seed0"
-        for key in ("seed", "epochs", "device", "resume", "overwrite", "progress"):
+        for key in ("seed", "epochs", "resume", "overwrite", "progress"):
             assert c[key] == reference[key], (algo, key)
         for section in SHARED_SECTIONS:
             extra = set(c[section]) - set(reference[section])
@@ -273,7 +278,6 @@ def test_absorbing_head_rewards_in_the_recipe(tmp_path):
 
     from dsmop_torchrl import rewards
     from dsmop_torchrl.objectives.value import absorbing_terminal_rewards
-
     from dsmop_torchrl.train.dsmop import HeadRewards, episode_horizon
 
     c = default_config()

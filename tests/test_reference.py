@@ -2,7 +2,7 @@
 valid checksum and the env they were trained on, agree with their results.json, and act as recorded.
 
 The full check (each actor's 400 x 3 evaluation reproduces its results.json exactly) takes ~4 min
-per run: ``python recipes/evaluate.py reference/<run>/seed0 --weights-only --out outputs/eval/<run>``
+per run: ``python recipes/evaluate.py reference/<run>/seed0 --out outputs/eval/<run>``
 (reference/README.md). Here, each actor replays the first evaluation episode of every density level
 and must match tests/data/reference_episodes.json exactly: records of those episodes played by the
 runs' training checkpoints, before they left git.
@@ -15,12 +15,12 @@ import torch
 
 from dsmop_torchrl.checkpoint import (
     ACTOR_FORMAT,
-    CheckpointPolicy,
     env_config_from_checkpoint,
     env_id_from_checkpoint,
     load_checkpoint,
     payload_sha256,
 )
+from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy
 from dsmop_torchrl.eval.protocol import LEVEL_ORDER, eval_seed, make_eval_env, run_episode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,8 +64,9 @@ def test_reference_actor_loads_weights_only_and_matches_its_results(run):
     assert path.stat().st_size < 64 * 1024
     raw = torch.load(path, weights_only=True)  # plain data: no allow-list, no full unpickle
     assert raw["format"] == ACTOR_FORMAT and raw["sha256"] == payload_sha256(raw)
-    ckpt = load_checkpoint(path, trusted=False)
-    assert env_id_from_checkpoint(ckpt) == _env_id(run) == ckpt["config"]["env"]["id"]
+    ckpt = load_checkpoint(path)
+    assert env_id_from_checkpoint(ckpt) == _env_id(run) == ckpt["config"]["env"]["id"]  # the env spec and the run's
+    assert ckpt["env"]["discrete"] is True and ckpt["env"]["obs_key"] == "observation"
     rows = [json.loads(line) for line in (REFERENCE / run / "metrics.jsonl").read_text().splitlines()]
     assert rows[0]["epoch"] == 0 and rows[-1]["algo"] == ckpt["algo"]
     if run in NOT_EVALUATED:
@@ -81,8 +82,8 @@ def test_reference_actor_loads_weights_only_and_matches_its_results(run):
 @pytest.mark.parametrize("run", RUNS)
 def test_reference_actor_replays_its_recorded_episodes(run):
     path = REFERENCE / run / "actor.pt"
-    ckpt = load_checkpoint(path, trusted=False)
-    policy = CheckpointPolicy(path, trusted=False)()
+    ckpt = load_checkpoint(path)
+    policy = CheckpointPolicy(path)()
     for level in LEVEL_ORDER:
         env = make_eval_env(env_config_from_checkpoint(ckpt), level, env_id_from_checkpoint(ckpt))
         try:

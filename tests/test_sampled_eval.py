@@ -15,8 +15,9 @@ import torch
 from tensordict import TensorDict
 
 import dsmop_torchrl  # noqa: F401
-from dsmop_torchrl.checkpoint import ActorPolicy
-from dsmop_torchrl.eval import CheckpointPolicy, aggregate_runs, evaluate
+from dsmop_torchrl.checkpoint import ACTOR_FORMAT, env_spec, save_checkpoint
+from dsmop_torchrl.eval import aggregate_runs, evaluate
+from dsmop_torchrl.eval.checkpoint_policy import ActorPolicy, CheckpointPolicy
 from dsmop_torchrl.eval.policies import make_linear_actor
 from dsmop_torchrl.eval.seeds import seed_intervals
 
@@ -24,11 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 BUILDER = "dsmop_torchrl.eval.policies:make_linear_actor"
 
 
-def _save(path, actor, kwargs, env=None):
-    torch.save({"format": "dsmop-torchrl/1", "algo": "test", "config": {"env": env or {}, "model": {}, "seed": 3},
-                "actor": actor.state_dict(), "actor_builder": BUILDER, "actor_kwargs": kwargs, "epoch": 1,
-                "frames": 10}, path)
-    return path
+def _save(path, actor, kwargs, env_id="dsmop/MergeRamp-v0", discrete=True):
+    return save_checkpoint(path, {"algo": "test", "config": {"seed": 3}, "env": env_spec(env_id, {}, discrete=discrete),
+                                  "actor": actor.state_dict(), "actor_builder": BUILDER, "actor_kwargs": kwargs,
+                                  "epoch": 1, "frames": 10}, fmt=ACTOR_FORMAT)
 
 
 def _wide_actor(seed=0, scale=0.3):
@@ -69,7 +69,7 @@ def test_sampled_policy_refuses_a_continuous_actor(tmp_path):
     actor = make_linear_actor(**kwargs)
     with pytest.raises(ValueError, match="discrete"):
         ActorPolicy(actor, discrete=False, sampled=True)
-    path = _save(tmp_path / "c.pt", actor, kwargs, env={"action": {"type": "ContinuousAction"}})
+    path = _save(tmp_path / "c.pt", actor, kwargs, discrete=False)
     with pytest.raises(ValueError, match="DiscreteMetaAction"):
         CheckpointPolicy(path, sampled=True)()
     assert CheckpointPolicy(path)().sampled is False  # the deterministic one still loads
@@ -77,7 +77,7 @@ def test_sampled_policy_refuses_a_continuous_actor(tmp_path):
 
 def test_sampled_evaluation_is_reproducible_batched_and_marked(tmp_path):
     actor, kwargs = _wide_actor()
-    path = _save(tmp_path / "a.pt", actor, kwargs, env={"id": "dsmop/MergeRamp-v1"})
+    path = _save(tmp_path / "a.pt", actor, kwargs, env_id="dsmop/MergeRamp-v1")
     run = dict(env_config={}, levels=("high",), episodes=4, return_episodes=True, env_id="dsmop/MergeRamp-v1")
     sampled = CheckpointPolicy(path, sampled=True)
     assert sampled.deterministic is False and "sampled=True" in repr(sampled)
@@ -112,7 +112,7 @@ def _evaluate_recipe():
 
 def test_evaluate_recipe_sampled(tmp_path, capsys):
     actor, kwargs = _wide_actor()
-    path = _save(tmp_path / "a.pt", actor, kwargs, env={"id": "dsmop/MergeRamp-v1"})
+    path = _save(tmp_path / "a.pt", actor, kwargs, env_id="dsmop/MergeRamp-v1")
     recipe = _evaluate_recipe()
     common = ["--episodes", "2", "--levels", "low", "--workers", "1"]
     recipe.main([str(path), "--sampled", *common, "--out", str(tmp_path / "s")])

@@ -83,10 +83,10 @@ def test_env_id_is_checked_and_recorded():
     assert env_id_of_config({"env": {"id": ENV_ID_V1}}) == ENV_ID_V1
     from dsmop_torchrl.checkpoint import env_id_from_checkpoint
 
-    assert env_id_from_checkpoint({"format": "dsmop-torchrl/2", "config": {"env": {"density": "low"}}}) == ENV_ID_V0
-    assert env_id_from_checkpoint({"format": "dsmop-torchrl/actor-1", "env_id": ENV_ID_V1, "config": {}}) == ENV_ID_V1
+    spec = {"id": ENV_ID_V1, "config": {}, "discrete": True, "obs_key": "observation"}
+    assert env_id_from_checkpoint({"env": spec}) == ENV_ID_V1
     with pytest.raises(ValueError, match="env id must be one of"):
-        env_id_from_checkpoint({"format": "dsmop-torchrl/actor-1", "env_id": "dsmop/MergeRamp-v9"})
+        env_id_from_checkpoint({"env": {**spec, "id": "dsmop/MergeRamp-v9"}})
     td = make_merge_env("high", env_id=ENV_ID_V1, seed=0).rollout(3)
     assert td["observation"].shape[-2:] == (9, 5)
 

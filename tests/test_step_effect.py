@@ -11,14 +11,10 @@ import torch
 from test_agent import build_agent, fixed_batch, small_config
 from recipe_helpers import ROOT, run_recipe
 
-from dsmop_torchrl.eval.step_effect import (
-    SampledActorPolicy, coupled_uniform, inverse_cdf_action, paired_difference, summarize_effects, take_steps,
-)
+from dsmop_torchrl.eval.checkpoint_policy import coupled_uniform, inverse_cdf_action
+from dsmop_torchrl.eval.step_effect import SampledActorPolicy, paired_difference, summarize_effects, take_steps
 from dsmop_torchrl.modules import make_actor
-from dsmop_torchrl.train.checkpoint import (
-    KEYS_ADDED_LATER, check_settings_outside_state, parse_settings, state_differences, with_keys_added_later,
-    with_settings,
-)
+from dsmop_torchrl.train.checkpoint import check_settings_outside_state, parse_settings, state_differences, with_settings
 
 
 def test_coupled_uniform_is_a_deterministic_uniform_of_the_observation():
@@ -120,16 +116,6 @@ def test_take_steps_forces_each_branch_from_one_state_and_restores_it():
     assert json.dumps(agent.state_dict()["check"], default=str) == json.dumps(agent_state["check"], default=str)
     with pytest.raises(ValueError, match="branch"):
         take_steps(agent, actor, batch, ("npg",), seed=3)
-
-
-def test_with_keys_added_later_fills_what_old_configs_lack():
-    old = {"updater": {"max_kl": 0.01}, "constraint": {"cost_limit": 0.2, "window": 5}, "env": {}}
-    filled = with_keys_added_later(old)
-    assert filled["updater"]["cost_objective_xi"] == KEYS_ADDED_LATER["updater.cost_objective_xi"]
-    assert filled["constraint"]["window"] == 5  # present: kept
-    assert filled["env"]["id"] == "dsmop/MergeRamp-v0"
-    assert "collector" not in filled  # no such section: not invented
-    assert "cost_objective_xi" not in old["updater"]  # a copy
 
 
 def _result(effects):

@@ -4,7 +4,7 @@ The policy is the deterministic one (the mode of the actor's distribution) unles
 says otherwise: a factory with ``deterministic = False`` (``CheckpointPolicy(path, sampled=True)``)
 is recorded as ``protocol["deterministic"] = False``, and :func:`~dsmop_torchrl.eval.aggregate_runs`
 refuses to mix the two. The sampled policy's draws are a function of the observation
-(:func:`~dsmop_torchrl.checkpoint.coupled_uniform`), so its records, too, do not depend on the
+(:func:`~dsmop_torchrl.eval.checkpoint_policy.coupled_uniform`), so its records, too, do not depend on the
 worker or the batching.
 
 Seeds
@@ -48,10 +48,9 @@ The utility and cost are those of the env itself, so they follow the env config 
 ``v_max``, ``flow_scale``, ``w_steer`` (utility) and ``lambda_c`` (cost): compare methods with the
 same values of these keys.
 
-Checkpoints: the format (training checkpoints and actor-only exports, with checksums), its loader
-:func:`load_checkpoint`, :func:`env_config_from_checkpoint` / :func:`env_id_from_checkpoint` (the
-env an actor was trained on) and the policy wrapper :class:`CheckpointPolicy` are
-:mod:`dsmop_torchrl.checkpoint`'s; they are re-exported here.
+A checkpoint's env comes from its env spec (:func:`dsmop_torchrl.checkpoint.env_config_from_checkpoint`,
+:func:`~dsmop_torchrl.checkpoint.env_id_from_checkpoint`) and its policy from
+:class:`dsmop_torchrl.eval.checkpoint_policy.CheckpointPolicy`.
 """
 from __future__ import annotations
 
@@ -66,21 +65,6 @@ from typing import Any
 
 import numpy as np
 
-# the checkpoint format lives in dsmop_torchrl.checkpoint; these names stay importable from here
-from dsmop_torchrl.checkpoint import (
-    CHECKPOINT_FORMAT,
-    REQUIRED_CHECKPOINT_KEYS,
-    REWARD_ENV_KEYS,
-    ActorPolicy,
-    CheckpointPolicy,
-    build_actor,
-    checkpoint_is_discrete,
-    env_config_from_checkpoint,
-    env_id_from_checkpoint,
-    load_checkpoint,
-    policy_from_checkpoint,
-    resolve_callable,
-)
 from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V0, check_env_id
 
 EVAL_SEED_BASE = 1_000_000_000
@@ -354,7 +338,7 @@ def evaluate(
 
     Args:
         policy_factory: picklable zero-argument callable returning ``policy(obs) -> action``;
-            called once per worker process (e.g. :class:`CheckpointPolicy`).
+            called once per worker process (e.g. :class:`~dsmop_torchrl.eval.checkpoint_policy.CheckpointPolicy`).
         env_config: ``MergeRampEnv`` config; its ``density_range`` is replaced by each level's.
         levels: names in ``DENSITY_LEVELS``.
         episodes: episodes per level (the paper: 400).
@@ -362,7 +346,7 @@ def evaluate(
         max_steps: optional cap on the steps of an episode (a capped episode counts as a timeout).
         return_episodes: also return every episode record under ``"episodes"``.
         env_id: the gymnasium id of the scenario (``dsmop/MergeRamp-v0`` or ``-v1``); a checkpoint's
-            id is :func:`env_id_from_checkpoint`.
+            id is :func:`~dsmop_torchrl.checkpoint.env_id_from_checkpoint`.
         envs_per_worker: episodes each worker steps together with the batched simulator
             (:func:`run_episodes_batched`); 1 runs them one at a time. The results do not depend on
             it. Policies with ``bind_env`` (the expert) and configs the batched simulator does not run
@@ -481,27 +465,19 @@ def summarize(records: Sequence[Mapping[str, Any]], level: str | None = None) ->
 
 
 __all__ = [
-    "CHECKPOINT_FORMAT",
+    "DEFAULT_ENVS_PER_WORKER",
     "DEFAULT_EPISODES",
     "EVAL_SEED_BASE",
     "LEVEL_ORDER",
     "LEVEL_SEED_STRIDE",
     "MAX_EPISODES",
     "PROTOCOL_VERSION",
-    "ActorPolicy",
-    "CheckpointPolicy",
-    "build_actor",
     "check_training_seed",
-    "checkpoint_is_discrete",
-    "env_config_from_checkpoint",
-    "env_id_from_checkpoint",
     "eval_seed",
     "eval_seeds",
     "evaluate",
-    "load_checkpoint",
     "make_eval_env",
-    "policy_from_checkpoint",
-    "resolve_callable",
     "run_episode",
+    "run_episodes_batched",
     "summarize",
 ]

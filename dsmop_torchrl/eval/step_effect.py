@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-# the sampling lives with the policy wrapper; re-exported here, where the study first used it
-from dsmop_torchrl.checkpoint import ActorPolicy, build_actor, coupled_uniform, inverse_cdf_action  # noqa: F401
+from dsmop_torchrl.checkpoint import build_actor
+from dsmop_torchrl.eval.checkpoint_policy import ActorPolicy
 
 #: per-episode record fields compared before and after a step
 EFFECT_FIELDS = ("cost", "crash_cost", "success", "crashed", "speed", "length", "step_reward")
@@ -143,16 +143,16 @@ def step_effect(checkpoint, *, batches: int = 3, episodes: int = 400, workers: i
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from dsmop_torchrl.checkpoint import actor_export, build_actor, load_checkpoint
-    from dsmop_torchrl.eval.protocol import env_config_from_checkpoint, env_id_from_checkpoint, evaluate
-    from dsmop_torchrl.train.checkpoint import check_settings_outside_state, with_keys_added_later, with_settings
+    from dsmop_torchrl.checkpoint import actor_export, env_config_from_checkpoint, env_id_from_checkpoint, load_checkpoint
+    from dsmop_torchrl.eval.protocol import evaluate
+    from dsmop_torchrl.train.checkpoint import check_settings_outside_state, with_settings
     from dsmop_torchrl.train.dsmop import DSMOPAgent
     from dsmop_torchrl.train.loop import env_factory
 
     ckpt = load_checkpoint(checkpoint)
     if "state" not in ckpt or "agent" not in ckpt.get("state", {}):
         raise ValueError(f"{checkpoint}: a training checkpoint (with the agent's state) is needed, not an actor export")
-    saved = with_keys_added_later(ckpt["config"])
+    saved = ckpt["config"]
     c = with_settings(saved, settings or {})
     if c.get("algo") not in ("dsmop", "dsmop_no_jepa"):
         raise ValueError(f"{checkpoint}: algo {c.get('algo')!r} has no rectification branch: needs dsmop or dsmop_no_jepa")

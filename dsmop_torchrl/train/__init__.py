@@ -1,18 +1,10 @@
-"""Plumbing shared by the recipes: config checks, episode metrics, logging, checkpoints."""
-from dsmop_torchrl.train.checkpoint import (
-    CHECKPOINT_FORMAT,
-    check_resume_compatible,
-    load_checkpoint,
-    rng_state,
-    save_checkpoint,
-    set_rng_state,
-)
+"""Plumbing shared by the recipes: config checks, episode metrics, logging, the resume rule."""
+from dsmop_torchrl.train.checkpoint import check_resume_compatible
 from dsmop_torchrl.train.config import ConfigError, check_output_dir, check_unknown_keys, resolve_workers
 from dsmop_torchrl.train.metrics import episode_metrics
 from dsmop_torchrl.train.run_logger import RunLogger
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "ConfigError", "RunLogger", "check_output_dir", "check_resume_compatible",
-    "check_unknown_keys", "episode_metrics", "load_checkpoint", "resolve_workers", "rng_state",
-    "save_checkpoint", "set_rng_state",
+    "ConfigError", "RunLogger", "check_output_dir", "check_resume_compatible", "check_unknown_keys",
+    "episode_metrics", "resolve_workers",
 ]

@@ -1,17 +1,16 @@
-"""Checkpoints of training runs: the format is :mod:`dsmop_torchrl.checkpoint`'s (re-exported here);
-this module adds the rule for ``resume=``.
+"""What a training run's checkpoint records of its config, and the rule for ``resume=`` (the file
+format is :mod:`dsmop_torchrl.checkpoint`'s).
+
+:func:`run_env_spec` reads the env spec a checkpoint stores out of the recipes' config layout
+(``env.id``, ``env.config``, the env's own utility and cost settings in ``reward``).
 
 On resume the config wins or the run refuses: a resumed run rebuilds every object from the config
 and restores only learned state (weights, optimizer moments, multipliers, running statistics, the
 RNGs) from the checkpoint, so a setting that shaped the checkpoint's training (the algorithm, the
 networks, the env, the reward, the constraint, learning rates, ...) must be the same as the
 checkpoint's.  :func:`check_resume_compatible` refuses any difference outside
-:data:`RESUME_FREE_KEYS`, naming every key that differs.
-
-Two differences are no difference: an ``env.config`` entry that equals the env's own default
-(``{}`` and ``{fast_simulation: true}`` build the same env), and a section the current config does
-not have at all (since the per-algorithm config files, a PPO run's config has no ``sac`` section;
-checkpoints written before carry every algorithm's sections, which their run never read either).
+:data:`RESUME_FREE_KEYS`, naming every key that differs.  An ``env.config`` entry that equals the
+env's own default is no difference (``{}`` and ``{fast_simulation: true}`` build the same env).
 """
 from __future__ import annotations
 
@@ -19,59 +18,49 @@ import copy
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-from dsmop_torchrl.checkpoint import (  # noqa: F401  (the format's names, importable from here as before)
-    ACTOR_FORMAT,
-    CHECKPOINT_FORMAT,
-    load_checkpoint,
-    rng_state,
-    save_checkpoint,
-    save_run_checkpoint,
-    set_rng_state,
-)
+from dsmop_torchrl.checkpoint import env_spec
 
 #: config keys (dotted prefixes) a resumed run may change: how long and where it runs and what it
 #: logs, none of which the checkpoint's learned state depends on (collector.simulator: every simulator
 #: gives the same episodes bit for bit; threads: the update's floats after the resume differ in their
 #: last bits from another count's, as on another machine)
-RESUME_FREE_KEYS = ("epochs", "output_dir", "resume", "overwrite", "progress", "device", "threads", "logger",
+RESUME_FREE_KEYS = ("epochs", "output_dir", "resume", "overwrite", "progress", "threads", "logger",
                     "eval", "checkpoint", "collector.workers", "collector.backend", "collector.ray_address",
                     "collector.simulator")
 _MISSING = "<absent>"
 
-#: keys added to the configs after checkpoints had been written, with the value their absence
-#: means (the behaviour those checkpoints were trained with): resuming such a checkpoint with these
-#: values is no difference; with others it is, and is named like any difference
-KEYS_ADDED_LATER: dict[str, Any] = {
-    "env.id": "dsmop/MergeRamp-v0",  # issue 10: checkpoints from before v1 ran on v0
-    "constraint.window": 1,  # issue 11: the single-batch check
-    "constraint.z": 0.0,
-    "updater.entropy_coef": 0.0,  # issue 11: no entropy term
-    "updater.rectify_max_kl": None,  # issue 11: rectification under max_kl
-    "updater.cost_objective_xi": 0.0,  # issue 11: NCR-PG over the objective heads only
-    "critic.cost_lmbda": None,  # issue 11: one GAE lambda for every head
-    "updater.policy_steps": 1,  # issue 11: one policy step per batch
-    "updater.max_total_kl": None,
-    "updater.reuse_batches": 1,  # issue 11: the policy step on this epoch's batch only
-    "critic.reuse_batches": 1,  # issue 11: stage A on this epoch's batch only
-    "success_end": "terminal",  # issue 11: a baseline's success ended its return
-    "overwrite": False,
-    "collector.envs_per_worker": 1,  # issue 12: one episode per worker (a batched env of one is the same data)
-    "collector.carry_episodes": False,  # issue 12: every epoch started fresh episodes
-}
+#: ``reward`` keys that are also MergeRampEnv config keys (the env's own utility / cost): the env spec's
+#: config carries them, so that an evaluation's step utility is the one the run trained and logged with
+REWARD_ENV_KEYS = ("w_steer", "lambda_c", "xi", "v_max", "flow_scale")
+ACTION_TYPES = ("DiscreteMetaAction", "ContinuousAction")
 
 
-def with_keys_added_later(saved_config: Mapping) -> dict:
-    """A copy of a checkpoint's config with every :data:`KEYS_ADDED_LATER` key it lacks set to the
-    value its absence means (where the key's section exists), so that today's builders read it."""
-    config = copy.deepcopy(dict(saved_config))
-    for key, absent_means in KEYS_ADDED_LATER.items():
-        *path, name = key.split(".")
-        section = config
-        for part in path:
-            section = section.get(part) if isinstance(section, Mapping) else None
-        if isinstance(section, dict):
-            section.setdefault(name, absent_means)
-    return config
+def _default_env_config(env_id: str) -> dict:
+    import importlib
+
+    from dsmop_torchrl.envs import ENV_IDS
+
+    module, _, cls = ENV_IDS[env_id].partition(":")
+    return getattr(importlib.import_module(module), cls).default_config()
+
+
+def run_env_spec(c: Mapping) -> dict:
+    """The env spec (:func:`dsmop_torchrl.checkpoint.env_spec`) of a run config: ``env.id``, the
+    ``env.config`` overrides plus the :data:`REWARD_ENV_KEYS` of ``reward`` they do not set, and
+    whether ``env.config.action.type`` (the env's default where unset) is DiscreteMetaAction.  The
+    training ``env.density`` is not part of it: the evaluation sets each level's density."""
+    from dsmop_torchrl.envs import env_id_of_config
+
+    env_id = env_id_of_config(c)
+    config = copy.deepcopy(dict(c["env"].get("config") or {}))
+    reward = c.get("reward") or {}
+    for key in REWARD_ENV_KEYS:
+        if key in reward and key not in config:
+            config[key] = reward[key]
+    action_type = (config.get("action") or {}).get("type") or _default_env_config(env_id)["action"]["type"]
+    if action_type not in ACTION_TYPES:
+        raise ValueError(f"env.config.action.type must be one of {list(ACTION_TYPES)}, got {action_type!r}")
+    return env_spec(env_id, config, discrete=action_type == "DiscreteMetaAction")
 
 
 def with_settings(c: Mapping, settings: Mapping[str, Any]) -> dict:
@@ -174,12 +163,9 @@ def _without_env_defaults(config: Mapping) -> dict:
     env = config.get("env")
     if not isinstance(env, Mapping) or not isinstance(env.get("config"), Mapping):
         return dict(config)
-    import importlib
+    from dsmop_torchrl.envs import env_id_of_config
 
-    from dsmop_torchrl.envs import ENV_IDS, env_id_of_config
-
-    module, _, cls = ENV_IDS[env_id_of_config(config)].partition(":")
-    defaults = getattr(importlib.import_module(module), cls).default_config()
+    defaults = _default_env_config(env_id_of_config(config))
     env_config = {k: v for k, v in env["config"].items() if k not in defaults or defaults[k] != v}
     return {**config, "env": {**env, "config": env_config}}
 
@@ -190,14 +176,9 @@ def _free(key: str) -> bool:
 
 def resume_config_diff(saved_config: Mapping, config: Mapping) -> dict[str, tuple[Any, Any]]:
     """``{dotted key: (checkpoint value, config value)}`` for every key outside
-    :data:`RESUME_FREE_KEYS` whose value differs (a key absent on one side counts, except a key of
-    :data:`KEYS_ADDED_LATER` absent from the checkpoint, which takes the value its absence means, and
-    the two no-differences of the module docstring)."""
+    :data:`RESUME_FREE_KEYS` whose value differs (a key absent on one side counts; an ``env.config``
+    entry equal to the env's default is no difference)."""
     saved, current = _flatten(_without_env_defaults(saved_config)), _flatten(_without_env_defaults(config))
-    for key, absent_means in KEYS_ADDED_LATER.items():
-        if key in current:
-            saved.setdefault(key, absent_means)
-    saved = {k: v for k, v in saved.items() if k.split(".")[0] in config}  # sections this run does not have
     a = {k: v for k, v in saved.items() if not _free(k)}
     b = {k: v for k, v in current.items() if not _free(k)}
     return {k: (a.get(k, _MISSING), b.get(k, _MISSING)) for k in sorted(set(a) | set(b))

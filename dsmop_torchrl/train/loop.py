@@ -31,21 +31,25 @@ from typing import Any
 import torch
 
 from dsmop_torchrl.checkpoint import (
-    ACTOR_FORMAT, ACTOR_NAME, CHECKPOINT_NAME, load_checkpoint, refresh_actor_export, save_run_checkpoint,
+    ACTOR_FORMAT,
+    ACTOR_NAME,
+    CHECKPOINT_NAME,
+    load_checkpoint,
+    refresh_actor_export,
+    save_run_checkpoint,
     set_rng_state,
 )
-from dsmop_torchrl.train.checkpoint import check_resume_compatible
+from dsmop_torchrl.train.checkpoint import check_resume_compatible, run_env_spec
 from dsmop_torchrl.train.config import (
     ConfigError,
     auto_slot_steps,
-    carries_episodes,
     check_overrides,
     resolve_envs_per_worker,
     resolve_threads,
     resolve_workers,
 )
-from dsmop_torchrl.train.outputs import prepare_output_dir, resolve_output_dir
 from dsmop_torchrl.train.metrics import episode_metrics
+from dsmop_torchrl.train.outputs import prepare_output_dir, resolve_output_dir
 from dsmop_torchrl.train.run_logger import RunLogger
 
 ACTOR_BUILDER = "dsmop_torchrl.modules:make_actor"
@@ -96,6 +100,13 @@ def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tu
     return c, out, ckpt
 
 
+def _collector_section(c: Mapping) -> dict:
+    """``c["collector"]`` as train/config.py's resolvers read it. Episodes always carry on between
+    epochs; those resolvers still read the retired ``carry_episodes`` switch (absent: false), so it is
+    set here until train/config.py drops it."""
+    return {**c["collector"], "carry_episodes": True}
+
+
 def env_factory(c: dict):
     """``(make_env, observation shape, action spec)``: a picklable env constructor and the specs of
     one episode. The env is the native ``MergeRampBatchEnv`` with ``collector.envs_per_worker``
@@ -105,7 +116,7 @@ def env_factory(c: dict):
     from dsmop_torchrl.envs import env_id_of_config, make_merge_env
 
     make_env = functools.partial(make_merge_env, c["env"]["density"], config=c["env"]["config"], reward=c["reward"],
-                                 env_id=env_id_of_config(c), num_envs=resolve_envs_per_worker(c["collector"]),
+                                 env_id=env_id_of_config(c), num_envs=resolve_envs_per_worker(_collector_section(c)),
                                  simulator=c["collector"].get("simulator", "auto"))
     proto = make_env()
     obs_shape, action_spec = proto.observation_spec_unbatched["observation"].shape, proto.action_spec_unbatched
@@ -125,8 +136,7 @@ def make_collector(c: dict, make_env, actor):
     from torchrl.collectors import Collector, MultiSyncCollector
 
     workers = resolve_workers(c["collector"]["workers"])
-    common = dict(policy=actor, frames_per_batch=c["collector"]["frames_per_epoch"], total_frames=-1,
-                  reset_at_each_iter=not carries_episodes(c))
+    common = dict(policy=actor, frames_per_batch=c["collector"]["frames_per_epoch"], total_frames=-1)
     if workers == 1:
         return Collector(make_env, **common)
     from torchrl.weight_update import SharedMemWeightSyncScheme
@@ -155,12 +165,12 @@ def ray_init_config(c: dict) -> dict:
 
 
 @functools.cache
-def _seeded_collector_class(reset_on_seed: bool):
+def _seeded_collector_class():
     """The remote collectors' ``Collector``: its ``set_seed`` seeds the env and, as a
-    ``MultiSyncCollector`` worker does, the torch and numpy RNGs of its process (the actions' sampling);
-    ``reset_on_seed``, then resets the env, as ``MultiSyncCollector.set_seed`` does. So a seed gives a
-    remote collector what it gives the local worker of the same index: ``backend=ray`` collects the
-    data of ``backend=local`` with as many workers (one worker: a local ``Collector``, no reset)."""
+    ``MultiSyncCollector`` worker does, the torch and numpy RNGs of its process (the actions' sampling),
+    then resets the env, as ``MultiSyncCollector.set_seed`` does (and :func:`start_episodes` a local
+    ``Collector``). So a seed gives a remote collector what it gives the local worker of the same
+    index: ``backend=ray`` collects the data of ``backend=local`` with as many workers."""
     import numpy as np
     from torchrl.collectors import Collector
 
@@ -169,8 +179,7 @@ def _seeded_collector_class(reset_on_seed: bool):
             out = super().set_seed(seed, static_seed=static_seed)
             torch.manual_seed(seed)
             np.random.seed(seed)
-            if reset_on_seed:
-                self.reset()
+            self.reset()
             return out
 
         def __repr__(self) -> str:  # Ray prefixes the actor's log lines with it: one short line
@@ -198,9 +207,9 @@ def make_ray_collector(c: dict, make_env, actor):
     try:
         collector = RayCollector(
             [make_env] * workers, policy=actor, frames_per_batch=c["collector"]["frames_per_epoch"],
-            total_frames=RAY_ENDLESS, reset_at_each_iter=not carries_episodes(c), sync=True,
-            # carried episodes restart on the seed (start_episodes), as a local Collector's do on its reset
-            collector_class=_seeded_collector_class(workers > 1 or carries_episodes(c)),
+            total_frames=RAY_ENDLESS, sync=True,
+            # episodes restart on the seed (start_episodes), as a local Collector's do on its reset
+            collector_class=_seeded_collector_class(),
             ray_init_config=ray_init_config(c),
             remote_configs={"num_cpus": 1}, postproc=_unstack_single if workers == 1 else None)
     finally:  # ray.init installs a SIGTERM handler that exits at once: StopSignal's (finish the epoch) again
@@ -216,29 +225,30 @@ def epoch_seed(c: dict, epoch: int) -> int:
 
 
 def seed_epoch(collector, c: dict, epoch: int) -> None:
-    """Every epoch starts fresh episodes from its own seed: a resumed run collects the same data."""
+    """Seeds the collector's envs and this process's torch RNG with the epoch's seed."""
     seed = epoch_seed(c, epoch)
     collector.set_seed(seed)
     torch.manual_seed(seed)
 
 
 def restarts_episodes(c: Mapping, epoch: int, start_epoch: int) -> bool:
-    """Whether ``epoch`` starts all episodes afresh from its seed (:func:`start_episodes`): every epoch
-    without ``carry_episodes``; with it, the run's first epoch (a resume's included) and every epoch a
-    resume from a periodic checkpoint starts at (``epoch % checkpoint.every == 0``). So a run resumed
-    from a periodic checkpoint collects what the uninterrupted run collects; one resumed from a
-    checkpoint written between them (a signal, the end of a shorter run) restarts its episodes there."""
-    return not carries_episodes(c) or epoch == start_epoch or epoch % c["checkpoint"]["every"] == 0
+    """Whether ``epoch`` starts all episodes afresh from its seed (:func:`start_episodes`); between
+    such epochs an episode cut at an epoch's end goes on in the next. They are the run's first epoch
+    (a resume's included) and every epoch a resume from a periodic checkpoint starts at
+    (``epoch % checkpoint.every == 0``). So a run resumed from a periodic checkpoint collects what the
+    uninterrupted run collects; one resumed from a checkpoint written between them (a signal, the end
+    of a shorter run) restarts its episodes there."""
+    return epoch == start_epoch or epoch % c["checkpoint"]["every"] == 0
 
 
 def start_episodes(collector, c: dict, epoch: int) -> None:
-    """All episodes restart from the epoch's seed (:func:`seed_epoch`). Without ``carry_episodes`` the
-    collector's ``reset_at_each_iter`` resets them; with it, ``MultiSyncCollector.set_seed`` and the
-    remote collectors' (:func:`_seeded_collector_class`) reset, and a local ``Collector`` is reset here."""
+    """All episodes restart from the epoch's seed (:func:`seed_epoch`): ``MultiSyncCollector.set_seed``
+    and the remote collectors' (:func:`_seeded_collector_class`) reset, and a local ``Collector`` is
+    reset here."""
     from torchrl.collectors import Collector
 
     seed_epoch(collector, c, epoch)
-    if carries_episodes(c) and isinstance(collector, Collector):
+    if isinstance(collector, Collector):
         collector.reset()
 
 
@@ -247,10 +257,10 @@ def restore(ckpt: Mapping | None, stateful: Mapping[str, Any]) -> tuple[int, int
     if ckpt is None:
         return 0, 0
     state = ckpt["state"]
+    missing = [name for name in stateful if name not in state]
+    if missing:
+        raise ValueError(f"the checkpoint holds no state for {missing} (it holds {sorted(state)})")
     for name, obj in stateful.items():
-        if name == "agent" and name not in state:
-            # written before DSMOP-Drive became an agent (issue 13): its parts stored flat beside the actor
-            state = {**state, name: {k: v for k, v in state.items() if k not in stateful}}
         obj.load_state_dict(state[name])
     set_rng_state(ckpt["rng"])
     return ckpt["epoch"] + 1, ckpt["frames"]
@@ -267,8 +277,9 @@ def save_run(out: Path, c: dict, epoch: int, frames: int, actor, actor_kwargs: d
              stateful: Mapping[str, Any]) -> Path:
     """The run's training checkpoint (:func:`dsmop_torchrl.checkpoint.save_run_checkpoint`) and, beside
     it, its actor-only export ``actor.pt`` (kilobytes, weights-only loadable); returns the checkpoint."""
-    return save_run_checkpoint(out / CHECKPOINT_NAME, c, epoch, frames, actor, ACTOR_BUILDER, actor_kwargs, stateful,
-                               logger_run_id=logger.run_id, actor_path=out / ACTOR_NAME)
+    return save_run_checkpoint(out / CHECKPOINT_NAME, algo=c["algo"], config=c, env=run_env_spec(c), epoch=epoch,
+                               frames=frames, actor=actor, actor_builder=ACTOR_BUILDER, actor_kwargs=actor_kwargs,
+                               stateful=stateful, logger_run_id=logger.run_id, actor_path=out / ACTOR_NAME)
 
 
 class StopSignal:
@@ -373,12 +384,14 @@ def run_evaluation(c: dict, ckpt_path: Path, out: Path, epoch: int | None = None
     """The Table I protocol on the saved checkpoint (deterministic policy, fixed evaluation seeds);
     results.json carries the same metadata as ``recipes/evaluate.py`` writes (algo, epoch, frames,
     seed, episodes, seeds, workers), so a run's own evaluation and a later one read alike."""
-    from dsmop_torchrl.envs import env_id_of_config
-    from dsmop_torchrl.eval import CheckpointPolicy, env_config_from_checkpoint, evaluate, write_results
+    from dsmop_torchrl.checkpoint import env_config_from_checkpoint, env_id_from_checkpoint
+    from dsmop_torchrl.eval import evaluate, write_results
+    from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy
 
     e = c["eval"]
-    env_id = env_id_of_config(c)
-    results = evaluate(CheckpointPolicy(str(ckpt_path)), env_config_from_checkpoint(c), levels=tuple(e["levels"]),
+    ckpt = load_checkpoint(ckpt_path)  # the env spec it stores
+    env_id = env_id_from_checkpoint(ckpt)
+    results = evaluate(CheckpointPolicy(str(ckpt_path)), env_config_from_checkpoint(ckpt), levels=tuple(e["levels"]),
                        episodes=e["episodes"], workers=resolve_workers(e["workers"], key="eval.workers"),
                        env_id=env_id)
     write_results(results, out, name=c["algo"], checkpoint=str(ckpt_path), algo=c["algo"], epoch=epoch, frames=frames,
@@ -429,24 +442,22 @@ class TrainingRun:
         self.threads = resolve_threads(c.get("threads", "auto"))
         # what "auto" resolved to on this machine (all may differ after a resume elsewhere)
         self._layout = {"collector/workers": resolve_workers(c["collector"]["workers"]),
-                        "collector/envs_per_worker": resolve_envs_per_worker(c["collector"]),
+                        "collector/envs_per_worker": resolve_envs_per_worker(_collector_section(c)),
                         "collector/batched_simulator": float(
                             getattr(make_env, "keywords", {}).get("simulator") == "batched"),
                         "run/threads": self.threads}
         slot = c["collector"]["frames_per_epoch"] // (self._layout["collector/workers"]
                                                     * self._layout["collector/envs_per_worker"])
-        shortest = auto_slot_steps(c["collector"])
+        shortest = auto_slot_steps(_collector_section(c))
         if slot < shortest:  # e.g. 2048 frames on 16 workers: no N can keep the slots long
-            where = " of the epochs that restart them" if carries_episodes(c) else ""
             print(f"note: {slot} steps per episode slot and epoch (collector.frames_per_epoch / (workers x "
-                  f"envs_per_worker)), under {shortest}: the finished episodes{where}, and so J, lean "
-                  f"towards short ones (docs/performance.md)", file=sys.stderr)
+                  f"envs_per_worker)), under {shortest}: the finished episodes of the epochs that restart them, "
+                  f"and so J, lean towards short ones (docs/performance.md)", file=sys.stderr)
         every = c["checkpoint"]["every"]
-        if ckpt is not None and carries_episodes(c) and self.start_epoch % every and self.start_epoch < c["epochs"]:
+        if ckpt is not None and self.start_epoch % every and self.start_epoch < c["epochs"]:
             print(f"note: resuming at epoch {self.start_epoch}, between the epochs that restart the episodes "
                   f"(multiples of checkpoint.every={every}): its episodes restart here, so from this epoch on "
-                  f"the run collects other data than an uninterrupted one would (collector.carry_episodes)",
-                  file=sys.stderr)
+                  f"the run collects other data than an uninterrupted one would", file=sys.stderr)
 
     def __enter__(self) -> "TrainingRun":
         self.stop.__enter__()
