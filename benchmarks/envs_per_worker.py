@@ -1,7 +1,7 @@
 """What ``collector.envs_per_worker`` does to a training batch: collection speed and the episodes in it.
 
-The recipes reset every episode at the start of an epoch (``reset_at_each_iter``: every epoch starts
-fresh episodes from its own seed, which makes a resumed run collect the same data). With N episode
+Here every epoch starts fresh episodes from its own seed (``train.loop.start_episodes``; the recipes do so
+at the epochs a resume can start from, and carry episodes on between them). With N episode
 slots per worker each slot runs ``frames_per_epoch / (workers * N)`` steps per epoch, and the episode
 still running at the end is cut: its frames are trained on (bootstrapped), but it is not a finished
 episode, so the episode statistics of the batch, the constraint estimate J among them, only see the
@@ -45,23 +45,22 @@ def measure(n: int, args) -> dict:
     from dsmop_torchrl.checkpoint import build_actor, load_checkpoint
     from dsmop_torchrl.grid import load_recipe
     from dsmop_torchrl.train.config import compose_config
-    from dsmop_torchrl.train.loop import env_factory, make_collector, seed_epoch
+    from dsmop_torchrl.train.loop import env_factory, make_collector, start_episodes
     from dsmop_torchrl.train.metrics import episode_metrics
 
     torch.set_num_threads(1)
     cfg = compose_config(ROOT / "recipes" / "config", "merge_dsmop",
                          [f"collector.envs_per_worker={n}", "collector.workers=1",
-                          f"collector.frames_per_epoch={args.frames}", f"env.density={args.density}",
-                          "collector.carry_episodes=false"])  # what it measures: fresh episodes every epoch
+                          f"collector.frames_per_epoch={args.frames}", f"env.density={args.density}"])
     c = load_recipe(ROOT / "recipes", "merge_dsmop").validate(OmegaConf.create(cfg))  # as a run resolves it
-    actor = build_actor(load_checkpoint(args.actor, trusted=False), args.actor)
+    actor = build_actor(load_checkpoint(args.actor), args.actor)
     make_env, _, _ = env_factory(c)
     collector = make_collector(c, make_env, actor)
     batches, seconds = [], 0.0
     try:
         iterator = iter(collector)
         for epoch in range(args.epochs):
-            seed_epoch(collector, c, epoch)
+            start_episodes(collector, c, epoch)  # what it measures: fresh episodes every epoch
             start = time.perf_counter()
             batches.append(next(iterator))
             seconds += time.perf_counter() - start

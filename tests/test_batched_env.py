@@ -12,7 +12,7 @@ import dsmop_torchrl.envs as envs
 from dsmop_torchrl.envs import make_merge_env
 from dsmop_torchrl.envs.batched import MergeRampBatchEnv
 from dsmop_torchrl.train.checkpoint import check_resume_compatible
-from dsmop_torchrl.train.config import AUTO_SLOT_STEPS, ConfigError, resolve_envs_per_worker
+from dsmop_torchrl.train.config import ConfigError, resolve_envs_per_worker
 from recipe_helpers import assert_same_metrics, metrics, recipe_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,38 +164,23 @@ def test_envs_per_worker_config_checks():
     check(["collector.envs_per_worker=8", "collector.workers=2"])
 
 
-def _auto_by_brute_force(frames: int, workers: int) -> int:
-    """The definition: the largest N whose slots run >= AUTO_SLOT_STEPS steps and split the epoch evenly."""
-    fits = [n for n in range(1, frames + 1)
-            if frames >= workers * n * AUTO_SLOT_STEPS and frames % (2 * workers * n) == 0]
-    return max(fits, default=1)
-
-
-@pytest.mark.parametrize("frames", [2, 128, 256, 510, 512, 1000, 2048, 3000, 4096, 6144, 8192])
-@pytest.mark.parametrize("workers", [1, 2, 3, 5, 8, 16])
-def test_auto_envs_per_worker_keeps_256_steps_per_slot(frames, workers):
-    n = resolve_envs_per_worker({"workers": workers, "envs_per_worker": "auto", "frames_per_epoch": frames})
-    assert n == _auto_by_brute_force(frames, workers)
-    if n > 1:
-        assert frames // (workers * n) >= AUTO_SLOT_STEPS and frames % (2 * workers * n) == 0
-
-
-def test_auto_envs_per_worker_with_carried_episodes_keeps_128_steps_per_slot():
-    """With collector.carry_episodes the slots keep 128 steps (at most 16 episodes per worker)."""
+def test_auto_envs_per_worker_keeps_128_steps_per_slot():
+    """The slots keep 128 steps (at most 16 episodes per worker)."""
     for frames in (128, 512, 2048, 3000, 8192, 65536):
         for workers in (1, 2, 3, 8, 16):
             n = resolve_envs_per_worker({"workers": workers, "envs_per_worker": "auto", "frames_per_epoch": frames,
-                                         "carry_episodes": True})
+                                         "carry_episodes": True})  # until train/config.py drops the switch
             fits = [m for m in range(1, 17) if frames >= workers * m * 128 and frames % (2 * workers * m) == 0]
             assert n == max(fits, default=1), (frames, workers)
     resolve = lambda w: resolve_envs_per_worker({"workers": w, "envs_per_worker": "auto", "frames_per_epoch": 2048,
                                                  "carry_episodes": True})
     assert [resolve(w) for w in (1, 2, 4, 8, 16)] == [16, 8, 4, 2, 1]
+    assert resolve_envs_per_worker({"workers": 2, "envs_per_worker": 3, "frames_per_epoch": 2048}) == 3
 
 
 def test_carried_episodes_go_on_across_epochs_and_restart_from_the_seed():
-    """collector.carry_episodes: two epochs of T steps are one rollout of 2T steps (the same policy);
-    start_episodes restarts every slot from the epoch's seed, as the first epoch started."""
+    """Two epochs of T steps are one rollout of 2T steps (the same policy); start_episodes restarts
+    every slot from the epoch's seed, as the first epoch started."""
     from recipe_helpers import recipe_config
 
     from dsmop_torchrl.modules import make_actor
@@ -204,7 +189,6 @@ def test_carried_episodes_go_on_across_epochs_and_restart_from_the_seed():
     def collect(frames, epochs_to_restart):
         c = recipe_config("merge_dsmop", overrides=["collector.workers=1", "collector.envs_per_worker=2",
                                                      f"collector.frames_per_epoch={frames}"])
-        assert c["collector"]["carry_episodes"]  # the default
         c["reward"]["crash_penalty"] = 0.0
         torch.manual_seed(0)
         make_env, obs_shape, action_spec = env_factory(c)
@@ -232,17 +216,9 @@ def test_carried_episodes_go_on_across_epochs_and_restart_from_the_seed():
     for key in keys:
         assert torch.equal(restarted[key], first[key]), key
 
-    c = {"collector": {"carry_episodes": True}, "checkpoint": {"every": 10}}
+    c = {"collector": {}, "checkpoint": {"every": 10}}
     assert [e for e in range(25) if restarts_episodes(c, e, 0)] == [0, 10, 20]
     assert [e for e in range(25) if restarts_episodes(c, e, 13)] == [0, 10, 13, 20]  # 0, 10: before the resume
-    c["collector"]["carry_episodes"] = False
-    assert all(restarts_episodes(c, e, 0) for e in range(25))
-
-
-def test_auto_envs_per_worker_on_the_default_epoch():
-    resolve = lambda w: resolve_envs_per_worker({"workers": w, "envs_per_worker": "auto", "frames_per_epoch": 2048})
-    assert [resolve(w) for w in (1, 2, 4, 8, 16)] == [8, 4, 2, 1, 1]  # 8 slots of 256 steps up to 8 workers
-    assert resolve_envs_per_worker({"workers": 2, "envs_per_worker": 3, "frames_per_epoch": 2048}) == 3
 
 
 @pytest.mark.parametrize("bad", ["two", 0, -1, 1.5, True, None])
@@ -268,22 +244,13 @@ def test_a_run_logs_what_auto_resolved_to(tmp_path, capsys):
 
 def test_resume_keeps_auto_and_refuses_a_change_to_or_from_it():
     """``auto`` is a setting like a count: a checkpoint trained with it resumes with it (the resolved N
-    follows ``collector.workers``, which may change on resume); one from before it existed (absent:
-    one episode per worker) or with a count is refused with ``auto``, naming the key."""
+    follows ``collector.workers``, which may change on resume); one without the key or with a count is
+    refused with ``auto``, naming the key."""
     saved = {"collector": {"workers": 2, "envs_per_worker": "auto", "frames_per_epoch": 2048}}
     check_resume_compatible(saved, {"collector": {**saved["collector"], "workers": 1}})
     for before in ({"workers": 2, "frames_per_epoch": 2048}, {**saved["collector"], "envs_per_worker": 8}):
         with pytest.raises(ValueError, match="collector.envs_per_worker"):
             check_resume_compatible({"collector": before}, saved)
-
-
-def test_a_checkpoint_from_before_carried_episodes_resumes_only_with_fresh_ones():
-    """Absent from a checkpoint, collector.carry_episodes meant false: resuming it with the new default
-    (true) would collect other data, so it is refused naming the key; with false it resumes."""
-    saved = {"collector": {"workers": 2, "envs_per_worker": "auto", "frames_per_epoch": 2048}}
-    check_resume_compatible(saved, {"collector": {**saved["collector"], "carry_episodes": False}})
-    with pytest.raises(ValueError, match="collector.carry_episodes: checkpoint False vs now True"):
-        check_resume_compatible(saved, {"collector": {**saved["collector"], "carry_episodes": True}})
 
 
 # ------------------------------------------------------------------ the batched simulator (issue 12)

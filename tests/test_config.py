@@ -150,9 +150,8 @@ def test_the_shipped_configs_pass(name):
     ("merge_baselines", "constraint.tolerance=abc", "constraint.tolerance must be a finite number >= 0, got 'abc'"),
     ("merge_dsmop", "collector.frames_per_epoch=many", "collector.frames_per_epoch must be an integer >= 2"),
     ("merge_dsmop", "collector.workers=two", "collector.workers must be 'auto' or an integer >= 1"),
-    # never read: device
-    ("merge_dsmop", "device=cuda", r"device must be one of \['cpu'\], got 'cuda'.*not wired"),
-    ("merge_baselines", "device=cuda:0", "device must be one of"),
+    # the runs are CPU-only: there is no device setting
+    ("merge_dsmop", "+device=cuda", "unknown config key 'device'"),
     # late before: eval.* was checked only after training
     ("merge_dsmop", "eval.workers=0", "eval.workers must be >= 1, got 0"),
     ("merge_baselines", "eval.workers=x", "eval.workers must be 'auto' or an integer"),

@@ -5,7 +5,6 @@ output_dir: outputs/${algo}/seed${seed}   # gitignored; a directory holding a ru
 resume: null                 # a run directory (or its checkpoint.pt) to continue, in that directory
 overwrite: false             # true: replace the run already in output_dir
 epochs: 250                  # [paper]
-device: cpu
 threads: auto                # torch threads of the training process, i.e. the update: the collector's workers (1
                              # thread each) wait while it runs. auto: torch's own count (the cores, or
                              # OMP_NUM_THREADS). Beside other work on the same cores use 1: a 2-thread update
