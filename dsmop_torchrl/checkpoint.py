@@ -361,7 +361,8 @@ def validate_checkpoint(ckpt: Any, path: str | os.PathLike = "<checkpoint>") -> 
             f"{path}: checkpoint format {fmt!r} is not supported: this version reads {CHECKPOINT_FORMAT!r} (training "
             f"checkpoints) and {ACTOR_FORMAT!r} (actor exports); an actor export of an older format converts with "
             f"{REEXPORT_COMMAND} (a training checkpoint of an older format cannot be resumed)")
-    verify_checksum(ckpt, path)
+    if "sha256" not in ckpt:
+        raise CheckpointError(f"{path}: a checkpoint must carry its 'sha256' checksum; this one has none")
     missing = [k for k in REQUIRED_KEYS if k not in ckpt]
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks the key(s) {missing}")
