@@ -42,12 +42,13 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from dsmop_torchrl.checkpoint import ActorPolicy, actor_export, build_actor, load_checkpoint
-from dsmop_torchrl.eval.protocol import env_config_from_checkpoint, env_id_from_checkpoint, evaluate
-from dsmop_torchrl.eval.seeds import seed_intervals
-from dsmop_torchrl.train.checkpoint import (
-    check_settings_outside_state, parse_settings, with_keys_added_later, with_settings,
+from dsmop_torchrl.checkpoint import (
+    actor_export, build_actor, env_config_from_checkpoint, env_id_from_checkpoint, load_checkpoint,
 )
+from dsmop_torchrl.eval.checkpoint_policy import ActorPolicy
+from dsmop_torchrl.eval.protocol import evaluate
+from dsmop_torchrl.eval.seeds import seed_intervals
+from dsmop_torchrl.train.checkpoint import check_settings_outside_state, parse_settings, with_settings
 from dsmop_torchrl.train.dsmop import DSMOPAgent
 from dsmop_torchrl.train.loop import env_factory
 
@@ -161,10 +162,10 @@ def step_effect(checkpoint, *, batches: int = 3, episodes: int = 400, workers: i
     ckpt = load_checkpoint(checkpoint)
     if "state" not in ckpt or "agent" not in ckpt.get("state", {}):
         raise ValueError(f"{checkpoint}: a training checkpoint (with the agent's state) is needed, not an actor export")
-    saved = with_keys_added_later(ckpt["config"])
+    saved = ckpt["config"]
     c = with_settings(saved, settings or {})
-    if c.get("algo") not in ("dsmop", "dsmop_no_jepa"):
-        raise ValueError(f"{checkpoint}: algo {c.get('algo')!r} has no rectification branch: needs dsmop or dsmop_no_jepa")
+    if c.get("algo") not in ("dsmop", "dsmop_paper", "dsmop_no_jepa"):
+        raise ValueError(f"{checkpoint}: algo {c.get('algo')!r} has no rectification branch: needs dsmop, dsmop_paper or dsmop_no_jepa")
     make_env, obs_shape, action_spec = env_factory(c)
 
     def built_state(config: Mapping) -> dict:

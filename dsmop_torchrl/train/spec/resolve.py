@@ -56,48 +56,31 @@ def resolve_crash_penalty(value, constrained: bool) -> float:
 
 
 #: the episode slot length ``collector.envs_per_worker=auto`` keeps: every slot (one of the N episodes a
-#: worker steps together) runs at least this many steps per epoch. benchmarks/envs_per_worker.py measured
-#: the batch's episode statistics (J included) unbiased at 256 steps per slot and J about 0.13 too high
-#: at 128 (docs/performance.md); the 250-epoch learning check ran at 256 (docs/results.md)
-AUTO_SLOT_STEPS = 256
-#: the same with ``collector.carry_episodes``: an episode cut at an epoch's end goes on in the next epoch,
-#: so the slot length no longer censors the batch's episodes, except in the epochs where all episodes
-#: restart (one in ``checkpoint.every``); 128 steps keep those as long as a 2048-frame epoch on 16 slots
-AUTO_SLOT_STEPS_CARRIED = 128  # RETIRING (collector.carry_episodes)
-#: the most episodes ``auto`` steps together in one worker (with carried episodes; 2048 frames on one worker)
+#: worker steps together) runs at least this many steps per epoch. An episode cut at an epoch's end goes
+#: on in the next epoch, so the slot length censors the batch's episodes only in the epochs where all
+#: episodes restart (one in ``checkpoint.every``); 128 steps keep those as long as a 2048-frame epoch on
+#: 16 slots (benchmarks/envs_per_worker.py, docs/performance.md)
+AUTO_SLOT_STEPS = 128
+#: the most episodes ``auto`` steps together in one worker (2048 frames on one worker)
 AUTO_MAX_ENVS = 16
 
 
-def _carries(collector: Mapping) -> bool:  # RETIRING (collector.carry_episodes)
-    return bool(collector.get("carry_episodes", False))  # RETIRING: absent (from before it existed): no
-
-
-def carries_episodes(c: Mapping) -> bool:  # RETIRING (collector.carry_episodes)
-    """``collector.carry_episodes`` of a run config: episodes go on across epochs (absent, from before
-    it existed: no)."""
-    return _carries(c["collector"])  # RETIRING
-
-
 def auto_slot_steps(collector: Mapping) -> int:
-    """The slot length ``envs_per_worker=auto`` keeps: :data:`AUTO_SLOT_STEPS`, or
-    :data:`AUTO_SLOT_STEPS_CARRIED` with ``collector.carry_episodes``."""
-    return AUTO_SLOT_STEPS_CARRIED if _carries(collector) else AUTO_SLOT_STEPS  # RETIRING (collector.carry_episodes)
+    """The slot length ``envs_per_worker=auto`` keeps (:data:`AUTO_SLOT_STEPS`)."""
+    return AUTO_SLOT_STEPS
 
 
 def resolve_envs_per_worker(collector: Mapping) -> int:
-    """``collector.envs_per_worker`` as a count. ``"auto"``: the largest N >= 1 whose episode slots keep
-    ``S = auto_slot_steps(collector)`` steps per epoch (``frames_per_epoch >= workers x N x S``) and
-    split the epoch evenly (``frames_per_epoch`` a multiple of ``2 x workers x N``). With fresh episodes
-    every epoch S = 256 (2048 frames: N = 8 on 1 worker, 4 on 2, 1 from 8 workers on); with
-    ``carry_episodes`` S = 128 and N at most :data:`AUTO_MAX_ENVS` (2048 frames: 16 on 1 worker, 8 on 2,
-    1 from 16 on). An int >= 1 as given."""
+    """``collector.envs_per_worker`` as a count. ``"auto"``: the largest N in 1..:data:`AUTO_MAX_ENVS`
+    whose episode slots keep ``S = auto_slot_steps(collector)`` = 128 steps per epoch
+    (``frames_per_epoch >= workers x N x S``) and split the epoch evenly (``frames_per_epoch`` a multiple
+    of ``2 x workers x N``): 2048 frames give N = 16 on 1 worker, 8 on 2, 1 from 16 workers on. An int
+    >= 1 as given."""
     value = collector.get("envs_per_worker", 1)
     if value == "auto":
         workers = resolve_workers(collector.get("workers", "auto"))
         frames = collector["frames_per_epoch"]
-        n = max(1, frames // (workers * auto_slot_steps(collector)))
-        if _carries(collector):  # RETIRING
-            n = min(n, AUTO_MAX_ENVS)  # RETIRING
+        n = min(max(1, frames // (workers * auto_slot_steps(collector))), AUTO_MAX_ENVS)
         while n > 1 and frames % (2 * workers * n):
             n -= 1
         return n

@@ -362,7 +362,6 @@ class Collector:
         "episodes each worker steps together; auto: resolve.resolve_envs_per_worker", **_COUNT)
     simulator: Literal["auto", "serial", "batched"] = setting(
         "how a worker simulates its episodes; auto: batched where it runs the env config")
-    carry_episodes: bool = setting("episodes go on from one epoch to the next")  # RETIRING
     frames_per_epoch: int = setting("frames collected per epoch", low=2)
     backend: Literal["local", "ray"] = setting("local worker processes, or TorchRL's RayCollector")
     ray_address: str | None = setting(
@@ -419,10 +418,6 @@ class Run:
     resume: Path | None = setting("a run directory (or its checkpoint.pt) to continue")
     overwrite: bool = setting("replace the run already in output_dir")
     epochs: int = setting("training epochs", **_COUNT)
-    device: Literal["cpu"] = setting(  # RETIRING
-        "the recipes run on the CPU only",  # RETIRING
-        hint="the recipes do not move the networks, collectors or evaluation to another device yet (the "  # RETIRING
-             "setting is not wired), so anything else would silently run on the CPU")  # RETIRING
     threads: int | Literal["auto"] = setting("torch threads of the update; auto: torch's own count", **_COUNT)
     progress: bool = setting("a progress bar")
     checkpoint: Checkpoint = section("training checkpoints")
