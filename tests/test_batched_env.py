@@ -173,7 +173,8 @@ def test_auto_envs_per_worker_keeps_128_steps_per_slot():
             n = resolve_envs_per_worker({"workers": workers, "envs_per_worker": "auto", "frames_per_epoch": frames})
             fits = [m for m in range(1, 17) if frames >= workers * m * 128 and frames % (2 * workers * m) == 0]
             assert n == max(fits, default=1), (frames, workers)
-    resolve = lambda w: resolve_envs_per_worker({"workers": w, "envs_per_worker": "auto", "frames_per_epoch": 2048})
+    def resolve(w):
+        return resolve_envs_per_worker({"workers": w, "envs_per_worker": "auto", "frames_per_epoch": 2048})
     assert [resolve(w) for w in (1, 2, 4, 8, 16)] == [16, 8, 4, 2, 1]
     assert resolve_envs_per_worker({"workers": 2, "envs_per_worker": 3, "frames_per_epoch": 2048}) == 3
 

@@ -23,7 +23,6 @@ from dsmop_torchrl.eval import (
     format_markdown_row,
     format_markdown_table,
     format_table_i,
-    write_results,
 )
 from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy, policy_from_checkpoint
 from dsmop_torchrl.eval.policies import IDLE, LANE_LEFT, ConstantPolicy, ScriptedMergePolicy, make_linear_actor

@@ -195,7 +195,6 @@ def test_v1_observation_separates_lanes_and_shows_followers_and_the_dead_end():
     env = gym.make(ENV_ID_V1, config={"density_range": DENSITY_LEVELS["high"]})
     obs, _ = env.reset(seed=1)
     assert obs.shape == (9, 5)
-    u = env.unwrapped
     # y of the ego row: the ramp, the acceleration lane and main lane 1 read differently (v0: the
     # y range came from the ramp's single lane, so all three saturated alike)
     empty = _empty_v1()

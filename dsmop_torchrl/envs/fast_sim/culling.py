@@ -180,7 +180,7 @@ class Culling:
             return None
         # Its lane stays the closest one: past every lane end, moving along all of them, the
         # distances to all lanes grow alike; only the lateral terms (within 0.5 m) can change.
-        distance = [l.distance_with_heading(v.position, v.heading) for l in lanes.lanes]
+        distance = [lane.distance_with_heading(v.position, v.heading) for lane in lanes.lanes]
         own = distance[lanes.row_of_lane[id(lane)]]
         if sorted(distance)[1] - own <= 1.0 or min(distance) != own:
             return None

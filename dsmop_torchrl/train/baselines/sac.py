@@ -180,7 +180,7 @@ class SACAgent:
         metrics = {"policy/loss_actor": actor_loss, "critic/loss_qvalue": out["loss_qvalue"],
                    "policy/alpha": out["alpha"], "policy/entropy": out["entropy"]}
         if cost_out:
-            actor_loss = (actor_loss + sum(l * p for l, p in zip(lams, penalties))) / (1 + lams.sum())
+            actor_loss = (actor_loss + sum(lam * p for lam, p in zip(lams, penalties))) / (1 + lams.sum())
             loss = loss + sum(o["loss_cost_qvalue"] for o in cost_out)
             metrics["critic/loss_cost_qvalue"] = sum(o["loss_cost_qvalue"] for o in cost_out)
             metrics["critic/cost_qvalue"] = cost_out[0]["cost_qvalue"]
