@@ -12,12 +12,6 @@ spec.loader.exec_module(import_graph)
 
 GRAPH = import_graph.import_graph()
 
-#: cycles inside code being rewritten (issue 38: envs/fast_sim and FastRoad become envs/sim/), each
-#: listed until the rewrite lands; test_pending_cycles_still_exist says when an entry can go
-PENDING_CYCLES = [
-    # fast_sim/frame.py imports FastRoad (which imports frame and behaviour) for an annotation only
-    ["dsmop_torchrl.envs.fast_road", "dsmop_torchrl.envs.fast_sim.behaviour", "dsmop_torchrl.envs.fast_sim.frame"],
-]
 #: one-off studies, which live in recipes/studies/ and not in the library
 STUDIES = ("step_effect",)
 
@@ -39,14 +33,8 @@ def test_cycle_finding_on_a_small_graph():
 
 
 def test_no_import_cycles():
-    found = [c for c in import_graph.cycles(GRAPH) if c not in PENDING_CYCLES]
-    loops = [f"{' -> '.join(import_graph.cycle_path(GRAPH, c))} (all of {c})" for c in found]
+    loops = [f"{' -> '.join(import_graph.cycle_path(GRAPH, c))} (all of {c})" for c in import_graph.cycles(GRAPH)]
     assert not loops, "import cycles (function-local imports count):\n" + "\n".join(loops)
-
-
-def test_pending_cycles_still_exist():
-    gone = [c for c in PENDING_CYCLES if c not in import_graph.cycles(GRAPH)]
-    assert not gone, f"these cycles are gone: remove them from PENDING_CYCLES: {gone}"
 
 
 def test_eval_does_not_import_train():

@@ -9,22 +9,18 @@ numpy pass (``_Frame``) and each lane's on-lane objects are sorted once; a query
 from __future__ import annotations
 
 from bisect import bisect_left
-from typing import TYPE_CHECKING
-
 import numpy as np
 from highway_env.vehicle.objects import Landmark, RoadObject
 
 from dsmop_torchrl.envs.fast_sim.kinds import _same_methods
 from dsmop_torchrl.envs.sim.lanes import LaneTable
 
-if TYPE_CHECKING:
-    from dsmop_torchrl.envs.fast_road import FastRoad
-
-
 class _Frame:
     """The road's state at the start of ``act()``: positions do not change until ``step()``."""
 
-    def __init__(self, road: FastRoad, lanes: LaneTable, coordinates=None) -> None:
+    # road: the FastRoad whose frame this is (any highway-env Road: its vehicles and objects; not
+    # imported, so that fast_road -> fast_sim stays one-way)
+    def __init__(self, road, lanes: LaneTable, coordinates=None) -> None:
         items = road.vehicles + road.objects
         n = len(items)
         self.items = items
