@@ -249,20 +249,17 @@ def test_dsmop_state_dict_continues_exactly():
     assert all(torch.equal(p, q) for p, q in zip(actor.parameters(), actor2.parameters()))
 
 
-def test_restore_reads_the_flat_layout_of_earlier_dsmop_checkpoints():
+def test_restore_refuses_a_state_without_the_agent():
+    """The flat layout of early DSMOP-Drive checkpoints ({actor, value_loss, jepa_loss, ...}) is no
+    longer read: restore names what is missing and what the checkpoint holds."""
     from dsmop_torchrl.checkpoint import rng_state
     from dsmop_torchrl.train.loop import restore
 
     c = small_config("dsmop")
     actor, agent = build_agent(c)
-    agent.update(fixed_batch(actor))
-    flat = copy.deepcopy({"actor": actor.state_dict(), **agent.state_dict()})  # state = {actor, value_loss, jepa_loss, ...}
-    actor2, agent2 = build_agent(c)
-    assert restore({"state": flat, "rng": rng_state(), "epoch": 4, "frames": 640},
-                   {"actor": actor2, "agent": agent2}) == (5, 640)
-    for (name, p), q in zip(agent.value_loss.state_dict().items(), agent2.value_loss.state_dict().values()):
-        assert torch.equal(p, q), name
-    assert agent2.optimizer.state_dict()["state"].keys() == agent.optimizer.state_dict()["state"].keys()
+    flat = {"actor": actor.state_dict(), **agent.state_dict()}
+    with pytest.raises(ValueError, match=r"no state for \['agent'\] \(it holds \['actor', "):
+        restore({"state": flat, "rng": rng_state(), "epoch": 4, "frames": 640}, {"actor": actor, "agent": agent})
 
 
 def test_shared_helpers():

@@ -442,7 +442,7 @@ class DSMOPCritic:
     reward_scale: list[float] = setting("per-head scale (eff, flow, comf, cost)", length=4, **_GE0)
     head_rewards: Literal[
         "raw", "absorbing",
-    ] = setting("what the objective heads learn (train/dsmop.py's HeadRewards)")
+    ] = setting("what the objective heads learn (objectives/shaping.py's HeadRewards)")
     max_grad_norm: float = setting("gradient clipping norm", **_GT0)
 
 
