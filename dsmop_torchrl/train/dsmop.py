@@ -204,7 +204,7 @@ class DSMOPAgent:
 
         ``rectify``: ``"check"`` (training) takes the branch the check picks; a study may force one
         instead (``None``: NCR-PG; an index: the rectification of that cost head), the check still
-        running and reporting (``dsmop_torchrl.eval.step_effect``). DSR-MOPO only.
+        running and reporting (``recipes/studies/step_effect.py``). DSR-MOPO only.
         """
         self.value_loss.compute_advantage(batch, use_target=False)
         report = self.check(batch)
