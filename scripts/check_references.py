@@ -1,14 +1,18 @@
 """Re-evaluate every shipped actor (reference/**/actor.pt) with the Table I protocol and compare the
 result with the results.json shipped beside it: ``levels`` (every metric, its std and se) and
-``env_config`` must be identical.
+``env_config``. A run is ``identical`` when every value is equal bit for bit, ``equal to rounding``
+when the only differences are floats within 1e-12 relative (the last bits of a mean or a standard
+error: numpy's summation and BLAS paths round differently on another CPU; the counts, successes,
+crashes and costs are then equal), and ``differs`` otherwise.
 
     python scripts/check_references.py                          # every reference with a results.json
     python scripts/check_references.py v1/dsmop/seed0 ppo/seed0 # some of them
     python scripts/check_references.py --workers 2 --out outputs/reference_check
+    python scripts/check_references.py --compare-only              # the evaluations already written
 
 Each evaluation runs ``recipes/evaluate.py <run> --out <out>/<run>`` (the command a reader uses) and
-its results.json is compared key by key; one line per run says ``identical`` or names the first
-differing field. Exit status 1 if any run differs. Nothing is written under reference/.
+its results.json is compared key by key; one line per run gives its verdict. Exit status 1 if any
+run differs beyond rounding. Nothing is written under reference/.
 """
 from __future__ import annotations
 
@@ -31,25 +35,34 @@ def evaluated_runs() -> list[str]:
                   if (p.parent / "results.json").is_file())
 
 
-def first_difference(new, old, path: str = "") -> str | None:
-    """The first key path where two JSON values differ (exact: floats bit for bit), or None."""
+ROUNDING = 1e-12  # relative: a few ulps of a float64 mean over 400 episodes
+
+
+def differences(new, old, path: str = "") -> list[tuple[str, object, object]]:
+    """Every (key path, new, shipped) where two JSON values differ (floats bit for bit)."""
     if isinstance(new, dict) and isinstance(old, dict):
-        for key in sorted(set(new) | set(old)):
-            if key not in new or key not in old:
-                return f"{path}{key}: only in the {'shipped' if key in old else 'new'} file"
-            found = first_difference(new[key], old[key], f"{path}{key}.")
-            if found:
-                return found
-        return None
-    if isinstance(new, list) and isinstance(old, list):
-        if len(new) != len(old):
-            return f"{path.rstrip('.')}: length {len(new)} vs {len(old)}"
-        for i, (a, b) in enumerate(zip(new, old)):
-            found = first_difference(a, b, f"{path}{i}.")
-            if found:
-                return found
-        return None
-    return None if new == old else f"{path.rstrip('.')}: {new!r} (new) vs {old!r} (shipped)"
+        return [d for key in sorted(set(new) | set(old), key=str)
+                for d in differences(new.get(key, "<missing>"), old.get(key, "<missing>"), f"{path}{key}.")]
+    if isinstance(new, list) and isinstance(old, list) and len(new) == len(old):
+        return [d for i, (a, b) in enumerate(zip(new, old)) for d in differences(a, b, f"{path}{i}.")]
+    return [] if new == old else [(path.rstrip("."), new, old)]
+
+
+def is_rounding(new, old) -> bool:
+    return (isinstance(new, float) and isinstance(old, float) and not isinstance(new, bool)
+            and abs(new - old) <= ROUNDING * max(abs(new), abs(old)))
+
+
+def verdict(new: dict, old: dict) -> str:
+    found = [d for key in COMPARED for d in differences({key: new.get(key)}, {key: old.get(key)})]
+    if not found:
+        return "identical"
+    real = [d for d in found if not is_rounding(d[1], d[2])]
+    if not real:
+        worst = max(abs(a - b) / max(abs(a), abs(b)) for _, a, b in found)
+        return f"equal to rounding ({len(found)} floats differ, at most {worst:.1e} relative)"
+    key, a, b = real[0]
+    return f"differs at {key}: {a!r} (new) vs {b!r} (shipped); {len(real)} values beyond rounding"
 
 
 def cpu_model() -> str:
@@ -68,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=None, help="evaluation processes (default: all cores)")
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "reference_check",
                         help="where the new results.json go (default outputs/reference_check, never reference/)")
+    parser.add_argument("--compare-only", action="store_true",
+                        help="compare the results.json already under --out, without evaluating")
     args = parser.parse_args(argv)
     runs = args.runs or evaluated_runs()
     unknown = [r for r in runs if not (REFERENCE / r / "results.json").is_file()]
@@ -78,26 +93,26 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --out must not be under reference/ (it would overwrite what ships)", file=sys.stderr)
         return 2
     print(f"cpu: {cpu_model()}")
-    failed = 0
+    failed, counts = 0, {}
     for run in runs:
         out = args.out / run
         cmd = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), str(REFERENCE / run), "--out", str(out)]
         if args.workers:
             cmd += ["--workers", str(args.workers)]
         start = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = None if args.compare_only else subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - start
-        if proc.returncode:
+        if proc is not None and proc.returncode:
             failed += 1
             print(f"{run}: evaluation failed ({proc.returncode}): {proc.stderr.strip()[-400:]}", flush=True)
             continue
         new = json.loads((out / "results.json").read_text())
         old = json.loads((REFERENCE / run / "results.json").read_text())
-        diff = next((d for key in COMPARED if (d := first_difference({key: new.get(key)}, {key: old.get(key)}))),
-                    None)
-        failed += diff is not None
-        print(f"{run}: {'identical' if diff is None else 'differs at ' + diff} ({wall:.0f} s)", flush=True)
-    print(f"{len(runs) - failed} of {len(runs)} identical in {', '.join(COMPARED)}")
+        said = verdict(new, old)
+        counts[said.split(" (")[0].split(" at ")[0]] = counts.get(said.split(" (")[0].split(" at ")[0], 0) + 1
+        failed += said.startswith("differs")
+        print(f"{run}: {said} ({wall:.0f} s)", flush=True)
+    print(f"{len(runs)} runs, {', '.join(COMPARED)}: " + ", ".join(f"{n} {k}" for k, n in counts.items()))
     return 1 if failed else 0
 
 
