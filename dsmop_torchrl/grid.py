@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dsmop_torchrl import run_lock
 from dsmop_torchrl.train.spec.compose import compose_config
 from dsmop_torchrl.train.spec.schema import ConfigError
 
@@ -308,9 +309,33 @@ def run_grid(spec: Mapping[str, Any], out: str | os.PathLike, recipes_dir: str |
              address: str | None = None, num_cpus: int | None = None,
              log: Callable[[str], None] = lambda s: print(s, file=sys.stderr, flush=True)) -> GridRun:
     """Run every unfinished trial of ``spec`` on Ray (see the module docstring); write
-    ``<out>/grid.json``. ``num_cpus``: the CPUs of a local Ray instance (default: all cores)."""
+    ``<out>/grid.json``. ``num_cpus``: the CPUs of a local Ray instance (default: all cores).
+    ``out`` is locked first, for the whole grid (:func:`lock_grid_dir`): a second grid there is
+    refused before anything is checked or written."""
     spec = check_spec(spec)
     out, recipes_dir = Path(out), Path(recipes_dir).resolve()
+    lock = lock_grid_dir(out)
+    try:
+        return _run_grid(spec, out, recipes_dir, address, num_cpus, log)
+    finally:
+        run_lock.release(lock)
+
+
+def lock_grid_dir(out: Path) -> run_lock.DirLock:
+    """This process's lock on the grid directory ``out`` (:mod:`dsmop_torchrl.run_lock`; reentrant,
+    so ``recipes/grid.py`` holds it around run_grid and the summary): ``GridError`` naming the
+    holder's PID and host while another grid runs there, or if ``out`` is not writable."""
+    try:
+        return run_lock.acquire(out, what=f"the grid directory {str(out)!r}",
+                                advice="wait for that grid to end (its trials go on there), or choose another --out")
+    except run_lock.DirInUse as err:
+        raise GridError(str(err)) from None
+    except OSError as err:
+        raise GridError(f"the grid directory {str(out)!r} is not writable: {err}") from None
+
+
+def _run_grid(spec: Mapping[str, Any], out: Path, recipes_dir: Path, address: str | None, num_cpus: int | None,
+              log: Callable[[str], None]) -> GridRun:
     trials = plan(spec, out)
     check_trials(trials, recipes_dir)
     out.mkdir(parents=True, exist_ok=True)

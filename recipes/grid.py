@@ -21,7 +21,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from dsmop_torchrl.grid import GridError, check_spec, load_spec, plan, run_grid, summarize, trial_state
+from dsmop_torchrl import run_lock
+from dsmop_torchrl.grid import GridError, check_spec, load_spec, lock_grid_dir, plan, run_grid, summarize, trial_state
 
 RECIPES_DIR = Path(__file__).resolve().parent
 
@@ -62,17 +63,24 @@ def main(argv=None) -> int:
         out = args.out or Path("outputs") / "grid" / spec["name"]
         if args.num_cpus is not None and args.num_cpus < 1:
             raise GridError(f"--num-cpus must be >= 1, got {args.num_cpus}")
+        lock = lock_grid_dir(out)  # for the trials and the summary: a second grid on --out is refused
+    except GridError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    try:
         failed = []
         if not args.summary_only:
             failed = run_grid(spec, out, RECIPES_DIR, address=args.address, num_cpus=args.num_cpus).failed
+        summary = summarize(spec, out, reps=args.reps)
+        figure = plot_grid(spec, out)
     except GridError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # run_grid has shut its Ray instance down; the trials' checkpoints stay
         print(f"interrupted: run the same command again to resume the unfinished trials of {out}", file=sys.stderr)
         return 130
-    summary = summarize(spec, out, reps=args.reps)
-    figure = plot_grid(spec, out)
+    finally:
+        run_lock.release(lock)
     print((out / "table.md").read_text())
     print(f"wrote {out / 'table.md'}, {out / 'summary.json'}" + (f", {figure}" if figure else ""))
     if failed:

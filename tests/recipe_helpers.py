@@ -3,6 +3,7 @@ import json
 import os
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,3 +39,25 @@ def assert_same_metrics(a: list[dict], b: list[dict]) -> None:
             if key.startswith("time/") or (isinstance(value, float) and value != value):
                 continue
             assert rb[key] == value, (ra["epoch"], key)
+
+
+LOCK_HOLDER = textwrap.dedent("""
+    import os, sys, time
+    from dsmop_torchrl import run_lock
+    run_lock.acquire(sys.argv[1])
+    if sys.argv[2] == "fork" and os.fork() == 0:  # a child that keeps the lock file open
+        time.sleep(60)
+        os._exit(0)
+    print("locked", flush=True)
+    sys.stdin.read()  # until the test closes stdin or kills us
+""")
+
+
+def lock_holder(directory, mode="plain") -> subprocess.Popen:
+    """A process holding dsmop_torchrl.run_lock's lock on ``directory`` until killed (``mode="fork"``:
+    and a forked child of it keeping the lock file open for 60 s)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", LOCK_HOLDER, str(directory), mode], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    assert proc.stdout.readline().strip() == "locked"
+    return proc

@@ -9,7 +9,7 @@ import time
 
 import pytest
 import yaml
-from recipe_helpers import ROOT, metrics
+from recipe_helpers import ROOT, lock_holder, metrics
 
 from dsmop_torchrl.grid import GridError, check_spec, check_trials, method_dir, plan, trial_state
 
@@ -70,6 +70,23 @@ def test_every_trial_config_is_checked_before_anything_runs(tmp_path):
     code, _, err = run_grid_command([SMOKE, "--out", tmp_path / "g", "--override", "eval.levels=[low,extreme]"])
     assert code == 2 and "trial DSMOP-Drive/seed0: eval.levels: unknown density level" in err
     assert not (tmp_path / "g").exists()  # nothing ran, nothing was written
+
+
+@pytest.mark.slow
+def test_a_grid_directory_in_use_is_refused(tmp_path):
+    """While another process holds the grid directory (a grid running there), a grid on the same
+    --out, even --summary-only, is refused at once, naming the holder's PID, and writes nothing."""
+    out = tmp_path / "g"
+    holder = lock_holder(out)
+    try:
+        for extra in ([], ["--summary-only"]):
+            code, _, err = run_grid_command([SMOKE, "--out", out, *extra], timeout=120)
+            assert code == 2 and f"the grid directory {str(out)!r} is in use by another process: PID {holder.pid}" \
+                in err, err[-2000:]
+            assert sorted(p.name for p in out.iterdir()) == [".lock"]
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 def test_plan_and_trial_states(tmp_path):

@@ -4,8 +4,10 @@ into the resumed directory, a changed cost limit on resume is refused, and a def
 `git status` clean."""
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 from recipe_helpers import ROOT, metrics
@@ -141,3 +143,57 @@ def test_a_default_run_leaves_git_status_clean():
         assert ignored.returncode == 0
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _start(recipe, args, cwd):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_SILENT": "true"}
+    return subprocess.Popen([sys.executable, str(recipe), *TINY[recipe], *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
+
+
+def _wait_for(path, procs, timeout=240):
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert time.monotonic() < deadline, f"{path} did not appear"
+        for p in procs:
+            assert p.poll() is None, p.communicate()[1][-3000:]
+        time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_two_trainings_and_a_resume_on_one_directory_one_runs(tmp_path):
+    """Two trainings started at once on one output_dir: one runs, the other is refused at once (exit 2,
+    the winner's PID named). A resume= of the directory while the winner lives is refused too. The
+    winner killed (SIGKILL: the kernel drops its lock), a resume takes its lock over with a note and
+    completes the run; metrics.jsonl holds each epoch once, in order."""
+    out, epochs = tmp_path / "run", 6
+    args = [f"epochs={epochs}", "checkpoint.every=1", f"output_dir={out}"]
+    first, second = _start(DSMOP, args, tmp_path), _start(DSMOP, args, tmp_path)
+    procs = {first.pid: first, second.pid: second}
+    # the loser leaves at once, the winner trains on
+    loser = None
+    deadline = time.monotonic() + 240
+    while loser is None:
+        assert time.monotonic() < deadline, "neither run was refused"
+        loser = next((p for p in procs.values() if p.poll() is not None), None)
+        time.sleep(0.2)
+    err = loser.communicate()[1]
+    winner = next(p for p in procs.values() if p is not loser)
+    assert loser.returncode == 2, err[-3000:]
+    assert f"is in use by another process: PID {winner.pid} on host " in err and str(out) in err
+    assert winner.poll() is None
+    try:
+        _wait_for(out / "checkpoint.pt", [winner])
+        winner.send_signal(signal.SIGSTOP)  # alive and holding the lock, for as long as the resume takes to start
+        proc = run(DSMOP, args[:-1] + [f"resume={out}"], cwd=tmp_path, check=False)
+        assert proc.returncode == 2 and f"the resumed run {str(out)!r} is in use by another process: PID " \
+            f"{winner.pid}" in proc.stderr, proc.stderr[-3000:]
+    finally:
+        winner.kill()
+        winner.communicate()
+    done = len(metrics(out))
+    assert 1 <= done < epochs and [r["epoch"] for r in metrics(out)] == list(range(done))
+    proc = run(DSMOP, args[:-1] + [f"resume={out}"], cwd=tmp_path)
+    assert f"took over the lock {out / '.lock'} left by PID {winner.pid}" in proc.stderr
+    assert [r["epoch"] for r in metrics(out)] == list(range(epochs))
+    assert not (out / ".lock").exists()  # released at the end

@@ -30,6 +30,7 @@ from typing import Any
 
 import torch
 
+from dsmop_torchrl import run_lock
 from dsmop_torchrl.checkpoint import (
     ACTOR_FORMAT,
     ACTOR_NAME,
@@ -49,7 +50,7 @@ from dsmop_torchrl.train.spec.resolve import (
 )
 from dsmop_torchrl.train.spec.schema import ConfigError
 from dsmop_torchrl.train.metrics import episode_metrics
-from dsmop_torchrl.train.outputs import prepare_output_dir, resolve_output_dir
+from dsmop_torchrl.train.outputs import check_no_run, lock_run_directory, prepare_output_dir, run_directory
 from dsmop_torchrl.train.run_logger import RunLogger
 
 ACTOR_BUILDER = "dsmop_torchrl.modules:make_actor"
@@ -74,16 +75,23 @@ def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tu
     """``(config dict, output dir, checkpoint to resume or None)``; a config error exits with status 2.
 
     Everything is checked before any work: the config (``validate``), the run directory
-    (:mod:`dsmop_torchrl.train.outputs`: an existing run is refused unless ``resume=`` or
-    ``overwrite=true``; ``resume=`` writes only into the resumed run's directory), the checkpoint
+    (:mod:`dsmop_torchrl.train.outputs`: locked for this process first, so that a second training
+    or a resume there is refused while this run lives; an existing run is refused unless ``resume=``
+    or ``overwrite=true``; ``resume=`` writes only into the resumed run's directory), the checkpoint
     and its config (:func:`~dsmop_torchrl.train.checkpoint.check_resume_compatible`: the config
     wins or the run refuses). Only then does ``overwrite=true`` delete the previous run's files.
+    The lock is :class:`TrainingRun`'s to release (at the end of ``finish``, or when the epoch loop
+    raises); an error between the two leaves it to this process's exit.
     ``output_dir_given``: see :func:`~dsmop_torchrl.train.outputs.resolve_output_dir`."""
+    lock = None
     try:
         c = validate(cfg)
-        out, resume = resolve_output_dir(c, output_dir_given)
+        out, resume = run_directory(c, output_dir_given)
+        lock = lock_run_directory(out, resuming=resume is not None)
         ckpt = None
-        if resume is not None:
+        if resume is None:
+            check_no_run(out, c.get("overwrite", False))
+        else:
             ckpt = load_checkpoint(resume)
             if ckpt["format"] == ACTOR_FORMAT:
                 raise ValueError(f"{resume}: an actor-only export holds no training state; resume= needs the "
@@ -91,8 +99,14 @@ def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tu
             check_resume_compatible(ckpt["config"], c)
         out = prepare_output_dir(out, overwrite=c.get("overwrite", False))
     except (ConfigError, FileNotFoundError, ValueError) as err:
+        if lock is not None:
+            run_lock.release(lock)
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    except BaseException:
+        if lock is not None:
+            run_lock.release(lock)
+        raise
     if ckpt is not None:
         print(f"resuming {resume} (epoch {ckpt['epoch']}) in {out}", file=sys.stderr)
         if refresh_actor_export(ckpt, out / ACTOR_NAME):  # killed between the checkpoint's and the actor's write
@@ -417,16 +431,22 @@ class TrainingRun:
     ``checkpoint.every`` epochs and moves the progress bar. Leaving the ``with`` block normally
     checkpoints the last completed epoch; an exception leaves the last checkpoint as it was (the
     state may be half updated). ``run.finish()`` exits with ``128 + signal`` after a signal, else
-    records the video and runs the final evaluation.
+    records the video and runs the final evaluation. The run directory's lock (:func:`prepare`'s)
+    is released at the end of ``finish()``, or when the ``with`` block raises.
     """
 
     def __init__(self, c: dict, out: Path, ckpt: Mapping | None, make_env, actor, actor_kwargs: dict,
                  stateful: Mapping[str, Any]) -> None:
         self.c, self.out, self.make_env, self.actor, self.actor_kwargs = c, out, make_env, actor, actor_kwargs
         self.stateful = stateful
-        self.start_epoch, self.frames = restore(ckpt, stateful)
+        self.lock = run_lock.held(out)  # prepare's lock on the run directory: released at the run's end
+        try:
+            self.start_epoch, self.frames = restore(ckpt, stateful)
+            self.logger = make_logger(c, out, ckpt)
+        except BaseException:
+            self._release()
+            raise
         self.epoch = self.start_epoch - 1  # the last completed epoch
-        self.logger = make_logger(c, out, ckpt)
         self.ckpt_path = out / CHECKPOINT_NAME
         self.stop = StopSignal()
         self._times = (0.0, 0.0)
@@ -469,6 +489,13 @@ class TrainingRun:
         finally:
             torch.set_num_threads(self._threads_before)  # the collector's change and ours end with the run
             self.stop.__exit__(exc_type, exc, tb)
+            if exc_type is not None:  # no finish() follows
+                self._release()
+
+    def _release(self) -> None:
+        if self.lock is not None:
+            lock, self.lock = self.lock, None
+            run_lock.release(lock)
 
     def epochs(self):
         iterator = iter(self.collector)
@@ -518,8 +545,11 @@ class TrainingRun:
         """Exit with 128 + signal after a signal; else the video and the final evaluation. Returns
         the run's result: ``output_dir``, the last ``epoch`` and ``frames``, and the evaluation's
         ``results`` (the results.json written; ``None`` with ``eval.run=false``)."""
-        self.stop.exit_if_interrupted(self.epoch, self.ckpt_path, self.out, self.logger)
-        finish(self.c, self.actor, self.logger, self.out, self.ckpt_path, self.epoch, self.frames)
-        path = self.out / "results.json"
-        results = json.loads(path.read_text()) if self.c["eval"]["run"] and path.is_file() else None
+        try:
+            self.stop.exit_if_interrupted(self.epoch, self.ckpt_path, self.out, self.logger)
+            finish(self.c, self.actor, self.logger, self.out, self.ckpt_path, self.epoch, self.frames)
+            path = self.out / "results.json"
+            results = json.loads(path.read_text()) if self.c["eval"]["run"] and path.is_file() else None
+        finally:  # the run directory is free for a resume or another run
+            self._release()
         return {"output_dir": str(self.out), "epoch": self.epoch, "frames": self.frames, "results": results}

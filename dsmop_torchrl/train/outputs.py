@@ -6,6 +6,9 @@
 * ``resume=<run dir or checkpoint file>`` continues that run in its own directory and writes nowhere
   else: ``output_dir`` becomes that directory; an ``output_dir=`` given on the command line that
   names another directory is refused.  ``resume=`` and ``overwrite=true`` exclude each other.
+* The run directory is locked for the whole run (:func:`lock_run_directory`, ``<dir>/.lock``):
+  a second training, or a resume, in a directory a live run holds is refused at once, naming the
+  holder's PID and host, before it writes anything there.
 """
 from __future__ import annotations
 
@@ -14,7 +17,9 @@ import shutil
 from collections.abc import Iterable, MutableMapping
 from pathlib import Path
 
+from dsmop_torchrl import run_lock
 from dsmop_torchrl.checkpoint import ACTOR_NAME, CHECKPOINT_NAME
+from dsmop_torchrl.run_lock import DirLock
 from dsmop_torchrl.train.spec.resolve import check_output_dir
 from dsmop_torchrl.train.spec.schema import ConfigError
 
@@ -53,13 +58,14 @@ def existing_run(out: Path) -> list[str]:
     return [name for name in RUN_MARKERS if (out / name).exists()]
 
 
-def resolve_output_dir(c: MutableMapping, output_dir_given: bool | None = None) -> tuple[Path, Path | None]:
-    """Check ``output_dir`` / ``resume`` / ``overwrite`` of the run config ``c`` and return
-    ``(run directory, checkpoint to resume or None)``; sets ``c["output_dir"]`` to the run directory.
+def run_directory(c: MutableMapping, output_dir_given: bool | None = None) -> tuple[Path, Path | None]:
+    """``(run directory, checkpoint to resume or None)`` of the run config ``c``, from its
+    ``output_dir`` / ``resume`` / ``overwrite``; sets ``c["output_dir"]`` to the run directory.
+    Whether a new run's directory already holds one is :func:`check_no_run`'s question (asked once
+    the directory is locked: :func:`lock_run_directory`).
 
     ``output_dir_given``: whether ``output_dir`` was set explicitly (``None``: ask Hydra; outside a
-    Hydra app it counts as not given). Raises ``ConfigError`` / ``FileNotFoundError``; writes nothing
-    (:func:`prepare_output_dir` does)."""
+    Hydra app it counts as not given). Raises ``ConfigError`` / ``FileNotFoundError``; writes nothing."""
     overwrite = c.get("overwrite", False)
     if not isinstance(overwrite, bool):
         raise ConfigError(f"overwrite must be true or false, got {overwrite!r}")
@@ -79,12 +85,37 @@ def resolve_output_dir(c: MutableMapping, output_dir_given: bool | None = None) 
                               "directory); to start a new run from elsewhere, leave out resume=")
         c["output_dir"] = str(run_dir)
         return run_dir, ckpt
-    out = Path(out_value)
+    return Path(out_value), None
+
+
+def check_no_run(out: Path, overwrite: bool) -> None:
+    """A new run's directory must not hold a run (:data:`RUN_MARKERS`) unless ``overwrite``."""
     found = existing_run(out)
     if found and not overwrite:
         raise ConfigError(f"output_dir {str(out)!r} already holds a run ({', '.join(found)}): continue it with "
                           f"resume={out}, replace it with overwrite=true, or choose another output_dir=")
-    return out, None
+
+
+def resolve_output_dir(c: MutableMapping, output_dir_given: bool | None = None) -> tuple[Path, Path | None]:
+    """:func:`run_directory`, and for a new run :func:`check_no_run`; writes nothing
+    (:func:`prepare_output_dir` does)."""
+    out, ckpt = run_directory(c, output_dir_given)
+    if ckpt is None:
+        check_no_run(out, c.get("overwrite", False))
+    return out, ckpt
+
+
+def lock_run_directory(out: Path, resuming: bool) -> DirLock:
+    """This process's lock on the run directory ``out`` (created if needed), held for the whole run
+    (:mod:`dsmop_torchrl.run_lock`): ``ConfigError`` naming the holder's PID and host while another
+    run (a training, a resume) writes there, or if ``out`` is not writable."""
+    what = f"{'the resumed run' if resuming else 'output_dir'} {str(out)!r}"
+    try:
+        return run_lock.acquire(out, what=what, advice="wait for that run to end, or choose another output_dir=")
+    except run_lock.DirInUse as err:
+        raise ConfigError(str(err)) from None
+    except OSError as err:
+        raise ConfigError(f"output_dir {str(out)!r} is not writable: {err}") from None
 
 
 def prepare_output_dir(out: Path, overwrite: bool, outputs: Iterable[str] = RUN_OUTPUTS) -> Path:
