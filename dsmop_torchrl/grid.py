@@ -89,6 +89,16 @@ def method_dir(method: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", method.replace("/", "-")).strip("_") or "method"
 
 
+def _check_name(name: Any) -> None:
+    """A grid's ``name`` names its folder (``outputs/grid/<name>``): one plain path component, never
+    a path (no separator, not ``.`` or ``..``), so that no spec can write outside the grid folder."""
+    if not isinstance(name, str) or not name.strip():
+        raise GridError(f"name must be a non-empty string, got {name!r}")
+    if any(sep in name for sep in ("/", "\\", "\0")) or name in (".", "..") or Path(name).name != name:
+        raise GridError(f"name must be a plain name, not a path (it names the grid's folder outputs/grid/<name>: "
+                        f"no '/' or '\\', not '.' or '..'), got {name!r}")
+
+
 def _check_overrides(where: str, overrides: Any) -> list[str]:
     if isinstance(overrides, str) or not isinstance(overrides, Sequence):
         raise GridError(f"{where} must be a list of Hydra overrides (key=value), got {overrides!r}")
@@ -114,8 +124,7 @@ def check_spec(spec: Mapping[str, Any]) -> dict:
     for k, v in SPEC_DEFAULTS.items():
         if v is None and s[k] is None and k != "table":
             raise GridError(f"grid key {k!r} is required")
-    if not isinstance(s["name"], str) or not s["name"]:
-        raise GridError(f"name must be a non-empty string, got {s['name']!r}")
+    _check_name(s["name"])
     if s["table"] not in (None, 1, 2):
         raise GridError(f"table must be 1, 2 or null, got {s['table']!r}")
     if not isinstance(s["methods"], Mapping) or not s["methods"]:
@@ -129,6 +138,10 @@ def check_spec(spec: Mapping[str, Any]) -> dict:
         methods[str(name)] = {"recipe": m["recipe"], "overrides": _check_overrides(f"methods.{name}.overrides",
                                                                                  m.get("overrides", []))}
     dirs = [method_dir(n) for n in methods]
+    for name, d in zip(methods, dirs):
+        if d in (".", ".."):
+            raise GridError(f"methods: {name!r} is not a usable method name: its directory <out>/{d} would not be a "
+                            "folder of its own inside the grid's; rename it")
     if len(set(dirs)) != len(dirs):
         raise GridError(f"methods {list(methods)} map to the same directory name: rename one")
     s["methods"] = methods

@@ -11,7 +11,7 @@ import pytest
 import yaml
 from recipe_helpers import ROOT, lock_holder, metrics
 
-from dsmop_torchrl.grid import GridError, check_spec, check_trials, method_dir, plan, trial_state
+from dsmop_torchrl.grid import GridError, check_spec, check_trials, load_spec, method_dir, plan, trial_state
 
 GRID = ROOT / "recipes" / "grid.py"
 SMOKE = ROOT / "recipes" / "grids" / "smoke.yaml"
@@ -53,10 +53,31 @@ def run_grid_command(args, timeout=600):
     ({"trial": {"gpus": 1}}, "unknown trial key"),
     ({"table": 3}, "table must be 1, 2 or null"),
     ({"methods": {"a/b": {"recipe": "merge_dsmop"}, "a-b": {"recipe": "merge_dsmop"}}}, "the same directory name"),
+    # a name is a name, not a path: nothing can leave the grid folder
+    ({"name": "../../x"}, "name must be a plain name, not a path"),
+    ({"name": "a/b"}, "name must be a plain name, not a path"),
+    ({"name": "/tmp"}, "name must be a plain name, not a path"),
+    ({"name": "a\\b"}, "name must be a plain name, not a path"),
+    ({"name": ".."}, "name must be a plain name, not a path"),
+    ({"name": "."}, "name must be a plain name, not a path"),
+    ({"name": "x\0"}, "name must be a plain name, not a path"),
+    ({"name": ""}, "name must be a non-empty string"),
+    ({"name": "  "}, "name must be a non-empty string"),
+    ({"name": 3}, "name must be a non-empty string"),
+    ({"methods": {"..": {"recipe": "merge_dsmop"}}}, r"methods: '\.\.' is not a usable method name"),
 ])
 def test_bad_spec_names_the_key(change, message):
     with pytest.raises(GridError, match=message):
         check_spec({**SPEC, **change})
+
+
+def test_a_spec_file_naming_a_path_is_refused(tmp_path):
+    path = tmp_path / "escape.yaml"
+    path.write_text(yaml.safe_dump({**SPEC, "name": "../../x"}))
+    with pytest.raises(GridError, match=r"name must be a plain name, not a path .* got '\.\./\.\./x'"):
+        load_spec(path)
+    spec = check_spec({**SPEC, "name": "x..y"})  # dots inside a name are fine
+    assert all(str(tmp_path) in t.output_dir for t in plan(spec, tmp_path / "grid" / spec["name"]))
 
 
 @pytest.mark.slow
