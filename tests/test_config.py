@@ -2,6 +2,7 @@
 bad value of any kind is a ConfigError naming the key, raised before any work starts."""
 import importlib.util
 import math
+import re
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -111,43 +112,43 @@ def test_the_shipped_configs_pass(name):
     ("merge_baselines", "critic.gamma=1.5", r"critic.gamma must be a finite number in \(0, 1\], got 1.5"),
     ("merge_dsmop", "critic.lmbda=2", r"critic.lmbda must be a finite number in \[0, 1\], got 2"),
     ("merge_dsmop", "critic.cost_lmbda=1.5", r"critic.cost_lmbda must be a finite number in \[0, 1\] \(or null\), got 1.5"),
-    ("merge_dsmop", "critic.max_grad_norm=-1", r"critic.max_grad_norm must be a finite number > 0, got -1"),
-    ("merge_baselines", "ppo.max_grad_norm=-1", "ppo.max_grad_norm must be a finite number > 0"),
-    ("merge_baselines", "algo=sac sac.max_grad_norm=0", "sac.max_grad_norm must be a finite number > 0"),
-    ("merge_dsmop", "updater.cg_damping=nan", r"updater.cg_damping must be a finite number >= 0, got nan"),
-    ("merge_baselines", "algo=npg trpo.cg_damping=nan", "trpo.cg_damping must be a finite number >= 0"),
-    ("merge_dsmop", "model.actor_hidden=[0]", r"model.actor_hidden must be a list of values, each an integer >= 1"),
+    ("merge_dsmop", "critic.max_grad_norm=-1", r"critic.max_grad_norm must be a finite number in \(0, 1000000\], got -1"),
+    ("merge_baselines", "ppo.max_grad_norm=-1", r"ppo.max_grad_norm must be a finite number in \(0, 1000000\]"),
+    ("merge_baselines", "algo=sac sac.max_grad_norm=0", r"sac.max_grad_norm must be a finite number in \(0, 1000000\]"),
+    ("merge_dsmop", "updater.cg_damping=nan", r"updater.cg_damping must be a finite number in \[0, 1000\], got nan"),
+    ("merge_baselines", "algo=npg trpo.cg_damping=nan", r"trpo.cg_damping must be a finite number in \[0, 1000\]"),
+    ("merge_dsmop", "model.actor_hidden=[0]", r"model.actor_hidden must be a list of values, each an integer in \[1, 65536\]"),
     ("merge_baselines", "model.critic_hidden=[64,-1]", "model.critic_hidden must be a list of values"),
-    ("merge_dsmop", "model.latent_dim=0", "model.latent_dim must be an integer >= 1"),
+    ("merge_dsmop", "model.latent_dim=0", r"model.latent_dim must be an integer in \[1, 65536\]"),
     ("merge_dsmop", "jepa.tau=1.0", r"jepa.tau must be a finite number in \[0, 1\)"),
     ("merge_dsmop", "critic.reward_scale=[1,1,1]", "critic.reward_scale must be a list of 4 values"),
-    ("merge_dsmop", "updater.psi1=inf", "updater.psi1 must be a finite number >= 0"),
+    ("merge_dsmop", "updater.psi1=inf", r"updater.psi1 must be a finite number in \[0, 1000\]"),
     ("merge_baselines", "algo=sac sac.gamma=1.0", r"sac.gamma must be a finite number in \(0, 1\)"),
-    ("merge_baselines", "algo=sac sac.warmup_frames=-5", "sac.warmup_frames must be an integer >= 0"),
+    ("merge_baselines", "algo=sac sac.warmup_frames=-5", r"sac.warmup_frames must be an integer in \[0, 1000000000\]"),
     ("merge_baselines", "algo=ppo_lag lagrangian.betas=[0.9,1.0]", "lagrangian.betas must be a list of 2 values"),
-    ("merge_baselines", "algo=ppo_lag lagrangian.upper_bound=0", r"lagrangian.upper_bound must be a finite number > 0 \(or null\)"),
+    ("merge_baselines", "algo=ppo_lag lagrangian.upper_bound=0", r"lagrangian.upper_bound must be a finite number in \(0, 1000000\] \(or null\)"),
     ("merge_dsmop", "reward.xi=[1,nan,1]", "reward.xi must be a list of 3 values"),
-    ("merge_dsmop", "reward.lambda_c=inf", "reward.lambda_c must be a finite number >= 0"),
+    ("merge_dsmop", "reward.lambda_c=inf", r"reward.lambda_c must be a finite number in \[0, 1000\]"),
     ("merge_dsmop", "seed=1.5", r"seed must be an integer in \[0, 1000\)"),
-    ("merge_dsmop", "epochs=0", "epochs must be an integer >= 1"),
+    ("merge_dsmop", "epochs=0", r"epochs must be an integer in \[1, 1000000\]"),
     ("merge_dsmop", "logger.video=yes", "logger.video must be true or false, got 'yes'"),
     ("merge_dsmop", "logger.backend=mlflow", "logger.backend must be one of"),
-    ("merge_dsmop", "updater.reuse_batches=0", "updater.reuse_batches must be an integer >= 1"),
-    ("merge_dsmop", "updater.reuse_batches=1.5", "updater.reuse_batches must be an integer >= 1"),
-    ("merge_dsmop", "constraint.window=0", "constraint.window must be an integer >= 1"),
-    ("merge_dsmop", "constraint.window=2.5", "constraint.window must be an integer >= 1"),
-    ("merge_dsmop", "constraint.z=-1", "constraint.z must be a finite number >= 0"),
+    ("merge_dsmop", "updater.reuse_batches=0", r"updater.reuse_batches must be an integer in \[1, 1000\]"),
+    ("merge_dsmop", "updater.reuse_batches=1.5", r"updater.reuse_batches must be an integer in \[1, 1000\]"),
+    ("merge_dsmop", "constraint.window=0", r"constraint.window must be an integer in \[1, 10000\]"),
+    ("merge_dsmop", "constraint.window=2.5", r"constraint.window must be an integer in \[1, 10000\]"),
+    ("merge_dsmop", "constraint.z=-1", r"constraint.z must be a finite number in \[0, 100\]"),
     # confusing before: a TypeError escaped validation
-    ("merge_dsmop", "constraint.cost_limit=abc", "constraint.cost_limit must be a finite number >= 0, got 'abc'"),
-    ("merge_baselines", "constraint.tolerance=abc", "constraint.tolerance must be a finite number >= 0, got 'abc'"),
-    ("merge_dsmop", "collector.frames_per_epoch=many", "collector.frames_per_epoch must be an integer >= 2"),
-    ("merge_dsmop", "collector.workers=two", "collector.workers must be 'auto' or an integer >= 1"),
+    ("merge_dsmop", "constraint.cost_limit=abc", r"constraint.cost_limit must be a finite number in \[0, 1000000\], got 'abc'"),
+    ("merge_baselines", "constraint.tolerance=abc", r"constraint.tolerance must be a finite number in \[0, 1000000\], got 'abc'"),
+    ("merge_dsmop", "collector.frames_per_epoch=many", r"collector.frames_per_epoch must be an integer in \[2, 10000000\]"),
+    ("merge_dsmop", "collector.workers=two", r"collector.workers must be 'auto' or an integer in \[1, 1024\]"),
     # the runs are CPU-only: there is no device setting
     ("merge_dsmop", "+device=cuda", "unknown config key 'device'"),
     # late before: eval.* was checked only after training
-    ("merge_dsmop", "eval.workers=0", "eval.workers must be >= 1, got 0"),
+    ("merge_dsmop", "eval.workers=0", r"eval.workers must be in \[1, 1024\], got 0"),
     ("merge_baselines", "eval.workers=x", "eval.workers must be 'auto' or an integer"),
-    ("merge_dsmop", "eval.episodes=0", "eval.episodes must be an integer >= 1"),
+    ("merge_dsmop", "eval.episodes=0", r"eval.episodes must be an integer in \[1, 100000\]"),
     ("merge_dsmop", "eval.levels=[low,extreme]", r"eval.levels: unknown density level\(s\) \['extreme'\]"),
     ("merge_dsmop", "eval.levels=[]", "eval.levels must be a non-empty list"),
     ("merge_dsmop", "eval.run=maybe", "eval.run must be true or false"),
@@ -231,3 +232,59 @@ def test_the_recipe_exits_2_with_the_suggestion(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert "error: unknown config key 'updater.reuse_batchs' (did you mean 'updater.reuse_batches'?)" in proc.stderr
     assert not (tmp_path / "run").exists()
+
+
+#: the values no numeric setting may take: absurd, not a number, infinite
+ABSURD = (1e30, math.nan, math.inf, -math.inf)
+
+
+def _numeric_keys(spec, c):
+    """The numeric keys of the composed config ``c`` (the --keys listing's int / float / list ones)
+    and env.density's [lo, hi] form."""
+    from dsmop_torchrl.train.spec.compose import config_keys
+
+    known = ranges(spec)
+    return [k for k in config_keys(c) if known[k].kind in ("int", "float", "int_list", "float_list")
+            or k == "env.density"]
+
+
+def _with(c, key, value):
+    import copy
+
+    out = copy.deepcopy(c)
+    *parents, leaf = key.split(".")
+    node = out
+    for part in parents:
+        node = node[part]
+    if key == "env.density":
+        node[leaf] = [0.5, value]
+    elif isinstance(node[leaf], list):
+        node[leaf] = [value, *node[leaf][1:]] if node[leaf] else [value]
+    else:
+        node[leaf] = value
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, algo", RUNS)
+def test_an_absurd_or_non_finite_value_of_any_numeric_key_is_refused_naming_it(name, algo, monkeypatch):
+    """Every numeric key of every algorithm's composed config (``python -m
+    dsmop_torchrl.train.spec.compose --keys ALGO``) at 1e30, nan, inf and -inf: the recipe's
+    validate() (what a run calls before any work) refuses each, naming the key. An integer key gets
+    10**30 for 1e30 (a float there is refused for its type already)."""
+    from dsmop_torchrl.train.spec import compose as spec_compose
+
+    recipe = load_recipe(name)
+    reference = spec_compose.recipe_reference(CONFIG_DIR, name, algo)
+    monkeypatch.setattr(recipe, "recipe_reference", lambda *args: reference)  # composed once, not per value
+    base = OmegaConf.to_container(composed(name, [f"algo={algo}"]), resolve=True)
+    recipe.validate(OmegaConf.create(base))  # the default passes
+    keys = _numeric_keys(RUN_SPECS[name], base)
+    assert len(keys) >= 30, keys  # not a vacuous sweep
+    known = ranges(RUN_SPECS[name])
+    for key in keys:
+        for value in ABSURD:
+            if value == 1e30 and known[key].kind.startswith("int"):
+                value = 10**30
+            with pytest.raises(ConfigError, match=rf"^{re.escape(key)}\b"):
+                recipe.validate(OmegaConf.create(_with(base, key, value)))

@@ -202,9 +202,9 @@ def test_auto_resolves_and_a_count_is_checked_with_the_schemas_range():
     assert resolve_crash_penalty("auto", constrained=False) == 1.0
     assert resolve_crash_penalty(0.5, constrained=False) == 0.5
     assert resolve_workers(3) == 3 and resolve_workers("auto") >= 1
-    with pytest.raises(ConfigError, match="eval.workers must be >= 1, got 0"):
+    with pytest.raises(ConfigError, match=r"eval.workers must be in \[1, 1024\], got 0"):
         resolve_workers(0, key="eval.workers")
-    with pytest.raises(ConfigError, match=r"collector.envs_per_worker must be 'auto' or an integer >= 1, got nan"):
+    with pytest.raises(ConfigError, match=r"collector.envs_per_worker must be 'auto' or an integer in \[1, 65536\], got nan"):
         resolve_envs_per_worker({"workers": 1, "envs_per_worker": math.nan, "frames_per_epoch": 2048})
 
 
@@ -228,7 +228,7 @@ def test_the_architecture_docs_list_every_algorithms_key_count():
 def test_the_keys_command_prints_each_keys_type_range_and_doc(capsys):
     main(["--keys", "ppo"])
     lines = capsys.readouterr().out.splitlines()
-    assert "ppo.clip_epsilon: float — a finite number > 0 — the ratio's clip" in lines
-    assert "collector.workers: int | 'auto' — 'auto' or an integer >= 1 — collector worker processes; auto: one per core" \
+    assert "ppo.clip_epsilon: float — a finite number in (0, 1] — the ratio's clip (1: ratios in [0, 2])" in lines
+    assert "collector.workers: int | 'auto' — 'auto' or an integer in [1, 1024] — collector worker processes; auto: one per core" \
         in lines
     assert len(lines) == shipped_key_counts()["ppo"]

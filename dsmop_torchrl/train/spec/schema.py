@@ -33,12 +33,20 @@ from pathlib import Path
 from typing import Literal, Union
 
 from dsmop_torchrl.envs.merge_ramp import DENSITY_LEVELS
+from dsmop_torchrl.eval.protocol import MAX_EPISODES
 from dsmop_torchrl.objectives.lagrangian import METHODS, OPTIMIZERS, PARAMETERIZATIONS
 from dsmop_torchrl.train.run_logger import BACKENDS
 
 
 class ConfigError(ValueError):
     """An invalid recipe configuration; the message names the offending key."""
+
+
+def _number_text(v: float | None) -> str:
+    """A bound as a message writes it: ``1000000`` (not ``1e+06``), ``0.5``."""
+    if v is None:
+        return ""
+    return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else f"{v:g}"
 
 
 @dataclass(frozen=True)
@@ -69,12 +77,13 @@ class Range:
     check_value: Callable[[str, object], None] | None = None
 
     def bounds(self) -> str:
+        low, high = _number_text(self.low), _number_text(self.high)
         if self.low is not None and self.high is not None:
-            return f"in {'(' if self.open_low else '['}{self.low:g}, {self.high:g}{')' if self.open_high else ']'}"
+            return f"in {'(' if self.open_low else '['}{low}, {high}{')' if self.open_high else ']'}"
         if self.low is not None:
-            return f"{'>' if self.open_low else '>='} {self.low:g}"
+            return f"{'>' if self.open_low else '>='} {low}"
         if self.high is not None:
-            return f"{'<' if self.open_high else '<='} {self.high:g}"
+            return f"{'<' if self.open_high else '<='} {high}"
         return ""
 
     def describe(self) -> str:
@@ -302,10 +311,10 @@ def _check_density(path: str, value) -> None:
             raise ConfigError(f"{path}: unknown density level {value!r}; valid: {sorted(DENSITY_LEVELS)} or a "
                               "[lo, hi] pair")
         return
-    pair = Range("float_list", 0, length=2)
+    pair = Range("float_list", 0, 1, open_low=True, length=2)
     if not pair.accepts(value) or value[0] > value[1]:
         raise ConfigError(f"{path} must be a density level {sorted(DENSITY_LEVELS)} or a [lo, hi] pair of finite "
-                          f"numbers with 0 <= lo <= hi, got {value!r}")
+                          f"numbers with 0 < lo <= hi <= 1 (spacing is proportional to 1/density), got {value!r}")
 
 
 def _check_levels(path: str, value) -> None:
@@ -322,17 +331,26 @@ def _check_levels(path: str, value) -> None:
 
 #: training seeds stay below this: epoch seeds are seed * 1e6 + epoch * 100 < 1e9 (the evaluation seeds' base)
 MAX_TRAIN_SEED = 1000
-_GT0 = dict(low=0, open_low=True)  # > 0
-_GE0 = dict(low=0)  # >= 0
-_COUNT = dict(low=1)  # an integer >= 1
 _BELOW_ONE = dict(low=0, high=1, open_high=True)  # [0, 1)
 _DISCOUNT = dict(low=0, high=1, open_low=True)  # (0, 1]
 _UNIT = dict(low=0, high=1)  # [0, 1]
+# Every number has a finite upper bound, orders of magnitude above any value that trains, so that
+# 1e30 (an overflow in float32, a step that never lands) is refused before the run, not after it.
+_LR = dict(low=0, high=1, open_low=True)  # an Adam step size: (0, 1]
+_KL = dict(low=0, high=1, open_low=True)  # a KL bound per step [nats]: (0, 1]
+_WEIGHT = dict(low=0, high=1000)  # a weight, gain, scale or coefficient: [0, 1000]
+_POS_WEIGHT = dict(low=0, high=1000, open_low=True)  # (0, 1000]
+_GRAD_NORM = dict(low=0, high=1e6, open_low=True)  # a gradient clipping norm: (0, 1e6]
+_WIDTH = dict(low=1, high=65536)  # a layer width
+_PASSES = dict(low=1, high=1000)  # passes over a batch, solver iterations
+_ROWS = dict(low=1, high=10_000_000)  # rows of a minibatch, frames of a batch
+_PROCESSES = dict(low=1, high=1024)  # worker processes, threads
+_EPOCHS = dict(low=1, high=1_000_000)  # training epochs, epochs between checkpoints
 
 
 @dataclass
 class Checkpoint:
-    every: int = setting("epochs between training checkpoints", **_COUNT)
+    every: int = setting("epochs between training checkpoints", **_EPOCHS)
 
 
 @dataclass
@@ -345,24 +363,25 @@ class Env:
 
 @dataclass
 class Reward:
-    w_steer: float = setting("Eq. 13's steering weight", **_GE0)
-    lambda_c: float = setting("Eq. 14's cost of a prohibited action", **_GE0)
+    w_steer: float = setting("Eq. 13's steering weight", **_WEIGHT)
+    lambda_c: float = setting("Eq. 14's cost of a prohibited action", **_WEIGHT)
     xi: list[float] = setting("weights of (eff, flow, comf) in the utility and in NCR-PG (a positive sum)",
-                              length=3, **_GE0)
-    v_max: float = setting("the utility's progress scale: this speed [m/s] -> 1", **_GT0)
-    flow_scale: float = setting("the utility's flow scale: this mismatch [m/s] -> 0", **_GT0)
+                              length=3, **_WEIGHT)
+    v_max: float = setting("the utility's progress scale: this speed [m/s] -> 1", low=0, high=1000, open_low=True)
+    flow_scale: float = setting("the utility's flow scale: this mismatch [m/s] -> 0", low=0, high=1000,
+                                open_low=True)
     crash_penalty: float | Literal["auto"] = setting(
-        "subtracted from the utility on an ego crash; auto: 1 for ppo, sac, npg, else 0", **_GE0)
+        "subtracted from the utility on an ego crash; auto: 1 for ppo, sac, npg, else 0", **_WEIGHT)
 
 
 @dataclass
 class Collector:
-    workers: int | Literal["auto"] = setting("collector worker processes; auto: one per core", **_COUNT)
+    workers: int | Literal["auto"] = setting("collector worker processes; auto: one per core", **_PROCESSES)
     envs_per_worker: int | Literal["auto"] = setting(
-        "episodes each worker steps together; auto: resolve.resolve_envs_per_worker", **_COUNT)
+        "episodes each worker steps together; auto: resolve.resolve_envs_per_worker", low=1, high=65536)
     simulator: Literal["auto", "serial", "batched"] = setting(
         "how a worker simulates its episodes; auto: batched where it runs the env config")
-    frames_per_epoch: int = setting("frames collected per epoch", low=2)
+    frames_per_epoch: int = setting("frames collected per epoch", low=2, high=10_000_000)
     backend: Literal["local", "ray"] = setting("local worker processes, or TorchRL's RayCollector")
     ray_address: str | None = setting(
         "backend=ray: null starts a local Ray instance, else a cluster address",
@@ -371,24 +390,24 @@ class Collector:
 
 @dataclass
 class Model:
-    actor_hidden: list[int] = setting("the actor's hidden layer widths", **_COUNT)
-    critic_hidden: list[int] = setting("the critics' encoder widths (SAC: the Q networks' MLP)", **_COUNT)
-    latent_dim: int = setting("the critics' latent width", **_COUNT)
-    head_hidden: list[int] = setting("each value head's hidden widths", **_COUNT)
+    actor_hidden: list[int] = setting("the actor's hidden layer widths", **_WIDTH)
+    critic_hidden: list[int] = setting("the critics' encoder widths (SAC: the Q networks' MLP)", **_WIDTH)
+    latent_dim: int = setting("the critics' latent width", **_WIDTH)
+    head_hidden: list[int] = setting("each value head's hidden widths", **_WIDTH)
 
 
 @dataclass
 class DSMOPModel(Model):
-    action_embed: int = setting("DC-JEPA's action encoder width", **_COUNT)
-    predictor_hidden: list[int] = setting("DC-JEPA's latent predictor widths", **_COUNT)
+    action_embed: int = setting("DC-JEPA's action encoder width", **_WIDTH)
+    predictor_hidden: list[int] = setting("DC-JEPA's latent predictor widths", **_WIDTH)
 
 
 @dataclass
 class Constraint:
-    cost_limit: float = setting("d: the expected episodic cost allowed", **_GE0)
-    tolerance: float = setting("violated beyond d + tolerance", **_GE0)
-    window: int = setting("epochs of episodes in the estimate of J", **_COUNT)
-    z: float = setting("violated iff J - z * SE > d + tolerance", **_GE0)
+    cost_limit: float = setting("d: the expected episodic cost allowed", low=0, high=1e6)
+    tolerance: float = setting("violated beyond d + tolerance", low=0, high=1e6)
+    window: int = setting("epochs of episodes in the estimate of J", low=1, high=10_000)
+    z: float = setting("violated iff J - z * SE > d + tolerance", low=0, high=100)
 
 
 @dataclass
@@ -401,10 +420,11 @@ class Logger:
 
 @dataclass
 class Eval:
-    episodes: int = setting("evaluation episodes per density level", **_COUNT)
+    episodes: int = setting("evaluation episodes per density level (the evaluation seeds' layout allows "
+                            f"{MAX_EPISODES})", low=1, high=MAX_EPISODES)
     levels: list[str] = setting("the density levels evaluated", text="a non-empty list of density levels",
                                 check=_check_levels)
-    workers: int | Literal["auto"] = setting("evaluation worker processes; auto: one per core", **_COUNT)
+    workers: int | Literal["auto"] = setting("evaluation worker processes; auto: one per core", **_PROCESSES)
     run: bool = setting("evaluate the final policy at the end of training")
 
 
@@ -417,8 +437,8 @@ class Run:
     output_dir: Path = setting("the run directory (train/outputs.py)")
     resume: Path | None = setting("a run directory (or its checkpoint.pt) to continue")
     overwrite: bool = setting("replace the run already in output_dir")
-    epochs: int = setting("training epochs", **_COUNT)
-    threads: int | Literal["auto"] = setting("torch threads of the update; auto: torch's own count", **_COUNT)
+    epochs: int = setting("training epochs", **_EPOCHS)
+    threads: int | Literal["auto"] = setting("torch threads of the update; auto: torch's own count", **_PROCESSES)
     progress: bool = setting("a progress bar")
     checkpoint: Checkpoint = section("training checkpoints")
     env: Env = section("the scenario")
@@ -432,36 +452,36 @@ class Run:
 
 @dataclass
 class DSMOPCritic:
-    lr: float = setting("Adam step size of the critic and DC-JEPA", **_GT0)
-    k_v: int = setting("K_v: passes over the batch per epoch", **_COUNT)
-    minibatch: int = setting("rows per minibatch", **_COUNT)
+    lr: float = setting("Adam step size of the critic and DC-JEPA", **_LR)
+    k_v: int = setting("K_v: passes over the batch per epoch", **_PASSES)
+    minibatch: int = setting("rows per minibatch", **_ROWS)
     gamma: float = setting("discount", **_DISCOUNT)
     lmbda: float = setting("GAE lambda", **_UNIT)
     cost_lmbda: float | None = setting("the cost head's GAE lambda (null: lmbda)", **_UNIT)
     target_keep: float = setting("lagged target: phi_targ <- keep phi_targ + (1 - keep) phi", **_BELOW_ONE)
-    reward_scale: list[float] = setting("per-head scale (eff, flow, comf, cost)", length=4, **_GE0)
+    reward_scale: list[float] = setting("per-head scale (eff, flow, comf, cost)", length=4, **_WEIGHT)
     head_rewards: Literal[
         "raw", "absorbing",
     ] = setting("what the objective heads learn (objectives/shaping.py's HeadRewards)")
-    max_grad_norm: float = setting("gradient clipping norm", **_GT0)
+    max_grad_norm: float = setting("gradient clipping norm", **_GRAD_NORM)
 
 
 @dataclass
 class Jepa:
-    coef: float = setting("lambda_JEPA of Eq. 18", **_GE0)
+    coef: float = setting("lambda_JEPA of Eq. 18", **_WEIGHT)
     tau: float = setting("Eq. 16's EMA of the target encoder, per minibatch step", **_BELOW_ONE)
 
 
 @dataclass
 class Updater:
-    max_kl: float = setting("eps0 of Eq. 3: the step's KL bound", **_GT0)
-    psi1: float = setting("NCR-PG's psi1", **_GE0)
-    psi2: float = setting("NCR-PG's pull towards the consensus gradient v0", **_GE0)
-    cg_iters: int = setting("conjugate-gradient iterations", **_COUNT)
-    cg_damping: float = setting("Fisher damping", **_GE0)
-    line_search_steps: int = setting("backtracking line-search steps", **_COUNT)
-    reuse_batches: int = setting("batches the policy step learns from (V-trace weights)", **_COUNT)
-    scalarized_cost_weight: float = setting("dsmop_no_dsrmopo: A = sum xi_i A_i - w A_cost", **_GE0)
+    max_kl: float = setting("eps0 of Eq. 3: the step's KL bound", **_KL)
+    psi1: float = setting("NCR-PG's psi1", **_WEIGHT)
+    psi2: float = setting("NCR-PG's pull towards the consensus gradient v0", **_WEIGHT)
+    cg_iters: int = setting("conjugate-gradient iterations", **_PASSES)
+    cg_damping: float = setting("Fisher damping", **_WEIGHT)
+    line_search_steps: int = setting("backtracking line-search steps (halving: 100 reach 1e-30)", low=1, high=100)
+    reuse_batches: int = setting("batches the policy step learns from (V-trace weights)", low=1, high=1000)
+    scalarized_cost_weight: float = setting("dsmop_no_dsrmopo: A = sum xi_i A_i - w A_cost", **_WEIGHT)
 
 
 @dataclass
@@ -476,46 +496,47 @@ class DSMOPRun(Run):
 
 @dataclass
 class ValueCritic:
-    lr: float = setting("Adam step size", **_GT0)
+    lr: float = setting("Adam step size", **_LR)
     gamma: float = setting("discount", **_DISCOUNT)
     lmbda: float = setting("GAE lambda", **_UNIT)
-    epochs: int = setting("passes over the batch", **_COUNT)
-    minibatch: int = setting("rows per minibatch", **_COUNT)
-    max_grad_norm: float = setting("gradient clipping norm", **_GT0)
+    epochs: int = setting("passes over the batch", **_PASSES)
+    minibatch: int = setting("rows per minibatch", **_ROWS)
+    max_grad_norm: float = setting("gradient clipping norm", **_GRAD_NORM)
 
 
 @dataclass
 class PPO:
-    lr: float = setting("Adam step size", **_GT0)
-    epochs: int = setting("passes over the batch", **_COUNT)
-    minibatch: int = setting("rows per minibatch", **_COUNT)
-    clip_epsilon: float = setting("the ratio's clip", **_GT0)
-    entropy_coeff: float = setting("entropy bonus", **_GE0)
+    lr: float = setting("Adam step size", **_LR)
+    epochs: int = setting("passes over the batch", **_PASSES)
+    minibatch: int = setting("rows per minibatch", **_ROWS)
+    clip_epsilon: float = setting("the ratio's clip (1: ratios in [0, 2])", low=0, high=1, open_low=True)
+    entropy_coeff: float = setting("entropy bonus", **_WEIGHT)
     normalize_advantage: bool = setting("normalize advantages per minibatch")
-    max_grad_norm: float = setting("gradient clipping norm", **_GT0)
+    max_grad_norm: float = setting("gradient clipping norm", **_GRAD_NORM)
 
 
 @dataclass
 class TRPO:
-    max_kl: float = setting("the step's KL bound", **_GT0)
-    cg_iters: int = setting("conjugate-gradient iterations", **_COUNT)
-    cg_damping: float = setting("Fisher damping", **_GE0)
-    line_search_steps: int = setting("backtracking line-search steps", **_COUNT)
+    max_kl: float = setting("the step's KL bound", **_KL)
+    cg_iters: int = setting("conjugate-gradient iterations", **_PASSES)
+    cg_damping: float = setting("Fisher damping", **_WEIGHT)
+    line_search_steps: int = setting("backtracking line-search steps (halving: 100 reach 1e-30)", low=1, high=100)
 
 
 @dataclass
 class SAC:
-    lr: float = setting("Adam step size of the actor, Q critics, alpha and cost critic", **_GT0)
+    lr: float = setting("Adam step size of the actor, Q critics, alpha and cost critic", **_LR)
     gamma: float = setting("discount", low=0, high=1, open_low=True, open_high=True)
-    batch_size: int = setting("rows per gradient step", **_COUNT)
-    buffer_size: int = setting("replay buffer frames (>= batch_size)", **_COUNT)
-    utd_ratio: float = setting("gradient steps per collected frame", **_GT0)
+    batch_size: int = setting("rows per gradient step", **_ROWS)
+    buffer_size: int = setting("replay buffer frames (>= batch_size)", low=1, high=100_000_000)
+    utd_ratio: float = setting("gradient steps per collected frame", low=0, high=1000, open_low=True)
     tau: float = setting("SoftUpdate of the target Q networks", **_DISCOUNT)
-    num_qvalue_nets: int = setting("Q networks", **_COUNT)
-    alpha_init: float = setting("initial entropy coefficient", **_GT0)
-    target_entropy_weight: float = setting("target entropy = weight x log(actions)", **_GE0)
-    max_grad_norm: float = setting("gradient clipping norm", **_GT0)
-    warmup_frames: int = setting("frames in the buffer before the first gradient step", low=0)
+    num_qvalue_nets: int = setting("Q networks", low=1, high=100)
+    alpha_init: float = setting("initial entropy coefficient", **_POS_WEIGHT)
+    target_entropy_weight: float = setting("target entropy = weight x log(actions) (1: the uniform policy's)",
+                                           **_UNIT)
+    max_grad_norm: float = setting("gradient clipping norm", **_GRAD_NORM)
+    warmup_frames: int = setting("frames in the buffer before the first gradient step", low=0, high=1_000_000_000)
 
 
 @dataclass
@@ -523,23 +544,23 @@ class NCR:
     head_rewards: Literal[
         "absorbing",
     ] = setting("what NCR-SAC's objective heads learn")
-    psi2: float = setting("NCR-PG's pull towards the consensus gradient (psi1 = 0)", **_GT0)
+    psi2: float = setting("NCR-PG's pull towards the consensus gradient (psi1 = 0)", **_POS_WEIGHT)
 
 
 @dataclass
 class Lagrangian:
     method: str = setting("gradient (dual ascent) or pid (PID Lagrangian)", choices=METHODS)
-    init: float = setting("initial multiplier", **_GE0)
+    init: float = setting("initial multiplier", low=0, high=1e6)
     optimizer: str = setting("the multiplier's optimizer", choices=OPTIMIZERS)
-    lr: float = setting("the multiplier's step size", **_GT0)
+    lr: float = setting("the multiplier's step size", low=0, high=100, open_low=True)
     betas: list[float] = setting("Adam's betas", length=2, **_BELOW_ONE)
     parameterization: str = setting("projection (max(0, .)) or softplus", choices=PARAMETERIZATIONS)
-    upper_bound: float | None = setting("the multiplier's cap (null: none)", **_GT0)
-    kp: float = setting("PID proportional gain", **_GE0)
-    ki: float = setting("PID integral gain", **_GE0)
-    kd: float = setting("PID derivative gain", **_GE0)
+    upper_bound: float | None = setting("the multiplier's cap (null: none)", low=0, high=1e6, open_low=True)
+    kp: float = setting("PID proportional gain", **_WEIGHT)
+    ki: float = setting("PID integral gain", **_WEIGHT)
+    kd: float = setting("PID derivative gain", **_WEIGHT)
     pid_ema: float = setting("PID EMA of the violation", **_BELOW_ONE)
-    d_delay: int = setting("PID derivative delay in epochs", **_COUNT)
+    d_delay: int = setting("PID derivative delay in epochs", low=1, high=10_000)
 
 
 @dataclass
