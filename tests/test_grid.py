@@ -83,7 +83,7 @@ def test_a_spec_file_naming_a_path_is_refused(tmp_path):
 @pytest.mark.slow
 def test_every_trial_config_is_checked_before_anything_runs(tmp_path):
     spec = check_spec({**SPEC, "overrides": ["critic.lr=-1"]})
-    with pytest.raises(GridError, match=r"trial DSMOP-Drive/seed0: critic.lr must be a finite number > 0"):
+    with pytest.raises(GridError, match=r"trial DSMOP-Drive/seed0: critic.lr must be a finite number in \(0, 1\]"):
         check_trials(plan(spec, tmp_path), ROOT / "recipes")
     spec = check_spec({**SPEC, "methods": {"PPO": {"recipe": "merge_baselines", "overrides": ["algo=ppo", "sac.lr=1"]}}})
     with pytest.raises(GridError, match=r"trial PPO/seed0: Could not override 'sac.lr'"):

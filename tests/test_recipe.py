@@ -212,7 +212,7 @@ def test_resume_re_exports_a_stale_actor(tmp_path):
     (["env.density=extreme"], "density level"),
     (["reward.xi=[1,1]"], "xi"),
     (["collector.workers=0"], "collector.workers"),
-    (["threads=0"], "threads must be >= 1"),
+    (["threads=0"], "threads must be in [1, 1024], got 0"),
     (["seed=-1"], "seed"),
     (["resume=/nonexistent/ckpt.pt"], "checkpoint not found"),
     (["output_dir=/proc/forbidden"], "not writable"),
