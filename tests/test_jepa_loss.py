@@ -1,5 +1,6 @@
 """JEPALoss (DC-JEPA, Eq. 15-18): hand-computed value, terminal masking, EMA by exactly tau, gradients, joint training."""
 import copy
+import re
 
 import numpy as np
 import pytest
@@ -235,3 +236,21 @@ def test_the_value_networks_latent_stands_in_for_the_online_encoding():
         jepa(td.clone().set("latent", torch.zeros(10, 6)))
     with pytest.raises(ValueError, match=r"'latent' has shape \(10, 2, 6\)"):
         jepa(td.clone().set("latent", torch.zeros(10, 2, 6, requires_grad=True)))
+
+
+@pytest.mark.parametrize("key", ["observation", ("next", "observation")])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_non_finite_input_is_refused_naming_the_key(key, bad):
+    encoder, action_encoder, predictor = make_parts()
+    loss = JEPALoss(encoder, action_encoder, predictor)
+    td = make_batch()
+    assert torch.isfinite(loss(td)["loss_jepa"])
+    entry = td.get(key).clone()
+    entry[3, 0, 1] = bad
+    td.set(key, entry)
+    with pytest.raises(ValueError, match=rf"JEPALoss: the input entry {re.escape(repr(key))} holds 1 non-finite"):
+        loss(td)
+    td.set(key, make_batch().get(key))
+    td.set("action", torch.full((10, 5), bad))  # a float action (continuous) is checked too
+    with pytest.raises(ValueError, match="the input entry 'action' holds 50 non-finite"):
+        loss(td)

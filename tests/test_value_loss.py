@@ -451,3 +451,23 @@ def test_per_head_lambda_is_state_and_loads_back():
 def test_bad_per_head_lambdas_are_refused_naming_the_heads(lmbda, message):
     with pytest.raises(ValueError, match=message):
         MultiHeadValueLoss(make_value()).make_value_estimator(gamma=GAMMA, lmbda=lmbda)
+
+
+@pytest.mark.parametrize("key, bad", [("value_target", float("nan")), ("value_target", float("inf")),
+                                      ("observation", float("nan")), ("observation", -float("inf"))])
+def test_a_non_finite_input_is_refused_naming_the_key(key, bad):
+    loss = MultiHeadValueLoss(make_value()).make_value_estimator(gamma=GAMMA, lmbda=LMBDA)
+    td = loss.compute_advantage(make_trajectories())
+    assert torch.isfinite(loss(td)["loss_value"])  # the clean batch passes
+    entry = td.get(key).clone()
+    entry.view(-1)[5] = bad
+    td.set(key, entry)
+    with pytest.raises(ValueError, match=rf"MultiHeadValueLoss: the input entry '{key}' holds 1 non-finite value"):
+        loss(td)
+
+
+@pytest.mark.parametrize("gamma", [1.5, 0.0, -0.1, float("nan"), float("inf"), True, "0.9"])
+def test_a_discount_outside_zero_one_is_refused(gamma):
+    with pytest.raises(ValueError, match=r"gamma must be a discount in \(0, 1\]"):
+        MultiHeadValueLoss(make_value()).make_value_estimator(gamma=gamma, lmbda=LMBDA)
+    MultiHeadValueLoss(make_value()).make_value_estimator(gamma=1.0, lmbda=LMBDA)  # 1 is a discount

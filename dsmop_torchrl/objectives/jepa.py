@@ -12,6 +12,7 @@ from torchrl.objectives import LossModule
 
 from dsmop_torchrl.keys import check_key_names as _check_key_names
 from dsmop_torchrl.keys import next_key as _next
+from dsmop_torchrl.objectives.finite import check_finite
 from dsmop_torchrl.objectives.value import _get_entry, _loss_mask
 
 
@@ -148,6 +149,7 @@ class JEPALoss(LossModule):
         action = _get_entry(self, tensordict, k.action)
         terminated_key = _next(k.terminated)
         terminated = _get_entry(self, tensordict, terminated_key)
+        check_finite(self, {k.observation: observation, _next(k.observation): next_observation, k.action: action})
         z = tensordict.get(k.latent, None)
         if z is None:
             with self.encoder_params.to_module(self.encoder):

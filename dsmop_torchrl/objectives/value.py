@@ -19,6 +19,7 @@ from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 from dsmop_torchrl.keys import check_key_names as _check_key_names
 from dsmop_torchrl.keys import next_key as _next
 from dsmop_torchrl.objectives.estimators import per_head_gae, truncated_trace_gae
+from dsmop_torchrl.objectives.finite import check_finite
 
 DEFAULT_HEAD_NAMES = ("eff", "flow", "comf", "cost")
 
@@ -231,6 +232,10 @@ class MultiHeadValueLoss(LossModule):
         """
         if hyperparams.get("average_gae"):
             raise ValueError("average_gae=True would standardise all heads together; standardise per head downstream")
+        gamma = hyperparams.get("gamma")
+        if gamma is not None and (isinstance(gamma, bool) or not isinstance(gamma, (Real, torch.Tensor))
+                                  or not 0 < float(gamma) <= 1):  # nan fails the comparison too
+            raise ValueError(f"gamma must be a discount in (0, 1], got {gamma!r}")
         head_lmbda = None
         lmbda = hyperparams.get("lmbda")
         if lmbda is not None and not isinstance(lmbda, Real) and not (isinstance(lmbda, torch.Tensor) and lmbda.ndim == 0):
@@ -396,6 +401,7 @@ class MultiHeadValueLoss(LossModule):
         obs_keys = list(self.value_network.in_keys)
         for key in obs_keys:
             _get_entry(self, tensordict, key)
+        check_finite(self, {self.tensor_keys.value_target: target, **{k: tensordict.get(k) for k in obs_keys}})
         with self.value_network_params.to_module(self.value_network):
             out = self.value_network(tensordict.select(*obs_keys))
         value = _get_entry(self, out, self.tensor_keys.state_value)
