@@ -57,3 +57,31 @@ def test_env_refuses_unknown_top_level_keys_naming_them_and_the_valid_ones():
     env = MergeRampEnv()
     env.configure({"time_limit": 10.0})  # every key of default_config() is valid
     assert all(key in MergeRampEnv.default_config() for key in env.config)
+
+
+@pytest.mark.parametrize("config, message", [
+    ({"goal_x": math.nan}, "goal_x must be finite, got nan"),
+    ({"ego_speed": math.inf}, "ego_speed must be finite"),
+    ({"main_road_speed": (21.0, math.nan)}, r"main_road_speed\[1\] must be finite"),
+    ({"observation": {"type": "MergeKinematics", "vehicles_count": 8, "features_range": {"x": [-math.inf, 1]}}},
+     r"observation.features_range.x\[0\] must be finite"),
+    ({"goal_x": 1e30}, r"goal_x must be a number in \(0, 460\]"),
+    ({"goal_x": 0.0}, r"goal_x must be a number in \(0, 460\]"),
+    ({"ego_speed": -5.0}, r"ego_speed must be a number in \[0, 100\]"),
+    ({"main_road_speed": (25.0, 21.0)}, "main_road_speed must be a pair"),
+    ({"main_road_speed": (-1.0, 21.0)}, "main_road_speed must be a pair"),
+    ({"main_road_speed": 21.0}, "main_road_speed must be a pair"),
+    ({"traffic_start": 500.0, "traffic_end": 440.0}, r"traffic_end must be >= traffic_start \(500\)"),
+    ({"end_zone_length": 200.0}, r"end_zone_length must be a number in \[0, 80\]"),
+    ({"neighbour_range": 0.0}, "neighbour_range must be a number in"),
+    ({"time_limit": 1e30}, r"time_limit must be a positive number of seconds \(at most 3600\)"),
+])
+def test_env_refuses_a_config_that_makes_the_task_impossible(config, message):
+    """A nan or inf anywhere in the config, or a goal, speed or traffic layout no episode can
+    complete, is refused by name at construction (it used to run, every episode failing)."""
+    from dsmop_torchrl.envs import make_merge_env
+
+    with pytest.raises(ValueError, match=message):
+        MergeRampEnv(config=config)
+    with pytest.raises(ValueError, match=message):
+        make_merge_env("medium", config=config)

@@ -155,6 +155,11 @@ def test_the_shipped_configs_pass(name):
     # the env config's values, up front
     ("merge_dsmop", "+env.config.time_limit=-1", "env.config: time_limit must be a positive number"),
     ("merge_dsmop", "+env.config.w_steer=nan", "env.config: w_steer must be finite"),
+    ("merge_dsmop", "+env.config.goal_x=nan", "env.config: goal_x must be finite, got nan"),
+    ("merge_baselines", "+env.config.goal_x=1e30", r"env.config: goal_x must be a number in \(0, 460\]"),
+    ("merge_dsmop", "+env.config.time_limit=1e30", r"env.config: time_limit must be a positive number of seconds \(at most 3600\)"),
+    # fails after training before: the evaluation seeds' layout holds 100000 episodes per level
+    ("merge_dsmop", "eval.episodes=100001", r"eval.episodes must be an integer in \[1, 100000\], got 100001"),
 ])
 def test_bad_setting_is_a_config_error_naming_it(name, override, message):
     with pytest.raises(ConfigError, match=message) as info:

@@ -29,7 +29,8 @@ from highway_env.vehicle.objects import Obstacle
 
 from dsmop_torchrl import rewards
 from dsmop_torchrl.envs.geometry import (
-    ACCEL_LANE, MAIN_LANES_Y, MAIN_ROAD_EDGES, RAMP_AMPLITUDE, RAMP_EDGES, RAMP_Y, SECTION_LENGTHS, main_road_edge,
+    ACCEL_LANE, ACCEL_LANE_END_X, ACCEL_LANE_START_X, MAIN_LANES_Y, MAIN_ROAD_EDGES, RAMP_AMPLITUDE, RAMP_EDGES,
+    RAMP_Y, ROAD_END_X, SECTION_LENGTHS, main_road_edge,
 )
 from dsmop_torchrl.envs.observation import make_observation
 from dsmop_torchrl.envs.registry import DENSITY_LEVELS
@@ -39,9 +40,52 @@ from dsmop_torchrl.info import INFO_KEYS  # noqa: F401  (part of this module's i
 #: sides); "accel_lane": the acceleration lane (barrier on its right); "accel_lane_end": the last
 #: ``end_zone_length`` metres of the acceleration lane before the obstacle.
 ZONES = ("none", "ramp", "accel_lane", "accel_lane_end")
+#: [m/s] the highest initial speed a config may give (highway-env's vehicles drive at most 40 m/s)
+MAX_SCENE_SPEED = 100.0
+#: [s] the longest episode a config may ask for
+MAX_TIME_LIMIT = 3600.0
 
 # INFO_KEYS (the info keys of every step, Eq. 11-14 inputs) live in dsmop_torchrl.info, which the
 # transforms import without importing the env (and highway-env).
+
+
+def _check_finite_numbers(node, path: str = "") -> None:
+    """No nan or inf anywhere in the config (nested sections and lists included), named by its path:
+    a nan goal or speed would not fail, it would make every episode silently impossible."""
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, (list, tuple)) else ()
+    for key, value in items:
+        where = f"{path}.{key}" if isinstance(node, dict) and path else f"{path}[{key}]" if path else str(key)
+        if isinstance(value, (dict, list, tuple)):
+            _check_finite_numbers(value, where)
+        elif isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and not math.isfinite(value):
+            raise ValueError(f"{where} must be finite, got {value!r}")
+
+
+def _number(config: dict, key: str, low: float, high: float, open_low: bool = False) -> float:
+    value = config[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not (
+            (low < value if open_low else low <= value) and value <= high):
+        raise ValueError(f"{key} must be a number in {'(' if open_low else '['}{low:g}, {high:g}], got {value!r}")
+    return float(value)
+
+
+def _check_scene(config: dict) -> None:
+    """The scene's geometry and speeds where they can make the task impossible: the goal on the road,
+    speeds a vehicle can drive, the traffic placed in order, an episode of at most an hour."""
+    _number(config, "goal_x", 0.0, float(ROAD_END_X), open_low=True)
+    _number(config, "ego_start", 0.0, float(ROAD_END_X))
+    _number(config, "ego_speed", 0.0, MAX_SCENE_SPEED)
+    speeds = config["main_road_speed"]
+    if (not isinstance(speeds, (list, tuple)) or len(speeds) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in speeds)
+            or not 0.0 <= speeds[0] <= speeds[1] <= MAX_SCENE_SPEED):
+        raise ValueError(f"main_road_speed must be a pair (lo, hi) of speeds with 0 <= lo <= hi <= "
+                         f"{MAX_SCENE_SPEED:g} m/s, got {speeds!r}")
+    start = _number(config, "traffic_start", -10_000.0, 10_000.0)
+    if _number(config, "traffic_end", -10_000.0, 10_000.0) < start:
+        raise ValueError(f"traffic_end must be >= traffic_start ({start:g}), got {config['traffic_end']!r}")
+    _number(config, "end_zone_length", 0.0, float(ACCEL_LANE_END_X - ACCEL_LANE_START_X))
+    _number(config, "neighbour_range", 0.0, 10_000.0, open_low=True)
 
 
 def _check_config(config: dict, env_cls: type | None = None) -> None:
@@ -57,6 +101,8 @@ def _check_config(config: dict, env_cls: type | None = None) -> None:
         raise ValueError(f"unknown config key(s) {unknown}; valid keys: {', '.join(sorted(map(str, valid)))}")
     rewards.check_settings(**{key: config[key] for key in ("w_steer", "lambda_c", "xi", "v_max", "flow_scale")
                               if key in config})
+    _check_finite_numbers(config)
+    _check_scene(config)
     lo_hi = config["density_range"]
     try:
         lo, hi = (float(v) for v in lo_hi)
@@ -69,8 +115,9 @@ def _check_config(config: dict, env_cls: type | None = None) -> None:
     if lo == 0.0:
         raise ValueError("density_range lo must be > 0 (spacing is proportional to 1/density)")
     time_limit = config["time_limit"]
-    if not isinstance(time_limit, (int, float)) or not time_limit > 0:
-        raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
+    if not isinstance(time_limit, (int, float)) or not 0 < time_limit <= MAX_TIME_LIMIT:
+        raise ValueError(f"time_limit must be a positive number of seconds (at most {MAX_TIME_LIMIT:g}), "
+                         f"got {time_limit!r}")
     action_type = config["action"].get("type")
     if action_type not in ("DiscreteMetaAction", "ContinuousAction"):
         raise ValueError(
