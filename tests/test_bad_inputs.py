@@ -85,3 +85,14 @@ def test_env_refuses_a_config_that_makes_the_task_impossible(config, message):
         MergeRampEnv(config=config)
     with pytest.raises(ValueError, match=message):
         make_merge_env("medium", config=config)
+
+
+@pytest.mark.parametrize("density", [0.7, (0.5, 0.6, 0.7), ("a", "b"), None])
+def test_a_density_that_is_no_level_or_pair_is_refused_by_name(density):
+    from dsmop_torchrl.envs import make_merge_env, resolve_density
+
+    with pytest.raises(ValueError, match=r"density must be a level name \['high', 'low', 'medium'\] or a \(lo, hi\) pair"):
+        resolve_density(density)
+    with pytest.raises(ValueError, match="density must be a level name"):
+        make_merge_env(density)
+    assert resolve_density([0.5, 0.6]) == (0.5, 0.6)

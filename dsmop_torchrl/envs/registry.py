@@ -60,8 +60,12 @@ def resolve_density(density: str | Sequence[float]) -> tuple[float, float]:
             raise ValueError(
                 f"unknown density level {density!r}; valid: {sorted(DENSITY_LEVELS)} or a (lo, hi) pair"
             ) from None
-    lo, hi = density
-    return float(lo), float(hi)
+    try:
+        lo, hi = (float(v) for v in density)
+    except (TypeError, ValueError):  # a single number, a triple, a non-number
+        raise ValueError(f"density must be a level name {sorted(DENSITY_LEVELS)} or a (lo, hi) pair of numbers, "
+                         f"got {density!r}") from None
+    return lo, hi
 
 
 __all__ = ["DENSITY_LEVELS", "ENV_ID", "ENV_IDS", "ENV_ID_V0", "ENV_ID_V1", "check_env_id", "env_id_of_config",
