@@ -25,6 +25,8 @@ from dsmop_torchrl import run_lock
 from dsmop_torchrl.grid import GridError, check_spec, load_spec, lock_grid_dir, plan, run_grid, summarize, trial_state
 
 RECIPES_DIR = Path(__file__).resolve().parent
+#: the most bootstrap replications --reps takes (each holds one resample of the seeds per metric)
+MAX_REPS = 1_000_000
 
 
 def plot_grid(spec: dict, out: Path) -> Path | None:
@@ -63,6 +65,8 @@ def main(argv=None) -> int:
         out = args.out or Path("outputs") / "grid" / spec["name"]
         if args.num_cpus is not None and args.num_cpus < 1:
             raise GridError(f"--num-cpus must be >= 1, got {args.num_cpus}")
+        if not 1 <= args.reps <= MAX_REPS:  # checked now, not after the trials have run
+            raise GridError(f"--reps must be in [1, {MAX_REPS}] (bootstrap replications), got {args.reps}")
         lock = lock_grid_dir(out)  # for the trials and the summary: a second grid on --out is refused
     except GridError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -1,5 +1,6 @@
 """The experiment grid on Ray (dsmop_torchrl/grid.py, recipes/grid.py): spec checks before anything
 runs, a tiny grid on a local Ray instance, and a trial killed mid-run that the re-run resumes."""
+import importlib.util
 import json
 import os
 import signal
@@ -91,6 +92,16 @@ def test_every_trial_config_is_checked_before_anything_runs(tmp_path):
     code, _, err = run_grid_command([SMOKE, "--out", tmp_path / "g", "--override", "eval.levels=[low,extreme]"])
     assert code == 2 and "trial DSMOP-Drive/seed0: eval.levels: unknown density level" in err
     assert not (tmp_path / "g").exists()  # nothing ran, nothing was written
+
+
+@pytest.mark.parametrize("reps", ["0", "-3", "1000001"])
+def test_bad_bootstrap_reps_are_refused_before_any_trial(tmp_path, reps, capsys):
+    spec = importlib.util.spec_from_file_location("grid_cli", GRID)
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    assert cli.main([str(SMOKE), "--out", str(tmp_path / "g"), "--reps", reps]) == 2
+    assert f"--reps must be in [1, 1000000] (bootstrap replications), got {reps}" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()
 
 
 @pytest.mark.slow
