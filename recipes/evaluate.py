@@ -26,6 +26,9 @@ utility and cost settings of its reward config); each level's density range repl
 
 ``--aggregate`` reads several ``results.json`` (one per training seed) and writes the
 mean ± std over them to ``results.json`` / ``results.md`` in ``--out``.
+
+``--out`` is checked before any episode runs: a file there, or a directory that cannot be written,
+exits with status 2 at once.
 """
 from __future__ import annotations
 
@@ -99,6 +102,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def writable_out(out: str | os.PathLike) -> Path:
+    """The output directory, created and proven writable now: a file there, or a directory that
+    cannot be written, is refused before the evaluation, not after it (``ValueError``)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is a file, not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_probe"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"--out {str(out)!r} is not writable: {err}") from None
+    return out
+
+
 def _read_results(path: str) -> dict:
     p = Path(path)
     if not p.is_file():
@@ -114,6 +133,7 @@ def _read_results(path: str) -> dict:
 
 def run_aggregate(args: argparse.Namespace) -> dict:
     runs = [_read_results(p) for p in args.aggregate]
+    writable_out(args.out)
     agg = aggregate_runs(runs)
     name = args.name or runs[0].get("name", "method")
     agg["runs"] = [{"results": str(Path(p).resolve()), "checkpoint": r.get("checkpoint"), "seed": r.get("seed"),
@@ -141,6 +161,7 @@ def run_expert(args: argparse.Namespace) -> dict:
 
     env_id = args.env_id or ENV_ID_V1
     name = args.name or "Expert (privileged)"
+    writable_out(args.out)
     t0 = time.perf_counter()
     results = evaluate(GapAcceptanceExpert(), _env_override(args), levels=tuple(args.levels),
                        episodes=args.episodes, workers=args.workers, max_steps=args.max_steps, env_id=env_id,
@@ -168,6 +189,7 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     if not args.out and (out / "results.json").exists():
         # e.g. reference/<run>/seed0: a default must never overwrite what ships
         raise ValueError(f"{out / 'results.json'} exists; pass --out (the same directory to replace it)")
+    writable_out(out)
     t0 = time.perf_counter()
     policy = CheckpointPolicy(str(ckpt_path), sampled=args.sampled, salt=args.salt.encode())
     results = evaluate(policy, env_config,

@@ -332,3 +332,26 @@ def test_resume_ignores_env_config_entries_equal_to_the_env_default():
     assert resume_config_diff({**now, "ppo": {"lr": 3e-4, "epochs": 10}}, {**now, "ppo": {"lr": 3e-4}}) == {
         "ppo.epochs": (10, "<absent>")}
     assert resume_config_diff(now, {**now, "sac": {"lr": 1e-3}}) == {"sac.lr": ("<absent>", 1e-3)}
+
+
+@pytest.mark.parametrize("mode", ["expert", "aggregate"])
+def test_evaluate_recipe_refuses_an_unusable_out_before_evaluating(tmp_path, capsys, mode):
+    """--out naming a file, or a directory that cannot be written: exit 2 at once, before any episode
+    (it used to fail after the whole evaluation)."""
+    import importlib.util
+    import time
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("recipe_evaluate", Path(__file__).parents[1] / "recipes" / "evaluate.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    results = Path(__file__).parents[1] / "reference" / "ppo" / "seed0" / "results.json"
+    what = ["--expert", "--episodes", "400"] if mode == "expert" else ["--aggregate", str(results)]
+    a_file = tmp_path / "results.txt"
+    a_file.write_text("x")
+    for out, message in ((a_file, "is a file, not a directory"), ("/proc/forbidden", "is not writable")):
+        t0 = time.perf_counter()
+        with pytest.raises(SystemExit) as exit_info:
+            recipe.main([*what, "--workers", "1", "--out", str(out)])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+        assert time.perf_counter() - t0 < 5  # 1200 expert episodes would take minutes
