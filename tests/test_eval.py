@@ -337,6 +337,35 @@ def test_tables_recipe_puts_the_papers_numbers_beside_ours(tmp_path, capsys):
     assert "results file not found" in capsys.readouterr().err
 
 
+def _without_low_success(results):
+    results = json.loads(json.dumps(results))
+    del results["levels"]["low"]["success_rate"]
+    return results
+
+
+def _low_success_as_text(results):
+    results = json.loads(json.dumps(results))
+    results["levels"]["low"]["success_rate"] = "high"
+    return results
+
+
+@pytest.mark.parametrize("content, message", [
+    ("{not json", "not valid JSON"),
+    ("[1, 2]", "no 'levels' mapping"),
+    (json.dumps({"levels": [1]}), "no 'levels' mapping"),
+    (json.dumps({"levels": {"low": 0.9}}), "no 'levels' mapping"),
+    (json.dumps(_without_low_success(_fake_results(0.9, 0.5, 0.8))), "lack 'low'/'success_rate'"),
+    (json.dumps(_low_success_as_text(_fake_results(0.9, 0.5, 0.8))), "cannot fill the table"),
+])
+def test_tables_recipe_names_a_malformed_results_file_without_a_traceback(tmp_path, capsys, content, message):
+    path = tmp_path / "bad.json"
+    path.write_text(content)
+    with pytest.raises(SystemExit) as exit_info:
+        _load_recipe("tables").main([f"PPO={path}"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and message in err and str(path) in err and "Traceback" not in err
+
+
 def test_failure_modes_recipe_tells_the_dead_end_from_a_merge(tmp_path, capsys):
     modes = _load_recipe("failure_modes")
     empty = {"density": "medium", "config": {"vehicles_count": 0}}
