@@ -239,3 +239,28 @@ def test_window_buffer_round_trips_through_state_dict_and_resume_is_exact():
 def test_bad_window_and_z_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         ConstraintCheck(cost_limits=1.0, **kwargs)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"cost_limits": "0.2"}, "cost_limits must be a number or a list of numbers, got '0.2'"),
+    ({"cost_limits": [0.2, "x"]}, "cost_limits must be a number or a list of numbers"),
+    ({"cost_limits": [[0.2], [0.3]]}, "cost_limits must be a number or a list of numbers"),
+    ({"cost_limits": True}, "cost_limits must be a number or a list of numbers"),
+    ({"cost_limits": []}, "cost_limits must hold at least one limit"),
+    ({"cost_limits": [0.2, 0.3], "tolerance": [0.1, 0.1, 0.1]}, r"tolerance must be one number or one per constraint \(2\)"),
+    ({"cost_limits": 0.2, "tolerance": None}, "tolerance must be a number or a list of numbers, got None"),
+    ({"cost_limits": float("nan")}, "cost_limits must be finite and >= 0"),
+])
+def test_wrong_types_and_shapes_of_limits_are_refused_by_name(kwargs, message):
+    """It used to be torch's own TypeError or RuntimeError (expand_as) from inside the constructor."""
+    with pytest.raises(ValueError, match=message):
+        ConstraintCheck(**kwargs)
+
+
+def test_limits_as_numbers_lists_tensors_and_arrays_alike():
+    import numpy as np
+
+    for limits in (0.2, [0.2], (0.2,), torch.tensor([0.2]), np.array([0.2]), torch.tensor(0.2), np.float32(0.2)):
+        check = ConstraintCheck(cost_limits=limits, tolerance=0.05)
+        assert check.num_constraints == 1 and check.limits.tolist() == pytest.approx([0.2])
+    assert ConstraintCheck(cost_limits=[0.2, 0.3], tolerance=[0.1, 0.0]).tolerance.tolist() == [0.1, 0.0]

@@ -6,6 +6,7 @@ import math
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
+from numbers import Real
 from typing import Any
 
 import torch
@@ -80,6 +81,21 @@ class ConstraintReport:
         return out
 
 
+def _numbers(name: str, value) -> torch.Tensor:
+    """``value`` (a number or a flat sequence of numbers) as a float64 vector; a ``ValueError``
+    naming ``name`` for anything else (a string, a bool, a nested list), not torch's own error."""
+    if hasattr(value, "ndim") and value.ndim > 0:  # a tensor or an array
+        try:
+            return torch.as_tensor(value, dtype=torch.float64).reshape(-1)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"{name} must be a number or a list of numbers, got {value!r}") from None
+    items = list(value) if isinstance(value, Sequence) and not isinstance(value, (str, bytes)) else [value]
+    items = [v.item() if hasattr(v, "ndim") and v.ndim == 0 else v for v in items]  # 0-d tensors and arrays
+    if not all(isinstance(v, Real) and not isinstance(v, bool) for v in items):
+        raise ValueError(f"{name} must be a number or a list of numbers, got {value!r}")
+    return torch.tensor([float(v) for v in items], dtype=torch.float64)
+
+
 class ConstraintCheck(TrainerHookBase):
     """Estimates each constraint's J_cost = E[sum_t c_t] over the last ``window`` batches, with its
     standard error, and names the most violated constraint.
@@ -147,8 +163,13 @@ class ConstraintCheck(TrainerHookBase):
         window: int = 1,
         z: float = 0.0,
     ) -> None:
-        limits = torch.as_tensor(cost_limits, dtype=torch.float64).reshape(-1)
-        tol = torch.as_tensor(tolerance, dtype=torch.float64).reshape(-1).expand_as(limits).clone()
+        limits = _numbers("cost_limits", cost_limits)
+        if limits.numel() == 0:
+            raise ValueError("cost_limits must hold at least one limit, got none")
+        tol = _numbers("tolerance", tolerance)
+        if tol.numel() not in (1, limits.numel()):
+            raise ValueError(f"tolerance must be one number or one per constraint ({limits.numel()}), got {tolerance!r}")
+        tol = tol.expand_as(limits).clone()
         if not torch.isfinite(limits).all() or (limits < 0).any():
             raise ValueError(f"cost_limits must be finite and >= 0, got {cost_limits!r}")
         if not torch.isfinite(tol).all() or (tol < 0).any():
