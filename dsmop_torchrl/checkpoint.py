@@ -48,12 +48,14 @@ torch is imported only when a checkpoint is read or written.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import importlib
 import os
 import pickle
 import random
 import re
+import shutil
 import struct
 import zipfile
 from collections.abc import Callable, Mapping
@@ -208,7 +210,19 @@ def _save(path: Path, state: Mapping[str, Any], fmt: str) -> dict[str, Any]:
     payload = {"format": fmt, **{k: v for k, v in state.items() if k not in ("format", "sha256")}}
     payload["sha256"] = payload_sha256(payload)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
+    try:
+        torch.save(payload, tmp)
+    except (OSError, RuntimeError) as err:
+        tmp.unlink(missing_ok=True)  # a partial write
+        # torch's zip writer reports a short write (a full disk, a quota) as "unexpected pos N vs M"
+        if (isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)) or "unexpected pos" in str(err):
+            try:
+                free = f"{shutil.disk_usage(path.parent).free} bytes free"
+            except OSError:
+                free = "free space unknown"
+            raise OSError(errno.ENOSPC, f"no space left on the device of {path.parent} ({free}) while writing "
+                                        f"{path.name}; the previous {path.name}, if any, is intact") from err
+        raise
     os.replace(tmp, path)
     return payload
 

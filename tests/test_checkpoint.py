@@ -1,5 +1,8 @@
 """dsmop_torchrl.checkpoint: plain-data checkpoints, actor exports, checksums, clear errors; the
 resume rule (config wins or refuses) and the one owner of the constraint settings."""
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -355,3 +358,28 @@ def test_evaluate_recipe_refuses_an_unusable_out_before_evaluating(tmp_path, cap
             recipe.main([*what, "--workers", "1", "--out", str(out)])
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
         assert time.perf_counter() - t0 < 5  # 1200 expert episodes would take minutes
+
+
+@pytest.mark.parametrize("failure", [
+    RuntimeError("[enforce fail at inline_container.cc:603] . unexpected pos 576 vs 470"),  # torch's short write
+    OSError(28, "No space left on device"),
+])
+def test_a_full_disk_says_so_and_leaves_the_previous_checkpoint(tmp_path, monkeypatch, failure):
+    from dsmop_torchrl.checkpoint import save_checkpoint
+
+    path = save_checkpoint(tmp_path / "c.pt", {"epoch": 1})
+    before = path.read_bytes()
+
+    def full_disk(obj, f, *args, **kwargs):
+        Path(f).write_bytes(b"PK partial")
+        raise failure
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(OSError, match=rf"no space left on the device of {re.escape(str(tmp_path))} \(\d+ bytes free\) "
+                                      r"while writing c.pt; the previous c.pt, if any, is intact") as info:
+        save_checkpoint(path, {"epoch": 2})
+    assert info.value.errno == 28
+    assert path.read_bytes() == before and not (tmp_path / "c.pt.tmp").exists()
+    monkeypatch.setattr(torch, "save", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("something else")))
+    with pytest.raises(RuntimeError, match="something else"):  # other errors pass as they are
+        save_checkpoint(path, {"epoch": 2})
