@@ -27,6 +27,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from dsmop_torchrl import run_lock
 from dsmop_torchrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from dsmop_torchrl.train.checkpoint import check_settings_outside_state, parse_settings, run_env_spec, with_settings
 
@@ -45,6 +46,11 @@ def _built_state(c: dict) -> dict:
     return {name: obj.state_dict() for name, obj in recipe.stateful(parts).items()}
 
 
+def _holds_files(target: Path) -> bool:
+    """Whether ``target`` holds anything but a run lock's file (a killed run's is left behind)."""
+    return target.exists() and any(p.name != run_lock.LOCK_NAME for p in target.iterdir())
+
+
 def fork(source, target, settings: dict) -> dict:
     """Write the fork of run directory (or checkpoint) ``source`` into the new directory ``target``;
     returns the fork's config."""
@@ -53,17 +59,25 @@ def fork(source, target, settings: dict) -> dict:
     ckpt = load_checkpoint(source)
     if "state" not in ckpt:
         raise ValueError(f"{source}: an actor-only export holds no training state to continue from")
-    if target.exists() and any(target.iterdir()):
+    if _holds_files(target):
         raise FileExistsError(f"{target} exists and is not empty: the fork goes into a new directory")
     saved = ckpt["config"]
     config = with_settings(saved, settings)
     check_settings_outside_state(_built_state, saved, config)  # e.g. critic.lr: the optimizer's is loaded back
-    target.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(target / CHECKPOINT_NAME, {**ckpt, "config": config, "env": run_env_spec(config)})
-    if (src_dir / "metrics.jsonl").is_file():
-        shutil.copyfile(src_dir / "metrics.jsonl", target / "metrics.jsonl")
-    (target / "forked_from.json").write_text(json.dumps(
-        {"source": str(source), "epoch": ckpt["epoch"], "settings": settings}, indent=1))
+    try:  # the target is a run directory: locked while the fork writes it (a run there is refused)
+        lock = run_lock.acquire(target, what=f"the fork's target {str(target)!r}")
+    except run_lock.DirInUse as err:
+        raise FileExistsError(str(err)) from None
+    try:
+        if _holds_files(target):  # a run started there meanwhile
+            raise FileExistsError(f"{target} exists and is not empty: the fork goes into a new directory")
+        save_checkpoint(target / CHECKPOINT_NAME, {**ckpt, "config": config, "env": run_env_spec(config)})
+        if (src_dir / "metrics.jsonl").is_file():
+            shutil.copyfile(src_dir / "metrics.jsonl", target / "metrics.jsonl")
+        (target / "forked_from.json").write_text(json.dumps(
+            {"source": str(source), "epoch": ckpt["epoch"], "settings": settings}, indent=1))
+    finally:
+        run_lock.release(lock)
     return config
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 from test_agent import build_agent, fixed_batch, small_config
-from recipe_helpers import ROOT, run_recipe
+from recipe_helpers import ROOT, lock_holder, run_recipe
 
 from dsmop_torchrl.eval.checkpoint_policy import coupled_uniform, inverse_cdf_action
 from dsmop_torchrl.modules import make_actor
@@ -227,6 +227,17 @@ def test_fork_run_continues_under_other_settings(tiny_run, tmp_path):
     # so is the cost head's own lambda (the loss's per-head buffer)
     assert fork.main([str(tiny_run), str(tmp_path / "cost_lmbda"), "critic.cost_lmbda=0.3"]) == 2
     assert not (tmp_path / "cost_lmbda").exists()
+    # the target is a run directory: while another process holds its lock the fork is refused; the
+    # lock file a killed holder left is no obstacle
+    busy = tmp_path / "busy"
+    holder = lock_holder(busy)
+    try:
+        assert fork.main([str(tiny_run), str(busy), "epochs=3"]) == 2
+    finally:
+        holder.kill()
+        holder.wait()
+    assert fork.main([str(tiny_run), str(busy), "epochs=3"]) == 0
+    assert not (busy / ".lock").exists() and (busy / "forked_from.json").is_file()
 
 
 @pytest.mark.slow
