@@ -94,6 +94,31 @@ def test_every_trial_config_is_checked_before_anything_runs(tmp_path):
     assert not (tmp_path / "g").exists()  # nothing ran, nothing was written
 
 
+@pytest.mark.slow
+def test_two_grids_started_at_once_on_one_out_one_runs(tmp_path):
+    """Two grid processes on one --out, started together: one runs the grid, the other is refused at
+    once (exit 2, the winner's PID named, before it starts Ray); each epoch is logged once."""
+    spec = yaml.safe_load(SMOKE.read_text())
+    spec.update(name="pair", seeds=[0], methods={"PPO-Lag": spec["methods"]["PPO-Lag"]}, table=None)
+    spec["overrides"] = [o for o in spec["overrides"] if not o.startswith("epochs=")] + ["epochs=1", "eval.run=false"]
+    path = tmp_path / "pair.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "pair"
+    args = [path, "--out", out, "--num-cpus", 1, "--reps", 200]
+    procs = [grid(args), grid(args)]
+    results = [p.communicate(timeout=600) for p in procs]
+    codes = [p.returncode for p in procs]
+    assert sorted(codes) == [0, 2], [r[1][-2000:] for r in results]
+    winner, loser = (0, 1) if codes[0] == 0 else (1, 0)
+    err = results[loser][1]
+    assert f"the grid directory {str(out)!r} is in use by another process: PID {procs[winner].pid}" in err, err[-2000:]
+    assert "Ray" not in err  # refused before the loser started anything
+    run_dir = out / "PPO-Lag" / "seed0"
+    assert [r["epoch"] for r in metrics(run_dir) if "train/success_rate" in r] == [0]
+    trials = json.loads((out / "grid.json").read_text())["trials"]
+    assert [t["status"] for t in trials] == ["finished"] and not (out / ".lock").exists()
+
+
 @pytest.mark.parametrize("reps", ["0", "-3", "1000001"])
 def test_bad_bootstrap_reps_are_refused_before_any_trial(tmp_path, reps, capsys):
     spec = importlib.util.spec_from_file_location("grid_cli", GRID)
