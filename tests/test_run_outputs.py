@@ -197,3 +197,29 @@ def test_two_trainings_and_a_resume_on_one_directory_one_runs(tmp_path):
     assert f"took over the lock {out / '.lock'} left by PID {winner.pid}" in proc.stderr
     assert [r["epoch"] for r in metrics(out)] == list(range(epochs))
     assert not (out / ".lock").exists()  # released at the end
+
+
+def test_a_lock_whose_run_never_started_is_replaced_by_the_next_prepare(tmp_path):
+    """In one process (a notebook): a recipe that raises between prepare() and its TrainingRun
+    leaves prepare's lock held; preparing the same directory again replaces it instead of nesting
+    it, so the run that follows releases the directory for good."""
+    import importlib.util
+
+    from omegaconf import OmegaConf
+    from recipe_helpers import recipe_config
+
+    from dsmop_torchrl import run_lock
+    from dsmop_torchrl.train.loop import prepare
+
+    spec = importlib.util.spec_from_file_location("recipe_merge_dsmop_lock", DSMOP)
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    out = tmp_path / "run"
+    cfg = OmegaConf.create(recipe_config("merge_dsmop", overrides=[*TINY[DSMOP], f"output_dir={out}"]))
+    _, first, _ = prepare(cfg, recipe.validate, output_dir_given=True)
+    assert run_lock.held(out).depth == 1 and (out / ".lock").is_file()
+    _, again, _ = prepare(cfg, recipe.validate, output_dir_given=True)  # the first one's recipe raised
+    lock = run_lock.held(out)
+    assert again == first and lock.depth == 1
+    run_lock.release(lock)
+    assert run_lock.held(out) is None and not (out / ".lock").exists()

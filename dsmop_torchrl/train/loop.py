@@ -71,6 +71,10 @@ def check_command_line(config_dir: str | os.PathLike, config_name: str, argv: li
         sys.exit(2)
 
 
+#: run-directory locks prepare() took and no TrainingRun has taken over yet, by real path
+_PREPARED: dict[str, run_lock.DirLock] = {}
+
+
 def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tuple[dict, Path, dict | None]:
     """``(config dict, output dir, checkpoint to resume or None)``; a config error exits with status 2.
 
@@ -81,12 +85,17 @@ def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tu
     and its config (:func:`~dsmop_torchrl.train.checkpoint.check_resume_compatible`: the config
     wins or the run refuses). Only then does ``overwrite=true`` delete the previous run's files.
     The lock is :class:`TrainingRun`'s to release (at the end of ``finish``, or when the epoch loop
-    raises); an error between the two leaves it to this process's exit.
+    raises); one whose run never started (the recipe raised between the two) is held until this
+    process exits or prepares that directory again.
     ``output_dir_given``: see :func:`~dsmop_torchrl.train.outputs.resolve_output_dir`."""
     lock = None
     try:
         c = validate(cfg)
         out, resume = run_directory(c, output_dir_given)
+        leaked = _PREPARED.pop(os.path.realpath(out), None)
+        if leaked is not None:  # an earlier prepare here whose run never started (its recipe raised)
+            while leaked.depth > 0:
+                run_lock.release(leaked)
         lock = lock_run_directory(out, resuming=resume is not None)
         ckpt = None
         if resume is None:
@@ -107,6 +116,7 @@ def prepare(cfg, validate: Callable, output_dir_given: bool | None = None) -> tu
         if lock is not None:
             run_lock.release(lock)
         raise
+    _PREPARED[os.path.realpath(out)] = lock  # until a TrainingRun takes it over
     if ckpt is not None:
         print(f"resuming {resume} (epoch {ckpt['epoch']}) in {out}", file=sys.stderr)
         if refresh_actor_export(ckpt, out / ACTOR_NAME):  # killed between the checkpoint's and the actor's write
@@ -439,6 +449,7 @@ class TrainingRun:
                  stateful: Mapping[str, Any]) -> None:
         self.c, self.out, self.make_env, self.actor, self.actor_kwargs = c, out, make_env, actor, actor_kwargs
         self.stateful = stateful
+        _PREPARED.pop(os.path.realpath(out), None)
         self.lock = run_lock.held(out)  # prepare's lock on the run directory: released at the run's end
         try:
             self.start_epoch, self.frames = restore(ckpt, stateful)
