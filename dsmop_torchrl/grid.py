@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dsmop_torchrl import run_lock
 from dsmop_torchrl.train.spec.compose import compose_config
 from dsmop_torchrl.train.spec.schema import ConfigError
 
@@ -88,6 +89,16 @@ def method_dir(method: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", method.replace("/", "-")).strip("_") or "method"
 
 
+def _check_name(name: Any) -> None:
+    """A grid's ``name`` names its folder (``outputs/grid/<name>``): one plain path component, never
+    a path (no separator, not ``.`` or ``..``), so that no spec can write outside the grid folder."""
+    if not isinstance(name, str) or not name.strip():
+        raise GridError(f"name must be a non-empty string, got {name!r}")
+    if any(sep in name for sep in ("/", "\\", "\0")) or name in (".", "..") or Path(name).name != name:
+        raise GridError(f"name must be a plain name, not a path (it names the grid's folder outputs/grid/<name>: "
+                        f"no '/' or '\\', not '.' or '..'), got {name!r}")
+
+
 def _check_overrides(where: str, overrides: Any) -> list[str]:
     if isinstance(overrides, str) or not isinstance(overrides, Sequence):
         raise GridError(f"{where} must be a list of Hydra overrides (key=value), got {overrides!r}")
@@ -113,8 +124,7 @@ def check_spec(spec: Mapping[str, Any]) -> dict:
     for k, v in SPEC_DEFAULTS.items():
         if v is None and s[k] is None and k != "table":
             raise GridError(f"grid key {k!r} is required")
-    if not isinstance(s["name"], str) or not s["name"]:
-        raise GridError(f"name must be a non-empty string, got {s['name']!r}")
+    _check_name(s["name"])
     if s["table"] not in (None, 1, 2):
         raise GridError(f"table must be 1, 2 or null, got {s['table']!r}")
     if not isinstance(s["methods"], Mapping) or not s["methods"]:
@@ -128,6 +138,10 @@ def check_spec(spec: Mapping[str, Any]) -> dict:
         methods[str(name)] = {"recipe": m["recipe"], "overrides": _check_overrides(f"methods.{name}.overrides",
                                                                                  m.get("overrides", []))}
     dirs = [method_dir(n) for n in methods]
+    for name, d in zip(methods, dirs):
+        if d in (".", ".."):
+            raise GridError(f"methods: {name!r} is not a usable method name: its directory <out>/{d} would not be a "
+                            "folder of its own inside the grid's; rename it")
     if len(set(dirs)) != len(dirs):
         raise GridError(f"methods {list(methods)} map to the same directory name: rename one")
     s["methods"] = methods
@@ -308,9 +322,33 @@ def run_grid(spec: Mapping[str, Any], out: str | os.PathLike, recipes_dir: str |
              address: str | None = None, num_cpus: int | None = None,
              log: Callable[[str], None] = lambda s: print(s, file=sys.stderr, flush=True)) -> GridRun:
     """Run every unfinished trial of ``spec`` on Ray (see the module docstring); write
-    ``<out>/grid.json``. ``num_cpus``: the CPUs of a local Ray instance (default: all cores)."""
+    ``<out>/grid.json``. ``num_cpus``: the CPUs of a local Ray instance (default: all cores).
+    ``out`` is locked first, for the whole grid (:func:`lock_grid_dir`): a second grid there is
+    refused before anything is checked or written."""
     spec = check_spec(spec)
     out, recipes_dir = Path(out), Path(recipes_dir).resolve()
+    lock = lock_grid_dir(out)
+    try:
+        return _run_grid(spec, out, recipes_dir, address, num_cpus, log)
+    finally:
+        run_lock.release(lock)
+
+
+def lock_grid_dir(out: Path) -> run_lock.DirLock:
+    """This process's lock on the grid directory ``out`` (:mod:`dsmop_torchrl.run_lock`; reentrant,
+    so ``recipes/grid.py`` holds it around run_grid and the summary): ``GridError`` naming the
+    holder's PID and host while another grid runs there, or if ``out`` is not writable."""
+    try:
+        return run_lock.acquire(out, what=f"the grid directory {str(out)!r}",
+                                advice="wait for that grid to end (its trials go on there), or choose another --out")
+    except run_lock.DirInUse as err:
+        raise GridError(str(err)) from None
+    except OSError as err:
+        raise GridError(f"the grid directory {str(out)!r} is not writable: {err}") from None
+
+
+def _run_grid(spec: Mapping[str, Any], out: Path, recipes_dir: Path, address: str | None, num_cpus: int | None,
+              log: Callable[[str], None]) -> GridRun:
     trials = plan(spec, out)
     check_trials(trials, recipes_dir)
     out.mkdir(parents=True, exist_ok=True)

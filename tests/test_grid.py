@@ -1,5 +1,6 @@
 """The experiment grid on Ray (dsmop_torchrl/grid.py, recipes/grid.py): spec checks before anything
 runs, a tiny grid on a local Ray instance, and a trial killed mid-run that the re-run resumes."""
+import importlib.util
 import json
 import os
 import signal
@@ -9,9 +10,9 @@ import time
 
 import pytest
 import yaml
-from recipe_helpers import ROOT, metrics
+from recipe_helpers import ROOT, lock_holder, metrics
 
-from dsmop_torchrl.grid import GridError, check_spec, check_trials, method_dir, plan, trial_state
+from dsmop_torchrl.grid import GridError, check_spec, check_trials, load_spec, method_dir, plan, trial_state
 
 GRID = ROOT / "recipes" / "grid.py"
 SMOKE = ROOT / "recipes" / "grids" / "smoke.yaml"
@@ -53,16 +54,37 @@ def run_grid_command(args, timeout=600):
     ({"trial": {"gpus": 1}}, "unknown trial key"),
     ({"table": 3}, "table must be 1, 2 or null"),
     ({"methods": {"a/b": {"recipe": "merge_dsmop"}, "a-b": {"recipe": "merge_dsmop"}}}, "the same directory name"),
+    # a name is a name, not a path: nothing can leave the grid folder
+    ({"name": "../../x"}, "name must be a plain name, not a path"),
+    ({"name": "a/b"}, "name must be a plain name, not a path"),
+    ({"name": "/tmp"}, "name must be a plain name, not a path"),
+    ({"name": "a\\b"}, "name must be a plain name, not a path"),
+    ({"name": ".."}, "name must be a plain name, not a path"),
+    ({"name": "."}, "name must be a plain name, not a path"),
+    ({"name": "x\0"}, "name must be a plain name, not a path"),
+    ({"name": ""}, "name must be a non-empty string"),
+    ({"name": "  "}, "name must be a non-empty string"),
+    ({"name": 3}, "name must be a non-empty string"),
+    ({"methods": {"..": {"recipe": "merge_dsmop"}}}, r"methods: '\.\.' is not a usable method name"),
 ])
 def test_bad_spec_names_the_key(change, message):
     with pytest.raises(GridError, match=message):
         check_spec({**SPEC, **change})
 
 
+def test_a_spec_file_naming_a_path_is_refused(tmp_path):
+    path = tmp_path / "escape.yaml"
+    path.write_text(yaml.safe_dump({**SPEC, "name": "../../x"}))
+    with pytest.raises(GridError, match=r"name must be a plain name, not a path .* got '\.\./\.\./x'"):
+        load_spec(path)
+    spec = check_spec({**SPEC, "name": "x..y"})  # dots inside a name are fine
+    assert all(str(tmp_path) in t.output_dir for t in plan(spec, tmp_path / "grid" / spec["name"]))
+
+
 @pytest.mark.slow
 def test_every_trial_config_is_checked_before_anything_runs(tmp_path):
     spec = check_spec({**SPEC, "overrides": ["critic.lr=-1"]})
-    with pytest.raises(GridError, match=r"trial DSMOP-Drive/seed0: critic.lr must be a finite number > 0"):
+    with pytest.raises(GridError, match=r"trial DSMOP-Drive/seed0: critic.lr must be a finite number in \(0, 1\]"):
         check_trials(plan(spec, tmp_path), ROOT / "recipes")
     spec = check_spec({**SPEC, "methods": {"PPO": {"recipe": "merge_baselines", "overrides": ["algo=ppo", "sac.lr=1"]}}})
     with pytest.raises(GridError, match=r"trial PPO/seed0: Could not override 'sac.lr'"):
@@ -70,6 +92,58 @@ def test_every_trial_config_is_checked_before_anything_runs(tmp_path):
     code, _, err = run_grid_command([SMOKE, "--out", tmp_path / "g", "--override", "eval.levels=[low,extreme]"])
     assert code == 2 and "trial DSMOP-Drive/seed0: eval.levels: unknown density level" in err
     assert not (tmp_path / "g").exists()  # nothing ran, nothing was written
+
+
+@pytest.mark.slow
+def test_two_grids_started_at_once_on_one_out_one_runs(tmp_path):
+    """Two grid processes on one --out, started together: one runs the grid, the other is refused at
+    once (exit 2, the winner's PID named, before it starts Ray); each epoch is logged once."""
+    spec = yaml.safe_load(SMOKE.read_text())
+    spec.update(name="pair", seeds=[0], methods={"PPO-Lag": spec["methods"]["PPO-Lag"]}, table=None)
+    spec["overrides"] = [o for o in spec["overrides"] if not o.startswith("epochs=")] + ["epochs=1", "eval.run=false"]
+    path = tmp_path / "pair.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "pair"
+    args = [path, "--out", out, "--num-cpus", 1, "--reps", 200]
+    procs = [grid(args), grid(args)]
+    results = [p.communicate(timeout=600) for p in procs]
+    codes = [p.returncode for p in procs]
+    assert sorted(codes) == [0, 2], [r[1][-2000:] for r in results]
+    winner, loser = (0, 1) if codes[0] == 0 else (1, 0)
+    err = results[loser][1]
+    assert f"the grid directory {str(out)!r} is in use by another process: PID {procs[winner].pid}" in err, err[-2000:]
+    assert "Ray" not in err  # refused before the loser started anything
+    run_dir = out / "PPO-Lag" / "seed0"
+    assert [r["epoch"] for r in metrics(run_dir) if "train/success_rate" in r] == [0]
+    trials = json.loads((out / "grid.json").read_text())["trials"]
+    assert [t["status"] for t in trials] == ["finished"] and not (out / ".lock").exists()
+
+
+@pytest.mark.parametrize("reps", ["0", "-3", "1000001"])
+def test_bad_bootstrap_reps_are_refused_before_any_trial(tmp_path, reps, capsys):
+    spec = importlib.util.spec_from_file_location("grid_cli", GRID)
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    assert cli.main([str(SMOKE), "--out", str(tmp_path / "g"), "--reps", reps]) == 2
+    assert f"--reps must be in [1, 1000000] (bootstrap replications), got {reps}" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()
+
+
+@pytest.mark.slow
+def test_a_grid_directory_in_use_is_refused(tmp_path):
+    """While another process holds the grid directory (a grid running there), a grid on the same
+    --out, even --summary-only, is refused at once, naming the holder's PID, and writes nothing."""
+    out = tmp_path / "g"
+    holder = lock_holder(out)
+    try:
+        for extra in ([], ["--summary-only"]):
+            code, _, err = run_grid_command([SMOKE, "--out", out, *extra], timeout=120)
+            assert code == 2 and f"the grid directory {str(out)!r} is in use by another process: PID {holder.pid}" \
+                in err, err[-2000:]
+            assert sorted(p.name for p in out.iterdir()) == [".lock"]
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 def test_plan_and_trial_states(tmp_path):
