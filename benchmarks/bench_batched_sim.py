@@ -9,7 +9,10 @@ envs' episodes with one ``BatchedMergeSim.step`` per decision step.  Every confi
 own envs, seeded alike, with the same seeded random actions; an episode that ends is reset (inside
 the timed region).  The configurations are interleaved round by round on one core; the first round
 is a warm-up and is not counted.  Prints env steps/s (episode-steps per second) per configuration,
-and the ratios batched-N16 / serial-N1 and batched-N16 / batched-N1.
+and the ratios batched-N16 / serial-N1 and batched-N16 / batched-N1 (the largest and smallest N of
+``--sizes``; each N between against batched-N1 too):
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_batched_sim.py --sizes 1 16 32 64   # the width (issue 39)
 """
 from __future__ import annotations
 
@@ -118,6 +121,8 @@ def main() -> None:
     print(f"batched-N{top} / serial-N{lo}: {rate[('batched', top)] / rate[('serial', lo)]:.2f}x")
     print(f"batched-N{top} / batched-N{lo}: {rate[('batched', top)] / rate[('batched', lo)]:.2f}x")
     print(f"batched-N{top} / serial-N{top}: {rate[('batched', top)] / rate[('serial', top)]:.2f}x")
+    for n in sorted(args.sizes)[1:-1]:  # the sizes between, against batched-N{lo} (issue 39: the width's gain)
+        print(f"batched-N{n} / batched-N{lo}: {rate[('batched', n)] / rate[('batched', lo)]:.2f}x")
 
 
 if __name__ == "__main__":
