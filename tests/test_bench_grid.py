@@ -96,3 +96,35 @@ def test_measures_the_smoke_grid(tmp_path):
         m = data["measurements"][row["key"]]
         assert row["trial_s"]["total_s"] == pytest.approx(m["run_s"] + m["eval_s"])
     assert grid["makespan_s"] <= grid["trial_seconds_s"]
+
+
+def test_from_metrics_takes_the_closest_run_of_the_same_algo(bench, tmp_path):
+    import torch
+
+    def shipped(name, config, epochs, layout=None):
+        run = tmp_path / name
+        run.mkdir(parents=True)
+        torch.save({"config": config}, run / "actor.pt")
+        lines = [{"epoch": i, "time/collect_s": c, "time/update_s": u} for i, (c, u) in enumerate(epochs)]
+        lines[0].update(layout or {})  # what "auto" resolved to, on the first line (runs since issue 12)
+        (run / "metrics.jsonl").write_text("\n".join(json.dumps(x) for x in [*lines, {"eval/high/success_rate": 1.0}]))
+
+    trial = {"algo": "ppo", "env": {"id": "v1"}, "collector": {"workers": 1, "frames_per_epoch": 2048,
+                                                                "envs_per_worker": 4}, "model": {"h": 64}}
+    shipped("ppo_far", {**trial, "model": {"h": 32}, "env": {"id": "v0"}}, [(1.0, 1.0)])
+    shipped("ppo_near", {**trial, "model": {"h": 32}, "seed": 5}, [(3.0, 1.0), (5.0, 3.0)],
+            layout={"collector/workers": 1, "collector/envs_per_worker": 4, "run/threads": 1})
+    shipped("ppo_old", trial, [(7.0, 1.0)])  # no layout line: one episode per worker then
+    shipped("sac", {**trial, "algo": "sac"}, [(9.0, 9.0)])  # the same settings, another algo
+    entry = {"config": trial, "num_cpus": 1, "used_by": ["g/PPO"]}
+    m = bench.from_metrics(entry, tmp_path, eval_episodes=0)
+    # the same env id first, then the fewest differing settings; every epoch's mean (no warm-up left out)
+    assert m["source"] == "ppo_near" and m["collect_s"] == 4.0 and m["update_s"] == 2.0 and m["epoch_s"] == 6.0
+    assert m["differences"] == ["model.h: 64 vs 32"] and m["run_s"] is None and "eval_s" not in m
+    # ppo_near won on the resolved layout (ranked before the settings: ppo_old has the trial's settings
+    # but ran one episode per worker); without it ppo_old, with that difference named, before v0's ppo_far
+    (tmp_path / "ppo_near" / "metrics.jsonl").unlink()
+    m = bench.from_metrics(entry, tmp_path, eval_episodes=0)
+    assert m["source"] == "ppo_old" and m["differences"] == ["collector/envs_per_worker 4 vs 1"]
+    with pytest.raises(ValueError, match="g/CRPO: no run with algo=crpo"):
+        bench.from_metrics({**entry, "config": {**trial, "algo": "crpo"}, "used_by": ["g/CRPO"]}, tmp_path, 0)
