@@ -376,14 +376,15 @@ def main() -> int:
     measurements = {}
     with tempfile.TemporaryDirectory(prefix="bench_grid_") as tmp:
         for key, entry in configs.items():
-            t0 = time.perf_counter()
+            t0, load = time.perf_counter(), os.getloadavg()[0]
             m = (from_metrics(entry, args.from_metrics.resolve(), args.eval_episodes) if args.from_metrics
                  else measure(entry, args.epochs, args.eval_episodes, Path(tmp), args.timeout))
+            m["load_average"] = load  # at its start: other work on the cores slows what is measured
             measurements[key] = m
             print(f"  {', '.join(entry['used_by'])}: {m['epoch_s']:.2f} s/epoch ({m['source']})"
                   + (f", evaluation {m['eval_s']:.1f} s for {m['eval_episodes']} episodes of mean length "
                      f"{m['eval_episode_length']:.0f}" if "eval_s" in m else "")
-                  + f" [{time.perf_counter() - t0:.0f} s]", flush=True)
+                  + f" [{time.perf_counter() - t0:.0f} s, load average {load:.1f} at its start]", flush=True)
     est = estimate(groups, measurements, args.cores)
     if any(t["video"] for g in groups for t in g["trials"]):
         print("note: a trial records a video (logger.video=true): not counted", file=sys.stderr)
