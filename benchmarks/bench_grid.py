@@ -10,8 +10,10 @@ composed config in two specs is measured once) one of:
   that run's checkpoint with ``--eval-episodes`` episodes per level (the trial's levels and eval
   workers). One config at a time, so the runs do not slow each other.
 - **--from-metrics DIR**: the per-epoch times of a shipped run under ``DIR`` (its ``metrics.jsonl``):
-  the run directory with the same ``algo`` whose config (``actor.pt``) differs least from the
-  trial's, the differences printed; its evaluation timed on its ``actor.pt`` as above.
+  of the runs with the same ``algo``, the one with the trial's env id, then with its resolved layout
+  (workers, episodes per worker, threads: the first metrics line), then with the fewest other
+  settings of its config (``actor.pt``) differing; the differences printed. Its evaluation is timed
+  on its ``actor.pt`` as above. Shipped runs of older code say little about today's.
 
 A trial's estimate: ``run_k + (epochs - k) * epoch_s + eval_s`` measured (``run_k``: the wall time of
 the k-epoch run, its set-up and its checkpoint included; ``epoch_s``: the mean ``time/collect_s +
@@ -27,7 +29,7 @@ other. Several specs run one after another (one ``recipes/grid.py`` call each).
 
     OMP_NUM_THREADS=1 python benchmarks/bench_grid.py recipes/grids/table1.yaml recipes/grids/table2.yaml
     python benchmarks/bench_grid.py recipes/grids/table1.yaml --from-metrics reference
-    python benchmarks/bench_grid.py recipes/grids/smoke.yaml --epochs 2 --eval-episodes 2 --json est.json
+    python benchmarks/bench_grid.py recipes/grids/smoke.yaml --epochs 2 --eval-episodes 2 --json /tmp/est.json
 """
 from __future__ import annotations
 
