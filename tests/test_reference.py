@@ -1,9 +1,8 @@
 """The shipped reference results (reference/): actor-only exports that load weights-only, carry a
 valid checksum and the env they were trained on, agree with their results.json, and act as recorded.
 
-The full check (each actor's 400 x 3 evaluation reproduces its results.json exactly) takes ~4 min
-per run: ``python recipes/evaluate.py reference/<run>/seed0 --out outputs/eval/<run>``
-(reference/README.md). Here, each actor replays the first evaluation episode of every density level
+The full check (each actor's 400 x 3 evaluation against its results.json) takes 1-5 min per run:
+``python scripts/check_references.py`` (reference/README.md has its latest outcome). Here, each actor replays the first evaluation episode of every density level
 and must match tests/data/reference_episodes.json exactly: records of those episodes played by the
 runs' training checkpoints, before they left git.
 """
