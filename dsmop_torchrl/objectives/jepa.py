@@ -1,6 +1,7 @@
 """JEPALoss: DC-JEPA action-conditioned latent prediction against an EMA target encoder (Eq. 15-18)."""
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -150,15 +151,30 @@ class JEPALoss(LossModule):
         terminated = _get_entry(self, tensordict, terminated_key)
         z = tensordict.get(k.latent, None)
         if z is None:
-            with self.encoder_params.to_module(self.encoder):
-                z = self.encoder(observation)
+            z = self.online_latent(observation)
         elif z.shape[:-1] != action.shape[:-1]:
             raise ValueError(f"{k.latent!r} has shape {tuple(z.shape)}, expected {tuple(action.shape[:-1])} + [latent_dim]")
         elif torch.is_grad_enabled() and not z.requires_grad:
             raise ValueError(f"{k.latent!r} holds no graph to the online encoder: Eq. 15's gradient would not reach it "
                              "(leave the key out to encode the observation here)")
-        with torch.no_grad(), self.target_encoder_params.to_module(self.encoder):
-            z_next_target = self.encoder(next_observation)
+        padding = _loss_mask(self, tensordict, action.shape[:-1])
+        jepa_error = self.prediction_error(z, next_observation, action, terminated, padding, terminated_key)
+        return TensorDict({"loss_jepa": self.jepa_coeff * jepa_error, "jepa_error": jepa_error.detach()}, batch_size=[])
+
+    def online_latent(self, observation: torch.Tensor) -> torch.Tensor:
+        """z_t = phi(s_t), the online encoder under ``encoder_params`` (Eq. 15's input where no latent is given)."""
+        with self.encoder_params.to_module(self.encoder):
+            return self.encoder(observation)
+
+    def prediction_error(self, z: torch.Tensor, next_observation: torch.Tensor, action: torch.Tensor,
+                         terminated: torch.Tensor, padding: torch.Tensor | None = None,
+                         terminated_key: NestedKey = ("next", "terminated")) -> torch.Tensor:
+        """Eq. 15-17 on tensors: :math:`L_{JEPA}` (unweighted) of the online latent ``z`` (with its graph),
+        against the target encoder on ``next_observation``; ``padding`` (bools of the batch's shape)
+        excludes rows as the terminations do. :meth:`forward`'s loss, and the loss of
+        :class:`~dsmop_torchrl.train.dsmop.DSMOPAgent`'s minibatch loop, which calls it on tensors."""
+        with torch.no_grad():
+            z_next_target = self._target_encoder()(next_observation)
         z_next_pred = self.predictor(z, self.action_encoder(action))  # Eq. 15
         error = (self._normalize(z_next_pred) - self._normalize(z_next_target)).pow(2).sum(-1)  # Eq. 17 per t
         shape = error.shape
@@ -167,9 +183,20 @@ class JEPALoss(LossModule):
         if terminated.shape != shape:
             raise ValueError(f"{terminated_key!r} has shape {tuple(terminated.shape)}, expected {tuple(shape)} + [1]")
         keep = ~terminated.bool()
-        padding = _loss_mask(self, tensordict, shape)
         if padding is not None:
             keep = keep & padding
         # where, not multiply: a masked transition must not leak nan/inf into the loss or its gradient
-        jepa_error = torch.where(keep, error, torch.zeros_like(error)).sum() / keep.sum().clamp_min(1)
-        return TensorDict({"loss_jepa": self.jepa_coeff * jepa_error, "jepa_error": jepa_error.detach()}, batch_size=[])
+        return torch.where(keep, error, torch.zeros_like(error)).sum() / keep.sum().clamp_min(1)
+
+    def _target_encoder(self) -> nn.Module:
+        """The encoder evaluating the target parameters phi^-: a copy of the online encoder whose tensors
+        are ``target_encoder_params``' own (the EMA moves them in place), made again when those tensors
+        are replaced (a load, a device move). Swapping the parameters into the online encoder for each
+        call (``to_module``) costs more than the call itself on a minibatch."""
+        leaves = tuple(self.target_encoder_params.values(True, True))
+        cached = self.__dict__.get("_target_copy")
+        if cached is None or len(cached[0]) != len(leaves) or any(a is not b for a, b in zip(cached[0], leaves)):
+            shadow = copy.deepcopy(self.encoder)
+            self.target_encoder_params.to_module(shadow)
+            cached = self.__dict__["_target_copy"] = (leaves, shadow)  # not a submodule: no state of its own
+        return cached[1]

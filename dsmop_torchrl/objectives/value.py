@@ -390,6 +390,62 @@ class MultiHeadValueLoss(LossModule):
         tensordict.set(self.tensor_keys.value_target, advantage + values[0])
         return tensordict
 
+    def network_outputs(self, observations: Sequence[torch.Tensor]) -> dict:
+        """The online value network on tensors, one per ``value_network.in_keys``: ``{out_key: tensor}``
+        (``state_value`` ``[*, H]`` and any other output, e.g. the latent), with their graph.
+
+        Where the network is a plain TensorDict module holding exactly the loss's online parameters
+        (as ``convert_to_functional`` leaves it), its module is called on the tensors directly: the
+        same operations as the TensorDict call, without building a TensorDict and swapping the
+        parameters in for each minibatch. Else the TensorDict call under ``value_network_params``.
+        """
+        module = self._direct_value_module()
+        if module is not None:
+            out = module(*observations)
+            return dict(zip(self.value_network.out_keys, out if isinstance(out, tuple) else (out,)))
+        td = TensorDict(dict(zip(self.value_network.in_keys, observations)), batch_size=observations[0].shape[:1])
+        with self.value_network_params.to_module(self.value_network):
+            out = self.value_network(td)
+        return {key: out.get(key) for key in self.value_network.out_keys}
+
+    def _direct_value_module(self) -> torch.nn.Module | None:
+        """``value_network.module`` where calling it on the in-key tensors is the network's TensorDict call
+        with ``value_network_params``, else ``None``: a plain ``TensorDictModule`` (no other wrapper)
+        whose parameters and buffers are those very tensors."""
+        net = self.value_network
+        if (type(net).forward is not TensorDictModule.forward or type(net)._call_module is not TensorDictModule._call_module
+                or getattr(net, "_kwargs", None) is not None or not isinstance(getattr(net, "module", None), torch.nn.Module)):
+            return None
+        leaves = tuple(self.value_network_params.values(True, True))
+        cached = self.__dict__.get("_direct_value")
+        if cached is not None and len(cached[0]) == len(leaves) and all(a is b for a, b in zip(cached[0], leaves)):
+            return cached[1]
+        own = {id(t) for t in (*net.parameters(), *net.buffers())}
+        module = net.module if own == {id(t) for t in leaves} and len(own) == len(leaves) else None
+        self.__dict__["_direct_value"] = (leaves, module)
+        return module
+
+    def head_losses(self, value: torch.Tensor, target: torch.Tensor,
+                    mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Eq. 2 per head: ``mean_t (V_i(s_t) - R_i)^2`` ``[H]`` over the rows ``mask`` keeps (all for ``None``),
+        with those rows of ``value`` and of the detached ``target`` ``[n, H]``. :meth:`forward`'s loss, and
+        the loss of :class:`~dsmop_torchrl.train.dsmop.DSMOPAgent`'s minibatch loop, which calls it on tensors."""
+        if value.shape[-1:] != (self.num_heads,):
+            raise ValueError(self._heads_message(value))
+        if value.shape != target.shape:
+            raise ValueError(
+                f"{self.tensor_keys.state_value!r} {tuple(value.shape)} and {self.tensor_keys.value_target!r} "
+                f"{tuple(target.shape)} must both be [*, {self.num_heads}] (heads {self.head_names})"
+            )
+        target = target.detach()
+        if mask is None:
+            value_rows, target_rows = value.reshape(-1, self.num_heads), target.reshape(-1, self.num_heads)
+        else:
+            value_rows, target_rows = value[mask], target[mask]
+        count = max(value_rows.shape[0], 1)
+        per_head = (value_rows - target_rows).pow(2).sum(0) / count  # Eq. 2, mean over samples per head
+        return per_head, value_rows, target_rows
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         target = _get_entry(self, tensordict, self.tensor_keys.value_target, " (call compute_advantage(td) first)")
         self._check_value_key()
@@ -401,19 +457,8 @@ class MultiHeadValueLoss(LossModule):
         value = _get_entry(self, out, self.tensor_keys.state_value)
         if value.shape[-1:] != (self.num_heads,):
             raise ValueError(self._heads_message(value))
-        if value.shape != target.shape:
-            raise ValueError(
-                f"{self.tensor_keys.state_value!r} {tuple(value.shape)} and {self.tensor_keys.value_target!r} "
-                f"{tuple(target.shape)} must both be [*, {self.num_heads}] (heads {self.head_names})"
-            )
-        target = target.detach()
         mask = _loss_mask(self, tensordict, value.shape[:-1])
-        if mask is None:
-            value_rows, target_rows = value.reshape(-1, self.num_heads), target.reshape(-1, self.num_heads)
-        else:
-            value_rows, target_rows = value[mask], target[mask]
-        count = max(value_rows.shape[0], 1)
-        per_head = (value_rows - target_rows).pow(2).sum(0) / count  # Eq. 2, mean over samples per head
+        per_head, value_rows, target_rows = self.head_losses(value, target, mask)
         with torch.no_grad():
             # 1 - Var[R̂ - V] / Var[R̂] per head (nan when a head's target is constant)
             explained = 1 - (target_rows - value_rows).var(0, unbiased=False) / target_rows.var(0, unbiased=False)

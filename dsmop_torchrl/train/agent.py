@@ -20,6 +20,7 @@ from typing import Protocol, runtime_checkable
 import torch
 from tensordict import NestedKey, TensorDictBase
 from torch import Tensor
+from torchrl.objectives import SoftUpdate
 
 
 @runtime_checkable
@@ -67,11 +68,15 @@ def shuffled_passes(flat: TensorDictBase, size: int, passes: int, *,
     the remainder last (DSMOP-Drive's policy evaluation). One ``torch.randperm(n)`` per pass, drawn
     when the pass starts.
     """
-    n = flat.numel()
+    for chunks in shuffled_index_passes(flat.numel(), size, passes, equal=equal):
+        yield (flat[idx] for idx in chunks)
+
+
+def shuffled_index_passes(n: int, size: int, passes: int, *, equal: bool = True) -> Iterator[Sequence[Tensor]]:
+    """The row indices of :func:`shuffled_passes`' minibatches of ``n`` rows: per pass, a list of index tensors."""
     for _ in range(passes):
         perm = torch.randperm(n)
-        chunks = perm.tensor_split(math.ceil(n / size)) if equal else perm.split(min(size, n))
-        yield (flat[idx] for idx in chunks)
+        yield perm.tensor_split(math.ceil(n / size)) if equal else perm.split(min(size, n))
 
 
 def loss_inputs(batch: TensorDictBase, keys: Iterable[NestedKey], losses: Iterable = ()) -> TensorDictBase:
@@ -116,3 +121,24 @@ def optimizer_step(optimizer: torch.optim.Optimizer, loss: Tensor, params: Seque
     if max_grad_norm:
         torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
     optimizer.step()
+
+
+class LeafSoftUpdate(SoftUpdate):
+    """TorchRL's ``SoftUpdate`` (``target <- eps target + (1 - eps) source``, the same ``lerp_``) as one
+    ``torch._foreach_lerp_`` over the parameter tensors, paired once: its own step walks two TensorDicts
+    per call, which costs more than the lerp on a critic's minibatch cadence."""
+
+    def step(self) -> None:
+        pairs = self.__dict__.get("_leaf_pairs")
+        if pairs is None:
+            sources, targets = [], []
+            for key, source in self._sources.items(True, True):
+                key = key if isinstance(key, tuple) else (key,)
+                target = self._targets.get(("target_" + key[0], *key[1:]))
+                if target.requires_grad:
+                    raise RuntimeError("the target parameter is part of a graph.")
+                sources.append(source)
+                targets.append(target)
+            pairs = self.__dict__["_leaf_pairs"] = (targets, sources)
+        with torch.no_grad():
+            torch._foreach_lerp_(pairs[0], pairs[1], 1 - self.eps)

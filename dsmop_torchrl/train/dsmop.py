@@ -29,7 +29,10 @@ from tensordict import TensorDict, TensorDictBase
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
 from dsmop_torchrl.objectives.shaping import HeadRewards
-from dsmop_torchrl.train.agent import loss_inputs, make_adam, optimizer_step, shuffled_passes, standardize
+from dsmop_torchrl.keys import next_key as _next
+from dsmop_torchrl.objectives.value import _get_entry, _loss_mask
+from dsmop_torchrl.train.agent import (LeafSoftUpdate, loss_inputs, make_adam, optimizer_step, shuffled_index_passes,
+                                       standardize)
 from dsmop_torchrl.train.metrics import diagnostics_metrics, ncrpg_metrics, policy_entropy
 
 ALGOS = ("dsmop", "dsmop_paper", "dsmop_no_jepa", "dsmop_no_dsrmopo")
@@ -88,8 +91,6 @@ class DSMOPAgent:
                  max_grad_norm: float = 1.0, target_keep: float = 0.8, jepa_tau: float = 0.99,
                  xi: Sequence[float] = (1.0, 1.0, 1.0), scalarized_cost_weight: float = 1.0,
                  reuse_batches: int = 1) -> None:
-        from torchrl.objectives import SoftUpdate
-
         if isinstance(reuse_batches, bool) or not isinstance(reuse_batches, int) or reuse_batches < 1:
             raise ValueError(f"reuse_batches must be an integer >= 1, got {reuse_batches!r}")
 
@@ -106,8 +107,8 @@ class DSMOPAgent:
         # the encoder is shared by both losses: one optimizer over the deduplicated parameters (Eq. 18)
         self.params = list(dict.fromkeys([*value_loss.parameters(), *jepa_loss.parameters()]))
         self.optimizer = make_adam(self.params, lr)
-        self.value_target = SoftUpdate(value_loss, eps=target_keep)
-        self.jepa_target = SoftUpdate(jepa_loss, eps=jepa_tau)
+        self.value_target = LeafSoftUpdate(value_loss, eps=target_keep)
+        self.jepa_target = LeafSoftUpdate(jepa_loss, eps=jepa_tau)
         self.k_v, self.minibatch, self.max_grad_norm = int(k_v), int(minibatch), max_grad_norm
         self.xi, self.scalarized_cost_weight = tuple(float(x) for x in xi), float(scalarized_cost_weight)
         self.reuse_batches = reuse_batches
@@ -172,21 +173,38 @@ class DSMOPAgent:
         steps = 0
         inputs = loss_inputs(flat, [*value_loss.in_keys, *(jepa_loss.in_keys if use_jepa else ())],
                              [value_loss, jepa_loss] if use_jepa else [value_loss])
-        for one_pass in shuffled_passes(inputs, self.minibatch, self.k_v, equal=False):
-            for sub in one_pass:
-                out = value_loss(sub)
-                loss = out["loss_value"]
+        # the minibatch loop runs on tensors (rows of the flat batch's entries): the losses' own
+        # equations (head_losses, prediction_error), without a TensorDict per minibatch
+        vk, jk = value_loss.tensor_keys, jepa_loss.tensor_keys
+        value_loss._check_value_key()
+        observations = [_get_entry(value_loss, inputs, key) for key in value_loss.value_network.in_keys]
+        target = _get_entry(value_loss, inputs, vk.value_target, " (call compute_advantage(td) first)")
+        mask = _loss_mask(value_loss, inputs, inputs.batch_size)
+        if use_jepa:
+            jepa_rows = [_get_entry(jepa_loss, inputs, key)
+                         for key in (jk.observation, _next(jk.observation), jk.action, _next(jk.terminated))]
+            padding = _loss_mask(jepa_loss, inputs, inputs.batch_size)
+        for one_pass in shuffled_index_passes(inputs.numel(), self.minibatch, self.k_v, equal=False):
+            for idx in one_pass:
+                out = value_loss.network_outputs([o[idx] for o in observations])
+                value = _get_entry(value_loss, out, vk.state_value)
+                per_head = value_loss.head_losses(value, target[idx], None if mask is None else mask[idx])[0]
+                loss_value = per_head.sum()
+                loss = loss_value
                 if use_jepa:
-                    latent = out.get(jepa_loss.tensor_keys.latent, None)
-                    if latent is not None:  # the value network's z_t (Eq. 1 = Eq. 15's phi): encoded once
-                        sub.set(jepa_loss.tensor_keys.latent, latent)
-                    out_j = jepa_loss(sub)
-                    loss = loss + out_j["loss_jepa"]
-                    sums["loss_jepa"] += out_j["loss_jepa"].item()
+                    observation, next_observation, action, terminated = (x[idx] for x in jepa_rows)
+                    # the value network's z_t (Eq. 1 = Eq. 15's phi): encoded once, where it writes it
+                    latent = out.get(jk.latent)
+                    if latent is None:
+                        latent = jepa_loss.online_latent(observation)
+                    loss_jepa = jepa_loss.jepa_coeff * jepa_loss.prediction_error(
+                        latent, next_observation, action, terminated, None if padding is None else padding[idx])
+                    loss = loss + loss_jepa
+                    sums["loss_jepa"] += loss_jepa.item()
                 optimizer_step(self.optimizer, loss, self.params, self.max_grad_norm)
                 if use_jepa:
                     self.jepa_target.step()  # Eq. 16
-                sums["loss_value"] += out["loss_value"].item()
+                sums["loss_value"] += loss_value.item()
                 steps += 1
             self.value_target.step()  # the lagged target follows the online critic
         with torch.no_grad():
