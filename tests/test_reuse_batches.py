@@ -260,13 +260,13 @@ def test_stage_a_learns_from_this_epochs_batch_only():
     """updater.reuse_batches = 3: the policy step reads the kept batches, stage A (K_v passes of the
     critic with DC-JEPA) this epoch's rows alone, whatever the updater keeps."""
     actor, agent = build_agent(reuse_config(3))
-    seen, forward = [], agent.value_loss.forward
+    seen, head_losses = [], agent.value_loss.head_losses
 
-    def counting_forward(td):
-        seen.append(td.numel())
-        return forward(td)
+    def counting_head_losses(value, target, mask=None):  # Eq. 2 of every minibatch and of the diagnostic pass
+        seen.append(value.shape[:-1].numel())
+        return head_losses(value, target, mask)
 
-    agent.value_loss.forward = counting_forward
+    agent.value_loss.head_losses = counting_head_losses
     sizes = [2, 3, 4]
     for e, B in enumerate(sizes):
         seen.clear()

@@ -168,13 +168,15 @@ class JEPALoss(LossModule):
 
     def prediction_error(self, z: torch.Tensor, next_observation: torch.Tensor, action: torch.Tensor,
                          terminated: torch.Tensor, padding: torch.Tensor | None = None,
-                         terminated_key: NestedKey = ("next", "terminated")) -> torch.Tensor:
+                         terminated_key: NestedKey = ("next", "terminated"), *,
+                         target_encoder: nn.Module | None = None) -> torch.Tensor:
         """Eq. 15-17 on tensors: :math:`L_{JEPA}` (unweighted) of the online latent ``z`` (with its graph),
         against the target encoder on ``next_observation``; ``padding`` (bools of the batch's shape)
         excludes rows as the terminations do. :meth:`forward`'s loss, and the loss of
-        :class:`~dsmop_torchrl.train.dsmop.DSMOPAgent`'s minibatch loop, which calls it on tensors."""
+        :class:`~dsmop_torchrl.train.dsmop.DSMOPAgent`'s minibatch loop, which calls it on tensors
+        (with ``target_encoder``, :meth:`target_encoder` resolved once for the loop)."""
         with torch.no_grad():
-            z_next_target = self._target_encoder()(next_observation)
+            z_next_target = (self.target_encoder() if target_encoder is None else target_encoder)(next_observation)
         z_next_pred = self.predictor(z, self.action_encoder(action))  # Eq. 15
         error = (self._normalize(z_next_pred) - self._normalize(z_next_target)).pow(2).sum(-1)  # Eq. 17 per t
         shape = error.shape
@@ -188,7 +190,7 @@ class JEPALoss(LossModule):
         # where, not multiply: a masked transition must not leak nan/inf into the loss or its gradient
         return torch.where(keep, error, torch.zeros_like(error)).sum() / keep.sum().clamp_min(1)
 
-    def _target_encoder(self) -> nn.Module:
+    def target_encoder(self) -> nn.Module:
         """The encoder evaluating the target parameters phi^-: a copy of the online encoder whose tensors
         are ``target_encoder_params``' own (the EMA moves them in place), made again when those tensors
         are replaced (a load, a device move). Swapping the parameters into the online encoder for each

@@ -390,23 +390,30 @@ class MultiHeadValueLoss(LossModule):
         tensordict.set(self.tensor_keys.value_target, advantage + values[0])
         return tensordict
 
-    def network_outputs(self, observations: Sequence[torch.Tensor]) -> dict:
-        """The online value network on tensors, one per ``value_network.in_keys``: ``{out_key: tensor}``
-        (``state_value`` ``[*, H]`` and any other output, e.g. the latent), with their graph.
+    def network_call(self):
+        """The online value network as a function of tensors, one per ``value_network.in_keys``, returning
+        ``{out_key: tensor}`` (``state_value`` ``[*, H]`` and any other output, e.g. the latent) with
+        their graph; for a loop over minibatches, resolved once (valid while the parameters are the same tensors).
 
         Where the network is a plain TensorDict module holding exactly the loss's online parameters
         (as ``convert_to_functional`` leaves it), its module is called on the tensors directly: the
         same operations as the TensorDict call, without building a TensorDict and swapping the
         parameters in for each minibatch. Else the TensorDict call under ``value_network_params``.
         """
+        net, out_keys = self.value_network, list(self.value_network.out_keys)
         module = self._direct_value_module()
         if module is not None:
-            out = module(*observations)
-            return dict(zip(self.value_network.out_keys, out if isinstance(out, tuple) else (out,)))
-        td = TensorDict(dict(zip(self.value_network.in_keys, observations)), batch_size=observations[0].shape[:1])
-        with self.value_network_params.to_module(self.value_network):
-            out = self.value_network(td)
-        return {key: out.get(key) for key in self.value_network.out_keys}
+            def direct(*observations: torch.Tensor) -> dict:
+                out = module(*observations)
+                return dict(zip(out_keys, out if isinstance(out, tuple) else (out,)))
+            return direct
+
+        def through_tensordict(*observations: torch.Tensor) -> dict:
+            td = TensorDict(dict(zip(net.in_keys, observations)), batch_size=observations[0].shape[:1])
+            with self.value_network_params.to_module(net):
+                out = net(td)
+            return {key: out.get(key) for key in out_keys}
+        return through_tensordict
 
     def _direct_value_module(self) -> torch.nn.Module | None:
         """``value_network.module`` where calling it on the in-key tensors is the network's TensorDict call
@@ -417,13 +424,8 @@ class MultiHeadValueLoss(LossModule):
                 or getattr(net, "_kwargs", None) is not None or not isinstance(getattr(net, "module", None), torch.nn.Module)):
             return None
         leaves = tuple(self.value_network_params.values(True, True))
-        cached = self.__dict__.get("_direct_value")
-        if cached is not None and len(cached[0]) == len(leaves) and all(a is b for a, b in zip(cached[0], leaves)):
-            return cached[1]
         own = {id(t) for t in (*net.parameters(), *net.buffers())}
-        module = net.module if own == {id(t) for t in leaves} and len(own) == len(leaves) else None
-        self.__dict__["_direct_value"] = (leaves, module)
-        return module
+        return net.module if own == {id(t) for t in leaves} and len(own) == len(leaves) else None
 
     def head_losses(self, value: torch.Tensor, target: torch.Tensor,
                     mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -180,13 +180,15 @@ class DSMOPAgent:
         observations = [_get_entry(value_loss, inputs, key) for key in value_loss.value_network.in_keys]
         target = _get_entry(value_loss, inputs, vk.value_target, " (call compute_advantage(td) first)")
         mask = _loss_mask(value_loss, inputs, inputs.batch_size)
+        value_network = value_loss.network_call()
         if use_jepa:
+            target_encoder = jepa_loss.target_encoder()
             jepa_rows = [_get_entry(jepa_loss, inputs, key)
                          for key in (jk.observation, _next(jk.observation), jk.action, _next(jk.terminated))]
             padding = _loss_mask(jepa_loss, inputs, inputs.batch_size)
         for one_pass in shuffled_index_passes(inputs.numel(), self.minibatch, self.k_v, equal=False):
             for idx in one_pass:
-                out = value_loss.network_outputs([o[idx] for o in observations])
+                out = value_network(*(o[idx] for o in observations))
                 value = _get_entry(value_loss, out, vk.state_value)
                 per_head = value_loss.head_losses(value, target[idx], None if mask is None else mask[idx])[0]
                 loss_value = per_head.sum()
@@ -198,7 +200,8 @@ class DSMOPAgent:
                     if latent is None:
                         latent = jepa_loss.online_latent(observation)
                     loss_jepa = jepa_loss.jepa_coeff * jepa_loss.prediction_error(
-                        latent, next_observation, action, terminated, None if padding is None else padding[idx])
+                        latent, next_observation, action, terminated, None if padding is None else padding[idx],
+                        target_encoder=target_encoder)
                     loss = loss + loss_jepa
                     sums["loss_jepa"] += loss_jepa.item()
                 optimizer_step(self.optimizer, loss, self.params, self.max_grad_norm)
