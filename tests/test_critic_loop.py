@@ -181,3 +181,76 @@ def test_leaf_soft_update_is_torchrls_soft_update(which):
         ours.step()
         theirs.step()
     assert_bit_equal(state_tensors(agent), state_tensors(reference))
+
+
+def gae_batch(B=3, T=40, nan_next=False) -> TensorDict:
+    g = torch.Generator().manual_seed(1)
+    done = torch.rand(B, T, 1, generator=g) < 0.1
+    terminated = done & (torch.rand(B, T, 1, generator=g) < 0.5)
+    next_obs = torch.rand(B, T, *OBS, generator=g)
+    if nan_next:  # a compact_obs collector's absent next observations at trajectory ends
+        next_obs[done[..., 0]] = float("nan")
+    return TensorDict({"observation": torch.rand(B, T, *OBS, generator=g), "next": {
+        "observation": next_obs, "objectives": torch.randn(B, T, 3, generator=g), "cost": torch.rand(B, T, 1, generator=g),
+        "done": done, "terminated": terminated}}, [B, T])
+
+
+@pytest.mark.parametrize("use_target", [True, False])
+@pytest.mark.parametrize("lmbda, nan_next", [(0.95, False), ([0.95, 0.95, 0.95, 0.2], False), (0.95, True)])
+def test_compute_advantage_with_one_network_call_is_gaes_own_up_to_rounding(lmbda, use_target, nan_next):
+    """compute_advantage evaluates V(s_t), V(s_{t+1}) in one direct call of the network and runs GAE
+    without a network; TorchRL's GAE evaluates them itself (vmapped over the two, one batched matmul per
+    layer). The same advantages and targets up to float32 rounding of the values. (Per-head lambdas with
+    NaN next observations have no such reference: the old path read the values GAE wrote into its own
+    sanitized copy of the batch, and found none.)"""
+    from dsmop_torchrl.modules import make_value_module
+    from dsmop_torchrl.objectives import MultiHeadValueLoss
+
+    torch.manual_seed(0)
+    loss = MultiHeadValueLoss(make_value_module(OBS, latent_dim=16, encoder_hidden=(32,), latent_key="latent"))
+    loss.make_value_estimator(gamma=0.99, lmbda=lmbda)
+    with torch.no_grad():  # a lagged target apart from the online network
+        for p in loss.target_value_network_params.values(True, True):
+            p.add_(torch.randn_like(p) * 0.05)
+    assert loss.network_call(target=use_target, direct_only=True) is not None
+    ours = loss.compute_advantage(gae_batch(nan_next=nan_next), use_target=use_target)
+    loss.network_call = lambda **kwargs: None  # TorchRL's GAE with the network, as before
+    theirs = loss.compute_advantage(gae_batch(nan_next=nan_next), use_target=use_target)
+    for key in ("advantage", "value_target"):
+        assert torch.isfinite(ours[key]).all()
+        scale = theirs[key].abs().max()
+        assert (ours[key] - theirs[key]).abs().max() <= 1e-5 * scale, key
+
+
+def test_the_bound_target_value_network_follows_the_target_tensors():
+    _, agent = build_agent(small_config("dsmop"))
+    value_loss = agent.value_loss
+    observation = torch.rand(6, *OBS)
+
+    def through_to_module():
+        with torch.no_grad(), value_loss.target_value_network_params.to_module(value_loss.value_network):
+            return value_loss.value_network(TensorDict(observation=observation, batch_size=[6]))["state_value"]
+
+    network = value_loss.network_call(target=True)
+    with torch.no_grad():
+        assert torch.equal(network(observation)["state_value"], through_to_module())
+        value_loss.target_value_network_params.apply(lambda t: t.add_(0.1))  # in place, as SoftUpdate moves it
+        assert torch.equal(network(observation)["state_value"], through_to_module())
+        assert not any("_target_value_copy" in name for name in value_loss.state_dict())
+
+
+def test_compute_advantage_reads_nan_next_observations_as_the_root_ones_with_per_head_lambdas():
+    """TorchRL's substitution (a NaN next observation is the root one, compact_obs collectors) holds on the
+    one-call path with per-head lambdas too: the advantages of the batch with that substitution made."""
+    from dsmop_torchrl.modules import make_value_module
+    from dsmop_torchrl.objectives import MultiHeadValueLoss
+
+    torch.manual_seed(0)
+    loss = MultiHeadValueLoss(make_value_module(OBS, latent_dim=16, encoder_hidden=(32,)))
+    loss.make_value_estimator(gamma=0.99, lmbda=[0.95, 0.95, 0.95, 0.2])
+    batch, filled = gae_batch(nan_next=True), gae_batch(nan_next=True)
+    nxt = filled["next", "observation"]
+    filled["next", "observation"] = torch.where(nxt.isnan(), filled["observation"], nxt)
+    ours = loss.compute_advantage(batch)["advantage"]
+    assert torch.isfinite(ours).all() and batch["next", "observation"].isnan().any()  # the batch itself untouched
+    assert torch.equal(ours, loss.compute_advantage(filled)["advantage"])

@@ -1,7 +1,6 @@
 """JEPALoss: DC-JEPA action-conditioned latent prediction against an EMA target encoder (Eq. 15-18)."""
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import torch
@@ -13,7 +12,7 @@ from torchrl.objectives import LossModule
 
 from dsmop_torchrl.keys import check_key_names as _check_key_names
 from dsmop_torchrl.keys import next_key as _next
-from dsmop_torchrl.objectives.value import _get_entry, _loss_mask
+from dsmop_torchrl.objectives.value import _get_entry, _loss_mask, bound_copy
 
 
 def _resolve_encoder(encoder: nn.Module) -> nn.Module:
@@ -195,10 +194,4 @@ class JEPALoss(LossModule):
         are ``target_encoder_params``' own (the EMA moves them in place), made again when those tensors
         are replaced (a load, a device move). Swapping the parameters into the online encoder for each
         call (``to_module``) costs more than the call itself on a minibatch."""
-        leaves = tuple(self.target_encoder_params.values(True, True))
-        cached = self.__dict__.get("_target_copy")
-        if cached is None or len(cached[0]) != len(leaves) or any(a is not b for a, b in zip(cached[0], leaves)):
-            shadow = copy.deepcopy(self.encoder)
-            self.target_encoder_params.to_module(shadow)
-            cached = self.__dict__["_target_copy"] = (leaves, shadow)  # not a submodule: no state of its own
-        return cached[1]
+        return bound_copy(self, "_target_copy", self.encoder, self.target_encoder_params)

@@ -5,6 +5,7 @@ The advantage estimators it calls (GAE with one lambda per head, its truncated-t
 """
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 from numbers import Real
@@ -55,6 +56,21 @@ def _loss_mask(loss: LossModule, tensordict: TensorDictBase, shape: torch.Size) 
             )
         mask = entry if mask is None else mask & entry
     return mask
+
+
+def bound_copy(owner: torch.nn.Module, slot: str, module: torch.nn.Module, params: TensorDictBase) -> torch.nn.Module:
+    """A copy of ``module`` whose parameters and buffers are the very tensors of ``params`` (e.g. a loss's
+    target parameters, which a ``SoftUpdate`` moves in place), kept in ``owner.__dict__[slot]`` (not a
+    submodule: no state of its own) and made again when those tensors are replaced (a load that
+    replaces them, a device move). Calling it is calling ``module`` under ``params.to_module``, without
+    swapping the tensors in and out per call."""
+    leaves = tuple(params.values(True, True))
+    cached = owner.__dict__.get(slot)
+    if cached is None or len(cached[0]) != len(leaves) or any(a is not b for a, b in zip(cached[0], leaves)):
+        copied = copy.deepcopy(module)
+        params.to_module(copied)
+        cached = owner.__dict__[slot] = (leaves, copied)
+    return cached[1]
 
 
 def _network_heads(value_network: TensorDictModuleBase) -> int | None:
@@ -340,15 +356,32 @@ class MultiHeadValueLoss(LossModule):
         if keys.value != self.tensor_keys.state_value:  # set_keys(state_value=...) reaches the GAE
             estimator.set_keys(value=self.tensor_keys.state_value)
             keys = estimator.tensor_keys
-        try:
-            estimator(work, params=params, target_params=params)
-        except RuntimeError:
-            value = work.get(keys.value, None)
-            if value is not None and value.shape[-1:] != (self.num_heads,):
-                raise ValueError(self._heads_message(value)) from None
-            raise
-        advantage, value_target = work.get(keys.advantage), work.get(keys.value_target)
         head_lmbda = self._buffers.get("head_lmbda")
+        network = self.network_call(target=use_target, direct_only=True)
+        if network is not None:
+            # V(s_t) and V(s_{t+1}) in one call of the network on both observations (GAE's own
+            # evaluation vmaps the network over the two, one batched matmul per layer: the same
+            # values up to float rounding, at about twice the cost), then GAE without a network
+            work = estimator._sanitize_next_obs_nan(work, obs_keys)  # NaN next observations, as GAE's call does
+            rows = work.shape[0]
+            both = network(*(torch.cat([work.get(k), work.get(_next(k))]) for k in obs_keys))[self.tensor_keys.state_value]
+            if both.shape != (2 * rows, *reward.shape[1:]):
+                raise ValueError(self._heads_message(both))
+            work.set(keys.value, both[:rows])
+            work.set(_next(keys.value), both[rows:])
+            if head_lmbda is None:  # with per-head lambdas the recursion below is the only one
+                without_network = copy.copy(estimator)
+                without_network.__dict__["value_network"] = None  # GAE reads the values from the batch
+                without_network(work)
+        else:
+            try:
+                estimator(work, params=params, target_params=params)
+            except RuntimeError:
+                value = work.get(keys.value, None)
+                if value is not None and value.shape[-1:] != (self.num_heads,):
+                    raise ValueError(self._heads_message(value)) from None
+                raise
+        advantage, value_target = work.get(keys.advantage, None), work.get(keys.value_target, None)
         if head_lmbda is not None:
             names = list(work.names)
             time_dim = names.index("time") if "time" in names else work.ndim - 1
@@ -390,39 +423,47 @@ class MultiHeadValueLoss(LossModule):
         tensordict.set(self.tensor_keys.value_target, advantage + values[0])
         return tensordict
 
-    def network_call(self):
-        """The online value network as a function of tensors, one per ``value_network.in_keys``, returning
-        ``{out_key: tensor}`` (``state_value`` ``[*, H]`` and any other output, e.g. the latent) with
-        their graph; for a loop over minibatches, resolved once (valid while the parameters are the same tensors).
+    def network_call(self, *, target: bool = False, direct_only: bool = False):
+        """The value network as a function of tensors, one per ``value_network.in_keys``, returning
+        ``{out_key: tensor}`` (``state_value`` ``[*, H]`` and any other output, e.g. the latent); the
+        online network (with its graph), or with ``target=True`` the lagged target (no graph). For a
+        loop over minibatches, resolve it once: it stays valid while the parameters are the same tensors.
 
-        Where the network is a plain TensorDict module holding exactly the loss's online parameters
-        (as ``convert_to_functional`` leaves it), its module is called on the tensors directly: the
+        Where the network is a plain TensorDict module (as ``make_value_module`` builds it), a module
+        is called on the tensors directly: the online network's own (``convert_to_functional`` leaves
+        it holding exactly ``value_network_params``), or a copy bound to the target's tensors; the
         same operations as the TensorDict call, without building a TensorDict and swapping the
-        parameters in for each minibatch. Else the TensorDict call under ``value_network_params``.
+        parameters in per call. Else the TensorDict call under the parameters (``None`` with
+        ``direct_only``).
         """
         net, out_keys = self.value_network, list(self.value_network.out_keys)
-        module = self._direct_value_module()
+        module = self._direct_value_module(target)
         if module is not None:
             def direct(*observations: torch.Tensor) -> dict:
                 out = module(*observations)
                 return dict(zip(out_keys, out if isinstance(out, tuple) else (out,)))
             return direct
+        if direct_only:
+            return None
+        params = self.target_value_network_params if target else self.value_network_params
 
         def through_tensordict(*observations: torch.Tensor) -> dict:
             td = TensorDict(dict(zip(net.in_keys, observations)), batch_size=observations[0].shape[:1])
-            with self.value_network_params.to_module(net):
+            with params.to_module(net):
                 out = net(td)
             return {key: out.get(key) for key in out_keys}
         return through_tensordict
 
-    def _direct_value_module(self) -> torch.nn.Module | None:
-        """``value_network.module`` where calling it on the in-key tensors is the network's TensorDict call
-        with ``value_network_params``, else ``None``: a plain ``TensorDictModule`` (no other wrapper)
-        whose parameters and buffers are those very tensors."""
+    def _direct_value_module(self, target: bool = False) -> torch.nn.Module | None:
+        """The module :meth:`network_call` calls on tensors, else ``None``: for a plain ``TensorDictModule``
+        (no other wrapper), its ``module`` where its parameters and buffers are exactly the online
+        parameters' tensors; for the target, the module of a copy bound to the target's tensors."""
         net = self.value_network
         if (type(net).forward is not TensorDictModule.forward or type(net)._call_module is not TensorDictModule._call_module
                 or getattr(net, "_kwargs", None) is not None or not isinstance(getattr(net, "module", None), torch.nn.Module)):
             return None
+        if target:
+            return bound_copy(self, "_target_value_copy", net, self.target_value_network_params).module
         leaves = tuple(self.value_network_params.values(True, True))
         own = {id(t) for t in (*net.parameters(), *net.buffers())}
         return net.module if own == {id(t) for t in leaves} and len(own) == len(leaves) else None
