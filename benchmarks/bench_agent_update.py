@@ -12,6 +12,11 @@ update does the same work. The table gives the median update per version; the ra
 / ``--against``) is the median of the per-round ratios, and the rounds alternate which version runs
 first, so a load change moves both sides alike.
 
+``--clock cpu`` times each update by the process's CPU time (``time.process_time``: all its threads)
+instead of the wall clock: on a machine other work shares, a run that waits for a core is not
+charged for the wait, so the two versions' times move less with the load (what they still share,
+caches and memory bandwidth, moves both). With more than one thread it sums the threads' time.
+
 Not timed: start-up, imports, the collection. One CPU thread (``OMP_NUM_THREADS=1``,
 ``torch.set_num_threads(1)``) in every subprocess, unless ``--threads`` (this checkout's) or
 ``--against-threads`` (the other version's; default ``--threads``) give another count, as the
@@ -22,6 +27,7 @@ Usage::
     OMP_NUM_THREADS=1 python benchmarks/bench_agent_update.py --against 33b74fa            # ~4 min
     OMP_NUM_THREADS=1 python benchmarks/bench_agent_update.py --against HEAD~3 --algos dsmop --rounds 5
     OMP_NUM_THREADS=1 python benchmarks/bench_agent_update.py --against e30719b --threads 2 --against-threads 1
+    OMP_NUM_THREADS=1 python benchmarks/bench_agent_update.py --against 8004f50 --algos dsmop --clock cpu
 """
 from __future__ import annotations
 
@@ -39,7 +45,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def worker(root: Path, algo: str, frames: int, updates: int, threads: int = 1) -> list[float]:
+def worker(root: Path, algo: str, frames: int, updates: int, threads: int = 1, clock: str = "wall") -> list[float]:
     """Seconds of each of ``updates`` updates of ``algo``'s agent, as the tree at ``root`` builds it."""
     sys.path[:0] = [str(root / "recipes"), str(root)]
     import torch
@@ -66,23 +72,25 @@ def worker(root: Path, algo: str, frames: int, updates: int, threads: int = 1) -
         batch = env.rollout(frames // env.batch_size.numel(), actor, break_when_any_done=False)
     env.close()
     agent_state, actor_state = copy.deepcopy(agent.state_dict()), copy.deepcopy(actor.state_dict())
+    now = time.perf_counter if clock == "wall" else time.process_time
     times = []
     for k in range(updates + 1):  # the first is a warm-up
         agent.load_state_dict(copy.deepcopy(agent_state))
         actor.load_state_dict(actor_state)
         work = batch.clone()
         torch.manual_seed(k)
-        start = time.perf_counter()
+        start = now()
         agent.update(work)
         if k:
-            times.append(time.perf_counter() - start)
+            times.append(now() - start)
     return times
 
 
 def run_worker(root: Path, algo: str, args, threads: int = 1) -> float:
     env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(root), "--algos", algo,
-           "--frames", str(args.frames), "--updates", str(args.updates), "--threads", str(threads)]
+           "--frames", str(args.frames), "--updates", str(args.updates), "--threads", str(threads),
+           "--clock", args.clock]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
     if proc.returncode:
         raise RuntimeError(f"{algo} at {root} failed:\n{proc.stderr[-3000:]}")
@@ -100,10 +108,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads of this checkout's updates")
     parser.add_argument("--against-threads", type=int, default=None,
                         help="torch threads of the other version's updates (default: --threads)")
+    parser.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                        help="time each update by the wall clock (default) or the process's CPU time")
     parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        print(json.dumps(worker(args.worker, args.algos[0], args.frames, args.updates, args.threads)))
+        print(json.dumps(worker(args.worker, args.algos[0], args.frames, args.updates, args.threads, args.clock)))
         return
     args.against_threads = args.threads if args.against_threads is None else args.against_threads
     if min(args.threads, args.against_threads) < 1:
@@ -124,7 +134,8 @@ def main() -> None:
             threads = dict(zip(versions, (args.threads, args.against_threads)))
             names = list(versions)
             print(f"{args.frames}-frame batch, {args.updates} timed updates per subprocess, {args.rounds} rounds; "
-                  f"threads {args.threads} / {args.against_threads}; load average {os.getloadavg()[0]:.1f}", flush=True)
+                  f"threads {args.threads} / {args.against_threads}; {args.clock} clock; "
+                  f"load average {os.getloadavg()[0]:.1f}", flush=True)
             medians = {(a, v): [] for a in args.algos for v in names}
             for r in range(args.rounds):
                 for algo in args.algos:
