@@ -194,11 +194,11 @@ class DSMOPAgent:
                 loss_value = per_head.sum()
                 loss = loss_value
                 if use_jepa:
-                    observation, next_observation, action, terminated = (x[idx] for x in jepa_rows)
+                    next_observation, action, terminated = (x[idx] for x in jepa_rows[1:])
                     # the value network's z_t (Eq. 1 = Eq. 15's phi): encoded once, where it writes it
                     latent = out.get(jk.latent)
                     if latent is None:
-                        latent = jepa_loss.online_latent(observation)
+                        latent = jepa_loss.online_latent(jepa_rows[0][idx])
                     loss_jepa = jepa_loss.jepa_coeff * jepa_loss.prediction_error(
                         latent, next_observation, action, terminated, None if padding is None else padding[idx],
                         target_encoder=target_encoder)
