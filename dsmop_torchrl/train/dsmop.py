@@ -27,9 +27,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from dsmop_torchrl.hooks import ConstraintCheck
+from dsmop_torchrl.keys import next_key as _next
 from dsmop_torchrl.objectives import JEPALoss, MultiHeadValueLoss, NaturalGradientUpdater, NCRPGUpdater
 from dsmop_torchrl.objectives.shaping import HeadRewards
-from dsmop_torchrl.keys import next_key as _next
 from dsmop_torchrl.objectives.value import _get_entry, _loss_mask
 from dsmop_torchrl.train.agent import (LeafSoftUpdate, loss_inputs, make_adam, optimizer_step, shuffled_index_passes,
                                        standardize)
