@@ -96,3 +96,15 @@ def test_a_density_that_is_no_level_or_pair_is_refused_by_name(density):
     with pytest.raises(ValueError, match="density must be a level name"):
         make_merge_env(density)
     assert resolve_density([0.5, 0.6]) == (0.5, 0.6)
+
+
+def test_the_agents_critic_loop_refuses_a_non_finite_batch():
+    """DSMOPAgent's stage A runs the losses' equations without their forward: the input guard runs
+    once per update instead, naming the entry."""
+    from test_agent import build_agent, fixed_batch, small_config
+
+    actor, agent = build_agent(small_config("dsmop"))
+    batch = fixed_batch(actor)
+    batch["observation"][3, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"MultiHeadValueLoss: the input entry 'observation' holds \d+ non-finite"):
+        agent.update(batch)

@@ -5,6 +5,7 @@ The advantage estimators it calls (GAE with one lambda per head, its truncated-t
 """
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 from numbers import Real
@@ -56,6 +57,21 @@ def _loss_mask(loss: LossModule, tensordict: TensorDictBase, shape: torch.Size) 
             )
         mask = entry if mask is None else mask & entry
     return mask
+
+
+def bound_copy(owner: torch.nn.Module, slot: str, module: torch.nn.Module, params: TensorDictBase) -> torch.nn.Module:
+    """A copy of ``module`` whose parameters and buffers are the very tensors of ``params`` (e.g. a loss's
+    target parameters, which a ``SoftUpdate`` moves in place), kept in ``owner.__dict__[slot]`` (not a
+    submodule: no state of its own) and made again when those tensors are replaced (a load that
+    replaces them, a device move). Calling it is calling ``module`` under ``params.to_module``, without
+    swapping the tensors in and out per call."""
+    leaves = tuple(params.values(True, True))
+    cached = owner.__dict__.get(slot)
+    if cached is None or len(cached[0]) != len(leaves) or any(a is not b for a, b in zip(cached[0], leaves)):
+        copied = copy.deepcopy(module)
+        params.to_module(copied)
+        cached = owner.__dict__[slot] = (leaves, copied)
+    return cached[1]
 
 
 def _network_heads(value_network: TensorDictModuleBase) -> int | None:
@@ -345,15 +361,32 @@ class MultiHeadValueLoss(LossModule):
         if keys.value != self.tensor_keys.state_value:  # set_keys(state_value=...) reaches the GAE
             estimator.set_keys(value=self.tensor_keys.state_value)
             keys = estimator.tensor_keys
-        try:
-            estimator(work, params=params, target_params=params)
-        except RuntimeError:
-            value = work.get(keys.value, None)
-            if value is not None and value.shape[-1:] != (self.num_heads,):
-                raise ValueError(self._heads_message(value)) from None
-            raise
-        advantage, value_target = work.get(keys.advantage), work.get(keys.value_target)
         head_lmbda = self._buffers.get("head_lmbda")
+        network = self.network_call(target=use_target, direct_only=True)
+        if network is not None:
+            # V(s_t) and V(s_{t+1}) in one call of the network on both observations (GAE's own
+            # evaluation vmaps the network over the two, one batched matmul per layer: the same
+            # values up to float rounding, at about twice the cost), then GAE without a network
+            work = estimator._sanitize_next_obs_nan(work, obs_keys)  # NaN next observations, as GAE's call does
+            rows = work.shape[0]
+            both = network(*(torch.cat([work.get(k), work.get(_next(k))]) for k in obs_keys))[self.tensor_keys.state_value]
+            if both.shape != (2 * rows, *reward.shape[1:]):
+                raise ValueError(self._heads_message(both))
+            work.set(keys.value, both[:rows])
+            work.set(_next(keys.value), both[rows:])
+            if head_lmbda is None:  # with per-head lambdas the recursion below is the only one
+                without_network = copy.copy(estimator)
+                without_network.__dict__["value_network"] = None  # GAE reads the values from the batch
+                without_network(work)
+        else:
+            try:
+                estimator(work, params=params, target_params=params)
+            except RuntimeError:
+                value = work.get(keys.value, None)
+                if value is not None and value.shape[-1:] != (self.num_heads,):
+                    raise ValueError(self._heads_message(value)) from None
+                raise
+        advantage, value_target = work.get(keys.advantage, None), work.get(keys.value_target, None)
         if head_lmbda is not None:
             names = list(work.names)
             time_dim = names.index("time") if "time" in names else work.ndim - 1
@@ -395,6 +428,72 @@ class MultiHeadValueLoss(LossModule):
         tensordict.set(self.tensor_keys.value_target, advantage + values[0])
         return tensordict
 
+    def network_call(self, *, target: bool = False, direct_only: bool = False):
+        """The value network as a function of tensors, one per ``value_network.in_keys``, returning
+        ``{out_key: tensor}`` (``state_value`` ``[*, H]`` and any other output, e.g. the latent); the
+        online network (with its graph), or with ``target=True`` the lagged target (no graph). For a
+        loop over minibatches, resolve it once: it stays valid while the parameters are the same tensors.
+
+        Where the network is a plain TensorDict module (as ``make_value_module`` builds it), a module
+        is called on the tensors directly: the online network's own (``convert_to_functional`` leaves
+        it holding exactly ``value_network_params``), or a copy bound to the target's tensors; the
+        same operations as the TensorDict call, without building a TensorDict and swapping the
+        parameters in per call. Else the TensorDict call under the parameters (``None`` with
+        ``direct_only``).
+        """
+        net, out_keys = self.value_network, list(self.value_network.out_keys)
+        module = self._direct_value_module(target)
+        if module is not None:
+            def direct(*observations: torch.Tensor) -> dict:
+                out = module(*observations)
+                return dict(zip(out_keys, out if isinstance(out, tuple) else (out,)))
+            return direct
+        if direct_only:
+            return None
+        params = self.target_value_network_params if target else self.value_network_params
+
+        def through_tensordict(*observations: torch.Tensor) -> dict:
+            td = TensorDict(dict(zip(net.in_keys, observations)), batch_size=observations[0].shape[:1])
+            with params.to_module(net):
+                out = net(td)
+            return {key: out.get(key) for key in out_keys}
+        return through_tensordict
+
+    def _direct_value_module(self, target: bool = False) -> torch.nn.Module | None:
+        """The module :meth:`network_call` calls on tensors, else ``None``: for a plain ``TensorDictModule``
+        (no other wrapper), its ``module`` where its parameters and buffers are exactly the online
+        parameters' tensors; for the target, the module of a copy bound to the target's tensors."""
+        net = self.value_network
+        if (type(net).forward is not TensorDictModule.forward or type(net)._call_module is not TensorDictModule._call_module
+                or getattr(net, "_kwargs", None) is not None or not isinstance(getattr(net, "module", None), torch.nn.Module)):
+            return None
+        if target:
+            return bound_copy(self, "_target_value_copy", net, self.target_value_network_params).module
+        leaves = tuple(self.value_network_params.values(True, True))
+        own = {id(t) for t in (*net.parameters(), *net.buffers())}
+        return net.module if own == {id(t) for t in leaves} and len(own) == len(leaves) else None
+
+    def head_losses(self, value: torch.Tensor, target: torch.Tensor,
+                    mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Eq. 2 per head: ``mean_t (V_i(s_t) - R_i)^2`` ``[H]`` over the rows ``mask`` keeps (all for ``None``),
+        with those rows of ``value`` and of the detached ``target`` ``[n, H]``. :meth:`forward`'s loss, and
+        the loss of :class:`~dsmop_torchrl.train.dsmop.DSMOPAgent`'s minibatch loop, which calls it on tensors."""
+        if value.shape[-1:] != (self.num_heads,):
+            raise ValueError(self._heads_message(value))
+        if value.shape != target.shape:
+            raise ValueError(
+                f"{self.tensor_keys.state_value!r} {tuple(value.shape)} and {self.tensor_keys.value_target!r} "
+                f"{tuple(target.shape)} must both be [*, {self.num_heads}] (heads {self.head_names})"
+            )
+        target = target.detach()
+        if mask is None:
+            value_rows, target_rows = value.reshape(-1, self.num_heads), target.reshape(-1, self.num_heads)
+        else:
+            value_rows, target_rows = value[mask], target[mask]
+        count = max(value_rows.shape[0], 1)
+        per_head = (value_rows - target_rows).pow(2).sum(0) / count  # Eq. 2, mean over samples per head
+        return per_head, value_rows, target_rows
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         target = _get_entry(self, tensordict, self.tensor_keys.value_target, " (call compute_advantage(td) first)")
         self._check_value_key()
@@ -407,19 +506,8 @@ class MultiHeadValueLoss(LossModule):
         value = _get_entry(self, out, self.tensor_keys.state_value)
         if value.shape[-1:] != (self.num_heads,):
             raise ValueError(self._heads_message(value))
-        if value.shape != target.shape:
-            raise ValueError(
-                f"{self.tensor_keys.state_value!r} {tuple(value.shape)} and {self.tensor_keys.value_target!r} "
-                f"{tuple(target.shape)} must both be [*, {self.num_heads}] (heads {self.head_names})"
-            )
-        target = target.detach()
         mask = _loss_mask(self, tensordict, value.shape[:-1])
-        if mask is None:
-            value_rows, target_rows = value.reshape(-1, self.num_heads), target.reshape(-1, self.num_heads)
-        else:
-            value_rows, target_rows = value[mask], target[mask]
-        count = max(value_rows.shape[0], 1)
-        per_head = (value_rows - target_rows).pow(2).sum(0) / count  # Eq. 2, mean over samples per head
+        per_head, value_rows, target_rows = self.head_losses(value, target, mask)
         with torch.no_grad():
             # 1 - Var[R̂ - V] / Var[R̂] per head (nan when a head's target is constant)
             explained = 1 - (target_rows - value_rows).var(0, unbiased=False) / target_rows.var(0, unbiased=False)
