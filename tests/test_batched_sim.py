@@ -116,6 +116,7 @@ def test_a_road_with_fewer_items_than_observed_rows_equals_stock(env_id):
     assert ends >= 2  # whole episodes, resets included
 
 
+@pytest.mark.slow  # 10-18 s each
 def test_crashes_and_impacts_are_reproduced():
     """Full density, the ego forcing its way in: it crashes into main-road vehicles (which counts as
     their crash too, ``other_crashes``), with impacts pending across decision steps; the stock

@@ -258,6 +258,7 @@ def test_bad_config_names_the_field(config, field):
         env.reset(seed=0)
 
 
+@pytest.mark.slow  # 10-18 s each
 @pytest.mark.parametrize("density", ["low", "medium", "high"])
 def test_fast_and_stock_observation_identical_on_merge_ramp(density):
     env = make(density_range=DENSITY_LEVELS[density], fast_simulation=False)

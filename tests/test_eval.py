@@ -488,6 +488,7 @@ class _ErraticPolicy:
         return lambda obs: int(np.abs(np.asarray(obs)).sum() * 1000) % 5
 
 
+@pytest.mark.slow  # 10-18 s each
 @pytest.mark.parametrize("env_id", ["dsmop/MergeRamp-v0", "dsmop/MergeRamp-v1"])
 def test_batched_evaluation_gives_the_one_at_a_time_records(env_id):
     """envs_per_worker > 1 steps the episodes together with the batched simulator; every record (and so
