@@ -45,11 +45,13 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
+from dsmop_torchrl.machine import cpu_model
+
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES_DIR = ROOT / "recipes"
 #: config keys that do not change what a trial computes per epoch (left out of the distinct-config key
 #: and of the --from-metrics comparison)
-IGNORED = ("seed", "output_dir", "resume", "overwrite", "progress", "epochs", "logger", "checkpoint", "eval", "device")
+IGNORED = ("seed", "output_dir", "resume", "overwrite", "progress", "epochs", "logger", "checkpoint", "eval")
 
 
 # The arithmetic (no training): tests/test_bench_grid.py
@@ -368,8 +370,7 @@ def main() -> int:
     except GridError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    cpu = next((x.split(":", 1)[1].strip() for x in Path("/proc/cpuinfo").read_text().splitlines()
-                if x.startswith("model name")), "unknown CPU") if Path("/proc/cpuinfo").is_file() else "unknown CPU"
+    cpu = cpu_model()
     how = (f"from the shipped metrics under {args.from_metrics}" if args.from_metrics else
            f"measured: {args.epochs} epochs of each config's first seed, the epochs after the first timed")
     print(f"{len(configs)} distinct trial configs of {', '.join(str(p) for p in args.specs)}; {how}; evaluation "

@@ -54,7 +54,6 @@ import argparse
 import importlib.util
 import json
 import os
-import platform
 import re
 import statistics
 import subprocess
@@ -62,6 +61,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from dsmop_torchrl.machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES_PER_EPOCH = 2048  # our recipes' collector.frames_per_epoch, SB3's rollout (n_steps * envs)
@@ -366,17 +367,6 @@ def run_method(method: str, cores: int, repeat: int, args, env_spec: dict, tmp: 
           f"{'failed' if fps is None else f'{fps:8.1f} frames/s'}   ({wall:.0f} s with start-up)", flush=True)
     return {"method": method, "cores": cores, "repeat": repeat, "fps": fps, "wall_s": round(wall, 2),
             **({} if result is None else {k: v for k, v in result.items() if k != "fps"})}
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``; else ``platform``): the runs of one machine type compare."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def env_spec_of_recipes() -> dict:

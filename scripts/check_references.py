@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from dsmop_torchrl.machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "reference"
@@ -63,16 +64,6 @@ def verdict(new: dict, old: dict) -> str:
         return f"equal to rounding ({len(found)} floats differ, at most {worst:.1e} relative)"
     key, a, b = real[0]
     return f"differs at {key}: {a!r} (new) vs {b!r} (shipped); {len(real)} values beyond rounding"
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -70,6 +70,8 @@ def test_idle_drives_into_ramp_end():
     assert m["mean_speed"] == pytest.approx(25.0, abs=0.5)
     assert DENSITY_LEVELS["low"][0] <= m["mean_density"] <= DENSITY_LEVELS["low"][1]
     assert m["std"]["crash_rate"] == 0.0 and m["se"]["success_rate"] == 0.0
+    # the machine that produced the numbers (their last bits depend on the CPU)
+    assert set(r["machine"]) == {"cpu", "cores", "python", "numpy", "torch"} and r["machine"]["cpu"]
     assert r["protocol"]["seed_base"] == EVAL_SEED_BASE and r["protocol"]["episodes"] == 2
 
 

@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V0, check_env_id
+from dsmop_torchrl.machine import machine_info
 
 EVAL_SEED_BASE = 1_000_000_000
 LEVEL_SEED_STRIDE = 100_000
@@ -353,7 +354,7 @@ def evaluate(
             (continuous actions) go one at a time.
 
     Returns:
-        ``{"protocol": {...}, "env_config": {...}, "policy": repr, "levels": {level: metrics}}``
+        ``{"protocol": {...}, "env_config": {...}, "policy": repr, "machine": {"cpu", ...}, "levels": {level: metrics}}``
         (metrics: see the module docstring), plus ``"episodes": {level: [record, ...]}`` on request.
     """
     if not callable(policy_factory):
@@ -430,6 +431,7 @@ def evaluate(
         },
         "env_config": env_config,
         "policy": repr(policy_factory),
+        "machine": machine_info(),  # the last bits of the means depend on the CPU
         "levels": {level: summarize(records[level], level) for level in levels},
     }
     if return_episodes:
