@@ -14,6 +14,7 @@ from tensordict import TensorDict
 from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+from torchrl.modules import OneHotCategorical as TorchRLOneHotCategorical
 
 from dsmop_torchrl.modules.networks import make_actor
 from dsmop_torchrl.objectives.functional import conjugate_gradient, make_fisher_vector_product, solve_simplex_qp
@@ -34,6 +35,14 @@ def _linear_actor(seed=0, obs_dim=OBS, num_actions=ACTIONS):
         return_log_prob=True,
         default_interaction_type=InteractionType.RANDOM,  # sample actions, as a collector does
     )
+
+
+def _one_hot_actor(seed=0):
+    """A linear actor over TorchRL's OneHotCategorical, as the recipes build theirs (one-hot actions)."""
+    torch.manual_seed(seed)
+    net = TensorDictModule(torch.nn.Linear(OBS, ACTIONS), in_keys=["observation"], out_keys=["logits"])
+    return ProbabilisticActor(net, in_keys=["logits"], distribution_class=TorchRLOneHotCategorical, return_log_prob=True,
+                              default_interaction_type=InteractionType.RANDOM)
 
 
 def _gaussian_actor(seed=0, distribution_class=torch.distributions.Normal, distribution_kwargs=None):
@@ -518,6 +527,25 @@ def test_integer_actions_and_misshaped_log_probs_raise_naming_the_key():
     updater.set_keys(action="act")
     with pytest.raises(ValueError, match="action at key 'act'"):
         updater(renamed)
+    # off the support, refused on every batch alike (issue 43): float noise on the indices, an index
+    # out of range, and, for a one-hot actor, a noisy row and an all-zero row
+    noisy = batch.clone()
+    noisy["action"] = noisy["action"].double() + 1e-6
+    out_of_range = batch.clone()
+    out_of_range["action"] = out_of_range["action"].clone()
+    out_of_range["action"][0] = 99
+    for broken, count in ((noisy, 512), (out_of_range, 1)):
+        with pytest.raises(ValueError, match=rf"action at key 'action': {count} of 512 actions are not on the support"):
+            NCRPGUpdater(categorical)(broken)
+    one_hot = _one_hot_actor(seed=27)
+    one_hot_batch = _batch(one_hot, seed=28)
+    assert bool(NCRPGUpdater(one_hot)(one_hot_batch)["accepted"])
+    for fault in ("noise", "zeros"):
+        broken = one_hot_batch.clone()
+        broken["action"] = broken["action"].float() + 1e-3 if fault == "noise" else torch.zeros_like(broken["action"])
+        broken["action"][1:] = one_hot_batch["action"][1:].to(broken["action"].dtype)  # one bad row
+        with pytest.raises(ValueError, match="1 of 512 actions are not on the support of OneHotCategorical"):
+            NCRPGUpdater(one_hot)(broken)
     assert torch.equal(_params(gaussian), before)
     # what is right stays accepted: integer indices for a Categorical, float actions with per-dimension
     # log-probs [N, 2] for a Normal without Independent (both are the batches of the other tests)

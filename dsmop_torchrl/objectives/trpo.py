@@ -22,6 +22,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
+from torchrl.modules import OneHotCategorical as TorchRLOneHotCategorical
 
 from dsmop_torchrl.objectives.functional import (
     LinearScoreJacobian,
@@ -474,6 +475,25 @@ class TrustRegionUpdaterBase:
                 f"action at key {action_key!r} has dtype {action.dtype}, but {type(dist).__name__} is a continuous "
                 "distribution: store the sampled float actions (an integer cast truncates them)"
             )
+        if discrete:
+            # the encoding, checked on every batch alike: a log_prob of a noisy index, an index out of
+            # range, or a noisy or all-zero one-hot row gives a number or raises depending on torch's
+            # argument validation and on the batch's values. TorchRL's OneHotCategorical reports
+            # Categorical's integer support although it reads one-hot rows.
+            one_hot = isinstance(dist, (torch.distributions.OneHotCategorical, TorchRLOneHotCategorical))
+            support = torch.distributions.constraints.one_hot if one_hot else dist.support
+            try:
+                on_support = support.check(action)
+            except (RuntimeError, ValueError, TypeError):
+                on_support = None  # a shape that does not broadcast: the log_prob check below names it
+            if on_support is not None and on_support.numel() % num_samples == 0:
+                per_sample = on_support.reshape(num_samples, -1).all(-1)
+                if not bool(per_sample.all()):
+                    raise ValueError(
+                        f"action at key {action_key!r}: {int((~per_sample).sum())} of {num_samples} actions are not "
+                        f"on the support of {type(dist).__name__} ({'one-hot rows' if one_hot else support}; dtype "
+                        f"{action.dtype}): store the sampled actions as the distribution encodes them"
+                    )
         try:
             log_prob = dist.log_prob(action)
         except (RuntimeError, ValueError) as error:
