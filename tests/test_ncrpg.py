@@ -713,3 +713,19 @@ def test_constrained_bandit_ends_feasible_with_improved_objectives():
     assert (objectives_end > objectives_start).all(), (objectives_start, objectives_end)
     assert 1 in branches and 0 in branches  # both the rectification and the NCR-PG branch ran
     assert max(kls) <= max_kl
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"xi": "abc"}, "xi must hold 3 positive weights"),
+    ({"xi": [1.0, [2.0]]}, "xi must hold 3 positive weights"),
+    ({"objective_heads": "012"}, "objective_heads must be a sequence of advantage column indices"),
+    ({"objective_heads": (0, 1.5)}, "objective_heads must be a sequence"),
+    ({"cost_heads": 3}, "cost_heads must be a sequence"),
+    ({"cost_heads": (-1,)}, "cost_heads must be a sequence"),
+])
+def test_constructor_refuses_wrong_types_by_name(kwargs, message):
+    """Issue 43: a clear ValueError naming the argument, not a raw TypeError from torch or int()."""
+    with pytest.raises(ValueError, match=message):
+        NCRPGUpdater(_linear_actor(seed=30), **kwargs)
+    NCRPGUpdater(_linear_actor(seed=30), objective_heads=np.array([0, 1, 2]), cost_heads=[np.int64(3)])  # numpy ints
+

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import operator
 from typing import Sequence
 
 import torch
@@ -12,6 +13,23 @@ from dsmop_torchrl.objectives.functional import gradient_cosine_matrix, ncr_dire
 from dsmop_torchrl.objectives.trpo import SkipReason, TrustRegionUpdaterBase, _per_sample, _Skip
 
 __all__ = ["NCRPGUpdater"]
+
+
+def _is_index(value) -> bool:
+    """An int >= 0 (numpy's and 0-d integer tensors' too), not a bool or a float."""
+    if isinstance(value, bool):
+        return False
+    try:
+        return operator.index(value) >= 0
+    except TypeError:
+        return False
+
+
+def _iterable(value) -> tuple:
+    try:
+        return tuple(value)
+    except TypeError:
+        return (None,)  # not a sequence: refused by the caller's check
 
 
 class NCRPGUpdater(TrustRegionUpdaterBase):
@@ -111,6 +129,9 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
     ):
         # max_kl, cg_*, line_search_*, accept_ratio, normalize_advantage, closed_form, cg_space: TrustRegionUpdaterBase
         super().__init__(actor, **trust_region)
+        for name, heads in (("objective_heads", objective_heads), ("cost_heads", cost_heads)):
+            if isinstance(heads, (str, bytes)) or not all(_is_index(h) for h in _iterable(heads)):
+                raise ValueError(f"{name} must be a sequence of advantage column indices (ints >= 0), got {heads!r}")
         self.objective_heads = tuple(int(h) for h in objective_heads)
         self.cost_heads = tuple(int(h) for h in cost_heads)
         if not self.objective_heads:
@@ -121,7 +142,10 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
                 f"objective_heads {self.objective_heads} and cost_heads {self.cost_heads} must be distinct columns"
             )
         num_objectives = len(self.objective_heads)
-        self.xi = torch.ones(num_objectives) if xi is None else torch.as_tensor(xi, dtype=torch.get_default_dtype())
+        try:
+            self.xi = torch.ones(num_objectives) if xi is None else torch.as_tensor(xi, dtype=torch.get_default_dtype())
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"xi must hold {num_objectives} positive weights (one per objective head), got {xi!r}") from None
         if self.xi.shape != (num_objectives,) or not bool((self.xi > 0).all()):
             raise ValueError(f"xi must hold {num_objectives} positive weights (one per objective head), got {xi}")
         finite = all(math.isfinite(float(psi)) for psi in (psi1, psi2))
