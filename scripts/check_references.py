@@ -9,6 +9,10 @@ crashes and costs are then equal), and ``differs`` otherwise.
     python scripts/check_references.py v1/dsmop/seed0 ppo/seed0 # some of them
     python scripts/check_references.py --workers 2 --out outputs/reference_check
     python scripts/check_references.py --compare-only              # the evaluations already written
+    # the same actors evaluated by another checkout (its own recipes/evaluate.py and reference/ files),
+    # then today's evaluations compared with those instead of the shipped files:
+    python scripts/check_references.py --code /tmp/old --out outputs/reference_check_old
+    python scripts/check_references.py --compare-only --against outputs/reference_check_old
 
 Each evaluation runs ``recipes/evaluate.py <run> --out <out>/<run>`` (the command a reader uses) and
 its results.json is compared key by key; one line per run gives its verdict. Exit status 1 if any
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -72,6 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=None, help="evaluation processes (default: all cores)")
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "reference_check",
                         help="where the new results.json go (default outputs/reference_check, never reference/)")
+    parser.add_argument("--code", type=Path, default=None,
+                        help="evaluate with another checkout of this repository (its recipes/evaluate.py, its "
+                             "reference/ files, PYTHONPATH set to it)")
+    parser.add_argument("--against", type=Path, default=None,
+                        help="compare with <AGAINST>/<run>/results.json instead of the shipped reference/<run>")
     parser.add_argument("--compare-only", action="store_true",
                         help="compare the results.json already under --out, without evaluating")
     args = parser.parse_args(argv)
@@ -87,18 +97,20 @@ def main(argv: list[str] | None = None) -> int:
     failed, counts = 0, {}
     for run in runs:
         out = args.out / run
-        cmd = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), str(REFERENCE / run), "--out", str(out)]
+        tree = (args.code or ROOT).resolve()
+        cmd = [sys.executable, str(tree / "recipes" / "evaluate.py"), str(tree / "reference" / run), "--out", str(out)]
         if args.workers:
             cmd += ["--workers", str(args.workers)]
         start = time.perf_counter()
-        proc = None if args.compare_only else subprocess.run(cmd, capture_output=True, text=True)
+        env = {**os.environ, "PYTHONPATH": str(tree)} if args.code else None
+        proc = None if args.compare_only else subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tree)
         wall = time.perf_counter() - start
         if proc is not None and proc.returncode:
             failed += 1
             print(f"{run}: evaluation failed ({proc.returncode}): {proc.stderr.strip()[-400:]}", flush=True)
             continue
         new = json.loads((out / "results.json").read_text())
-        old = json.loads((REFERENCE / run / "results.json").read_text())
+        old = json.loads(((args.against or REFERENCE) / run / "results.json").read_text())
         said = verdict(new, old)
         counts[said.split(" (")[0].split(" at ")[0]] = counts.get(said.split(" (")[0].split(" at ")[0], 0) + 1
         failed += said.startswith("differs")
