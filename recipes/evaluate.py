@@ -55,6 +55,7 @@ from dsmop_torchrl.eval import (
     write_results,
 )
 from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy
+from dsmop_torchrl.train.spec.resolve import check_output_dir
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -108,14 +109,7 @@ def writable_out(out: str | os.PathLike) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {str(out)!r} is a file, not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_probe"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as err:
-        raise ValueError(f"--out {str(out)!r} is not writable: {err}") from None
-    return out
+    return check_output_dir(out, "--out")  # a ConfigError, which is a ValueError
 
 
 def _read_results(path: str) -> dict:

@@ -125,8 +125,9 @@ def check_ray_installed() -> None:
         raise ConfigError("collector.backend=ray needs Ray, which is not installed: pip install dsmop-torchrl[ray]")
 
 
-def check_output_dir(path: str | os.PathLike) -> Path:
-    """Create ``path`` if needed and prove it writable now, not after an hour of training."""
+def check_output_dir(path: str | os.PathLike, name: str = "output_dir") -> Path:
+    """Create ``path`` if needed and prove it writable now, not after an hour of training (``name``:
+    the setting or option the error names)."""
     out = Path(path)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -134,5 +135,5 @@ def check_output_dir(path: str | os.PathLike) -> Path:
         probe.write_text("ok")
         probe.unlink()
     except OSError as err:
-        raise ConfigError(f"output_dir {str(out)!r} is not writable: {err}") from None
+        raise ConfigError(f"{name} {str(out)!r} is not writable: {err}") from None
     return out
