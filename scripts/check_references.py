@@ -112,8 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         new = json.loads((out / "results.json").read_text())
         old = json.loads(((args.against or REFERENCE) / run / "results.json").read_text())
         said = verdict(new, old)
-        counts[said.split(" (")[0].split(" at ")[0]] = counts.get(said.split(" (")[0].split(" at ")[0], 0) + 1
-        failed += said.startswith("differs")
+        kind = next(k for k in ("identical", "equal to rounding", "differs") if said.startswith(k))
+        counts[kind] = counts.get(kind, 0) + 1
+        failed += kind == "differs"
         print(f"{run}: {said} ({wall:.0f} s)", flush=True)
     print(f"{len(runs)} runs, {', '.join(COMPARED)}: " + ", ".join(f"{n} {k}" for k, n in counts.items()))
     return 1 if failed else 0
