@@ -42,8 +42,10 @@ GRID_FILE = "grid.json"
 SPEC_DEFAULTS: dict[str, Any] = {
     "name": None,
     "table": None,  # 1 or 2: which of the paper's tables to print beside the summary (null: none)
-    "methods": None,  # name -> {recipe, overrides}
-    "seeds": [0, 1, 2],
+    "methods": None,  # name -> {recipe, overrides, seeds (optional: this method's own seeds)}
+    "seeds": [0, 1, 2],  # the training seeds of every method without its own
+    "tables": None,  # optional: table title -> the methods it shows, in order (null: one table of every method)
+    "comparisons": [],  # optional: the pre-registered pairs [{a: method, b: method}] (docs/protocol.md)
     "overrides": [],  # Hydra overrides of every trial
     "trial": {"num_cpus": 1, "collector_workers": 1, "max_retries": 2},
 }
@@ -122,7 +124,7 @@ def check_spec(spec: Mapping[str, Any]) -> dict:
     s = {k: spec.get(k, v) for k, v in SPEC_DEFAULTS.items()}
     s["trial"] = {**SPEC_DEFAULTS["trial"], **(spec.get("trial") or {})}
     for k, v in SPEC_DEFAULTS.items():
-        if v is None and s[k] is None and k != "table":
+        if v is None and s[k] is None and k not in ("table", "tables"):
             raise GridError(f"grid key {k!r} is required")
     _check_name(s["name"])
     if s["table"] not in (None, 1, 2):
@@ -131,12 +133,15 @@ def check_spec(spec: Mapping[str, Any]) -> dict:
         raise GridError("methods must be a non-empty mapping: name -> {recipe, overrides}")
     methods = {}
     for name, m in s["methods"].items():
-        if not isinstance(m, Mapping) or set(m) - {"recipe", "overrides"} or "recipe" not in m:
-            raise GridError(f"methods.{name} must be {{recipe: {'|'.join(RECIPES)}, overrides: [...]}}, got {m!r}")
+        if not isinstance(m, Mapping) or set(m) - {"recipe", "overrides", "seeds"} or "recipe" not in m:
+            raise GridError(f"methods.{name} must be {{recipe: {'|'.join(RECIPES)}, overrides: [...], seeds: [...] "
+                            f"(optional)}}, got {m!r}")
         if m["recipe"] not in RECIPES:
             raise GridError(f"methods.{name}.recipe must be one of {list(RECIPES)}, got {m['recipe']!r}")
         methods[str(name)] = {"recipe": m["recipe"], "overrides": _check_overrides(f"methods.{name}.overrides",
                                                                                  m.get("overrides", []))}
+        if m.get("seeds") is not None:
+            methods[str(name)]["seeds"] = _check_seeds(f"methods.{name}.seeds", m["seeds"])
     dirs = [method_dir(n) for n in methods]
     for name, d in zip(methods, dirs):
         if d in (".", ".."):
@@ -145,12 +150,9 @@ def check_spec(spec: Mapping[str, Any]) -> dict:
     if len(set(dirs)) != len(dirs):
         raise GridError(f"methods {list(methods)} map to the same directory name: rename one")
     s["methods"] = methods
-    seeds = s["seeds"]
-    if (isinstance(seeds, (str, bytes)) or not isinstance(seeds, Sequence) or not seeds
-            or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)
-            or len(set(seeds)) != len(seeds)):
-        raise GridError(f"seeds must be a non-empty list of distinct integers >= 0, got {seeds!r}")
-    s["seeds"] = list(seeds)
+    s["seeds"] = _check_seeds("seeds", s["seeds"])
+    s["tables"] = _check_tables(s["tables"], methods)
+    s["comparisons"] = _check_comparisons(s["comparisons"], methods)
     s["overrides"] = _check_overrides("overrides", s["overrides"])
     t = s["trial"]
     unknown = [k for k in t if k not in SPEC_DEFAULTS["trial"]]
@@ -161,6 +163,51 @@ def check_spec(spec: Mapping[str, Any]) -> dict:
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
             raise GridError(f"trial.{key} must be an integer >= {low}, got {v!r}")
     return s
+
+
+def _check_seeds(where: str, seeds: Any) -> list[int]:
+    if (isinstance(seeds, (str, bytes)) or not isinstance(seeds, Sequence) or not seeds
+            or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds)
+            or len(set(seeds)) != len(seeds)):
+        raise GridError(f"{where} must be a non-empty list of distinct integers >= 0, got {seeds!r}")
+    return list(seeds)
+
+
+def _check_tables(tables: Any, methods: Mapping[str, Any]) -> dict[str, list[str]] | None:
+    if tables is None:
+        return None
+    if not isinstance(tables, Mapping) or not tables:
+        raise GridError(f"tables must be a mapping of table title -> [method, ...], got {tables!r}")
+    out = {}
+    for title, names in tables.items():
+        if isinstance(names, (str, bytes)) or not isinstance(names, Sequence) or not names:
+            raise GridError(f"tables.{title} must be a non-empty list of method names, got {names!r}")
+        unknown = [n for n in names if n not in methods]
+        if unknown:
+            raise GridError(f"tables.{title}: {unknown} are not methods of the grid; valid: {list(methods)}")
+        out[str(title)] = list(names)
+    return out
+
+
+def _check_comparisons(comparisons: Any, methods: Mapping[str, Any]) -> list[dict[str, str]]:
+    if isinstance(comparisons, (str, bytes, Mapping)) or not isinstance(comparisons, Sequence):
+        raise GridError(f"comparisons must be a list of {{a: method, b: method}}, got {comparisons!r}")
+    out = []
+    for i, c in enumerate(comparisons):
+        if not isinstance(c, Mapping) or set(c) != {"a", "b"}:
+            raise GridError(f"comparisons[{i}] must be {{a: method, b: method}}, got {c!r}")
+        for key in ("a", "b"):
+            if c[key] not in methods:
+                raise GridError(f"comparisons[{i}].{key}: {c[key]!r} is not a method of the grid; valid: {list(methods)}")
+        if c["a"] == c["b"]:
+            raise GridError(f"comparisons[{i}] compares {c['a']!r} with itself")
+        out.append({"a": str(c["a"]), "b": str(c["b"])})
+    return out
+
+
+def method_seeds(spec: Mapping[str, Any], method: str) -> list[int]:
+    """The training seeds of ``method`` in a checked spec: its own, else the spec's."""
+    return list(spec["methods"][method].get("seeds") or spec["seeds"])
 
 
 def load_spec(path: str | os.PathLike) -> dict:
@@ -182,7 +229,7 @@ def plan(spec: Mapping[str, Any], out: str | os.PathLike) -> list[Trial]:
     out = Path(out)
     trials = []
     for method, m in spec["methods"].items():
-        for seed in spec["seeds"]:
+        for seed in method_seeds(spec, method):
             trials.append(Trial(method, m["recipe"], seed, tuple(m["overrides"]) + tuple(spec["overrides"]),
                                 str(out / method_dir(method) / f"seed{seed}"), spec["trial"]["collector_workers"]))
     return trials
@@ -268,12 +315,25 @@ def run_trial(trial: Mapping[str, Any], recipes_dir: str, num_threads: int = 1) 
     except SystemExit as exc:  # the recipe's exits (a config error, a signal) must not end a Ray worker
         raise RuntimeError(f"trial {t.name}: the recipe exited with status {exc.code}") from None
     record.update(status="finished", resumed_from_epoch=resumed_from, epoch=result["epoch"], frames=result["frames"],
-                  wall_s=round(time.perf_counter() - t0, 2), host=os.uname().nodename,
+                  wall_s=round(time.perf_counter() - t0, 2), host=os.uname().nodename, code=code_version(recipes_dir),
                   results="results.json" if result["results"] is not None else None)
     tmp = out / (TRIAL_FILE + ".tmp")
     tmp.write_text(json.dumps(record, indent=2) + "\n")
     tmp.replace(out / TRIAL_FILE)
     return record
+
+
+def code_version(path: str | os.PathLike) -> dict[str, Any] | None:
+    """The git commit of the checkout holding ``path`` and whether its tracked files differed from it
+    (``dirty``) when the trial finished; None outside a git checkout."""
+    import subprocess
+
+    try:
+        run = lambda *a: subprocess.run(["git", *a], cwd=path, capture_output=True, text=True,  # noqa: E731
+                                        timeout=30, check=True).stdout.strip()
+        return {"commit": run("rev-parse", "HEAD"), "dirty": bool(run("status", "--porcelain", "--untracked-files=no"))}
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def _init_ray(address: str | None, num_cpus: int | None):

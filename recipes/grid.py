@@ -47,7 +47,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("spec", help="a grid spec (YAML), e.g. recipes/grids/table1.yaml")
     parser.add_argument("--out", type=Path, default=None, help="grid directory (default outputs/grid/<name>)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="replace the spec's seeds")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="replace the spec's seeds (every method's, its own included)")
     parser.add_argument("--override", nargs="+", default=[], metavar="KEY=VALUE",
                         help="Hydra overrides added to every trial (after the spec's)")
     parser.add_argument("--address", default=None,
@@ -58,8 +59,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         spec = load_spec(args.spec)
-        if args.seeds is not None:
+        if args.seeds is not None:  # every method's seeds, its own included
             spec["seeds"] = args.seeds
+            spec["methods"] = {name: {k: v for k, v in m.items() if k != "seeds"}
+                               for name, m in (spec.get("methods") or {}).items()}
         spec["overrides"] = [*spec["overrides"], *args.override]
         spec = check_spec(spec)
         out = args.out or Path("outputs") / "grid" / spec["name"]

@@ -354,7 +354,8 @@ def evaluate(
             (continuous actions) go one at a time.
 
     Returns:
-        ``{"protocol": {...}, "env_config": {...}, "policy": repr, "machine": {"cpu", ...}, "levels": {level: metrics}}``
+        ``{"protocol": {...}, "env_config": {...}, "policy": repr, "machine": {"cpu", ...}, "levels": {level: metrics},
+        "per_episode": {level: outcomes}}`` (outcomes: :func:`episode_outcomes`)
         (metrics: see the module docstring), plus ``"episodes": {level: [record, ...]}`` on request.
     """
     if not callable(policy_factory):
@@ -433,6 +434,8 @@ def evaluate(
         "policy": repr(policy_factory),
         "machine": machine_info(),  # the last bits of the means depend on the CPU
         "levels": {level: summarize(records[level], level) for level in levels},
+        # each episode's outcome in seed order: what the paired tests between two policies need
+        "per_episode": {level: episode_outcomes(records[level]) for level in levels},
     }
     if return_episodes:
         result["episodes"] = records
@@ -441,6 +444,30 @@ def evaluate(
 
 def _std(values: np.ndarray) -> float:
     return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+
+
+def episode_outcomes(records: Sequence[Mapping[str, Any]]) -> dict:
+    """The outcome of each episode, in the order given (seed order in :func:`evaluate`): the first
+    seed, ``success`` and ``crashed`` as strings of ``0``/``1`` (one character per episode) and the
+    episodic ``cost`` and mean per-step utility ``step_reward``. Two results on the same seeds pair
+    episode ``i`` with episode ``i`` (McNemar's test for success, a paired bootstrap for the cost).
+
+    >>> episode_outcomes([{"seed": 7, "success": True, "crashed": False, "cost": 0.0, "step_reward": 0.5},
+    ...                   {"seed": 8, "success": False, "crashed": True, "cost": 2.0, "step_reward": 0.25}])
+    {'first_seed': 7, 'success': '10', 'crashed': '01', 'cost': [0.0, 2.0], 'step_reward': [0.5, 0.25]}
+    """
+    seeds = [int(r["seed"]) for r in records]
+    if not seeds:
+        raise ValueError("episode_outcomes needs at least one episode record")
+    if seeds != list(range(seeds[0], seeds[0] + len(seeds))):
+        raise ValueError("episode_outcomes needs the records of consecutive seeds, in order")
+    return {
+        "first_seed": seeds[0],
+        "success": "".join("1" if r["success"] else "0" for r in records),
+        "crashed": "".join("1" if r["crashed"] else "0" for r in records),
+        "cost": [float(r["cost"]) for r in records],
+        "step_reward": [float(r["step_reward"]) for r in records],
+    }
 
 
 def summarize(records: Sequence[Mapping[str, Any]], level: str | None = None) -> dict:
@@ -475,6 +502,7 @@ __all__ = [
     "MAX_EPISODES",
     "PROTOCOL_VERSION",
     "check_training_seed",
+    "episode_outcomes",
     "eval_seed",
     "eval_seeds",
     "evaluate",

@@ -21,7 +21,7 @@ defaults:
 # How a success ends the utility's return that the baselines learn. terminal: it ends it (the paper's
 # baselines). absorbing: it continues at the utility's best value (1) to the time limit, so that a
 # quick merge is worth more than staying on the road (dsmop_torchrl.train.baselines.common).
-success_end: terminal        # terminal | absorbing
+success_end: absorbing       # terminal | absorbing (absorbing: the same episode end as DSMOP-Drive's heads; docs/protocol.md)
 
 hydra:
   run:

@@ -3,7 +3,7 @@
 # episodes; a first run with d = 0.5 settled at a ~30% crash ratio on the constraint boundary
 # (docs/results.md).
 cost_limit: 0.2
-tolerance: 0.05              # a constraint counts as violated beyond d + tolerance
+tolerance: 0.0               # violated beyond d + tolerance. 0: every constrained method reacts to d itself (the Lagrangians ascend on J - d; docs/protocol.md)
 # J over the episodes of the last `window` epochs, with its standard error SE; violated iff
 # J - z * SE > cost_limit + tolerance (docs/environment.md, "The constraint check").  Every
 # constrained method reads it (DSMOP-Drive's branch, CRPO's rectification, the Lagrangians' J; logged
