@@ -3,7 +3,7 @@
 The constraint check reads J from the batch the step is computed on, and the training curves read
 the next batch. Both are one noisy batch (SE about 0.15 at 2048 frames), and the branch is chosen
 from that same J, so "the cost rose after NCR-PG epochs and fell after rectifications" mixes the
-step's effect with regression to the mean (docs/results.md, "The cost as an objective of NCR-PG").
+step's effect with regression to the mean (docs/notebook/v1.md, "The cost as an objective of NCR-PG").
 This module measures the effect without the selection:
 
 1. from one training checkpoint, collect a batch with the sampled policy;

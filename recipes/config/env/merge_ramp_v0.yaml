@@ -1,4 +1,4 @@
-# The first scenario, dsmop/MergeRamp-v0 (docs/environment.md, "v0 -> v1"), for the v0 rows of docs/results.md.
+# The first scenario, dsmop/MergeRamp-v0 (docs/environment.md, "v0 -> v1"), for the v0 runs of docs/notebook/v0.md.
 defaults:
   - merge_ramp
   - _self_
