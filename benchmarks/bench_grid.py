@@ -27,8 +27,8 @@ instance with all cores (``--cores``), so ``cores // num_cpus`` trials run at a 
 order (methods x seeds) as cores free up; trials on different cores are assumed not to slow each
 other. Several specs run one after another (one ``recipes/grid.py`` call each).
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_grid.py recipes/grids/table1.yaml recipes/grids/table2.yaml
-    python benchmarks/bench_grid.py recipes/grids/table1.yaml --from-metrics reference
+    OMP_NUM_THREADS=1 python benchmarks/bench_grid.py recipes/grids/v1_tables.yaml
+    python benchmarks/bench_grid.py recipes/grids/v1_tables.yaml --from-metrics reference
     python benchmarks/bench_grid.py recipes/grids/smoke.yaml --epochs 2 --eval-episodes 2 --json /tmp/est.json
 """
 from __future__ import annotations

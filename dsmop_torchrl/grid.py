@@ -1,6 +1,6 @@
 """The experiment grid: recipe runs (methods x seeds x overrides) as Ray tasks, then one summary.
 
-A grid spec (a YAML file, e.g. ``recipes/grids/table1.yaml``) names its methods, each a recipe and
+A grid spec (a YAML file, e.g. ``recipes/grids/v1_tables.yaml``) names its methods, each a recipe and
 the Hydra overrides that make it (``recipes/merge_baselines.py`` with ``algo=sac_lag``), the
 training seeds and the overrides every trial shares. Each trial is a normal recipe run, called as
 a function (``recipes/<recipe>.py::train``, config in, results out) in a Ray task: its own output

@@ -1,9 +1,9 @@
 """The experiment grid on Ray: methods x seeds of the recipes, then Table I / II and the Fig. 2 panels.
 
-    python recipes/grid.py recipes/grids/table1.yaml                     # a local Ray instance on this machine
-    python recipes/grid.py recipes/grids/table1.yaml --address auto      # the Ray cluster this node belongs to
+    python recipes/grid.py recipes/grids/v1_tables.yaml                  # a local Ray instance on this machine
+    python recipes/grid.py recipes/grids/v1_tables.yaml --address auto   # the Ray cluster this node belongs to
     python recipes/grid.py recipes/grids/smoke.yaml --seeds 0 1 --override epochs=2 --out outputs/grid/try
-    python recipes/grid.py recipes/grids/table1.yaml --summary-only      # tables and figure of what finished
+    python recipes/grid.py recipes/grids/v1_tables.yaml --summary-only   # tables and figure of what finished
 
 Each trial is a normal recipe run, called as a function (``train`` of recipes/merge_dsmop.py or
 merge_baselines.py) in a Ray task with its own directory ``<out>/<method>/seed<seed>/``. Running the
@@ -45,7 +45,7 @@ def plot_grid(spec: dict, out: Path) -> Path | None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("spec", help="a grid spec (YAML), e.g. recipes/grids/table1.yaml")
+    parser.add_argument("spec", help="a grid spec (YAML), e.g. recipes/grids/v1_tables.yaml")
     parser.add_argument("--out", type=Path, default=None, help="grid directory (default outputs/grid/<name>)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="replace the spec's seeds (every method's, its own included)")
