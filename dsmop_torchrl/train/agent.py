@@ -104,7 +104,7 @@ def make_adam(params: Sequence[Tensor], lr: float) -> torch.optim.Adam:
     """Adam over ``params``: torch's fused kernel (each tensor updated in one C++ pass) where it runs,
     CPU or CUDA floating tensors, else the multi-tensor path (``foreach``; torch's default on the CPU is
     a Python loop over the tensors). Fused computes the same update as foreach in another order of
-    float operations: the values differ in the last bits (docs/performance.md, "The update's
+    float operations: the values differ in the last bits (docs/notebook/performance.md, "The update's
     optimizer and threads"). A checkpoint's optimizer state loads into either; its saved ``fused`` /
     ``foreach`` flags come with it, so a run resumed from a checkpoint written before this default
     goes on with the path it was trained with."""
