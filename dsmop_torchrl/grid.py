@@ -337,23 +337,34 @@ def code_version(path: str | os.PathLike) -> dict[str, Any] | None:
 
 
 def _init_ray(address: str | None, num_cpus: int | None):
-    """``(ray, started)``: join ``address``, or start a local instance whose node address is the
-    loopback interface (Ray otherwise advertises the first network interface's address)."""
+    """``(ray, started, reaper)``: join ``address`` (``GridError`` naming it if it does not answer
+    within seconds), or start a local instance whose node address is the loopback interface (Ray
+    otherwise advertises the first network interface's address), watched by a
+    :mod:`~dsmop_torchrl.process_reaper` so that none of its processes outlives this driver, even
+    after a SIGKILL."""
     try:
         import ray
     except ImportError:
         raise GridError("the grid runs on Ray: pip install 'dsmop-torchrl[ray]'") from None
     if ray.is_initialized():
-        return ray, False
+        return ray, False, None
     kwargs = dict(include_dashboard=False, log_to_driver=False)
     if address is None:
         from dsmop_torchrl.local_ray import loopback_only
+        from dsmop_torchrl.process_reaper import start_reaper
 
         loopback_only()
+        reaper = start_reaper()
         ray.init(num_cpus=num_cpus, **kwargs)
-    else:
-        ray.init(address=address, **kwargs)
-    return ray, True
+        return ray, True, reaper
+    from dsmop_torchrl.local_ray import check_reachable
+
+    try:
+        check_reachable(address)
+    except (ConnectionError, ValueError) as err:
+        raise GridError(f"--address: {err}") from None
+    ray.init(address=address, **kwargs)
+    return ray, True, None
 
 
 @dataclass
@@ -426,10 +437,10 @@ def _run_grid(spec: Mapping[str, Any], out: Path, recipes_dir: Path, address: st
         f"{sum(states[t.name] in ('new', 'started') for t in pending)} to start")
     if not pending:
         return run
-    ray, started = _init_ray(address, num_cpus)
+    ray, started, reaper = _init_ray(address, num_cpus)
     run.ray = {"started_here": started, "gcs_address": ray.get_runtime_context().gcs_address,
                "nodes": sorted({n["NodeManagerAddress"] for n in ray.nodes() if n.get("Alive")})}
-    log(f"Ray: {'a local instance' if started else 'joined'} at {run.ray['gcs_address']}, nodes {run.ray['nodes']}")
+    log(f"Ray: {'a local instance' if address is None else f'joined {address!r}'} at {run.ray['gcs_address']}, nodes {run.ray['nodes']}")
     try:
         cpus = spec["trial"]["num_cpus"]
         task = ray.remote(run_trial).options(num_cpus=cpus, max_retries=spec["trial"]["max_retries"],
@@ -453,6 +464,9 @@ def _run_grid(spec: Mapping[str, Any], out: Path, recipes_dir: Path, address: st
     finally:
         if started:
             ray.shutdown()
+        if reaper is not None:  # the instance is down: nothing left to watch
+            reaper.terminate()
+            reaper.wait()
     return run
 
 

@@ -220,6 +220,11 @@ def make_ray_collector(c: dict, make_env, actor):
     from torchrl.collectors.distributed import RayCollector
 
     workers = resolve_workers(c["collector"]["workers"])
+    reaper = None
+    if c["collector"].get("ray_address") is None:  # a local instance: none of it outlives this process
+        from dsmop_torchrl.process_reaper import start_reaper
+
+        reaper = start_reaper()
     sigterm = signal.getsignal(signal.SIGTERM)
     try:
         collector = RayCollector(
@@ -232,6 +237,7 @@ def make_ray_collector(c: dict, make_env, actor):
     finally:  # ray.init installs a SIGTERM handler that exits at once: StopSignal's (finish the epoch) again
         if threading.current_thread() is threading.main_thread() and sigterm is not None:
             signal.signal(signal.SIGTERM, sigterm)
+    collector._dsmop_reaper = reaper  # stopped by shutdown() once the instance is down
     # the remote copies hold the actor's (restored) weights already; this connects the weight sync now
     collector.update_policy_weights_()
     return collector
@@ -348,6 +354,10 @@ def shutdown(collector) -> None:
     ray_collectors = sys.modules.get("torchrl.collectors.distributed.ray")
     if ray_collectors is not None and isinstance(collector, ray_collectors.RayCollector):
         collector.shutdown()  # no raise_on_error argument there
+        reaper = getattr(collector, "_dsmop_reaper", None)
+        if reaper is not None:
+            reaper.terminate()
+            reaper.wait()
     elif hasattr(collector, "shutdown"):
         collector.shutdown(raise_on_error=False)
 

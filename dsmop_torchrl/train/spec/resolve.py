@@ -125,6 +125,19 @@ def check_ray_installed() -> None:
         raise ConfigError("collector.backend=ray needs Ray, which is not installed: pip install dsmop-torchrl[ray]")
 
 
+def check_ray_reachable(address: str | None) -> None:
+    """``collector.ray_address``: a cluster that answers within seconds, not a ``ray.init`` that hangs
+    for minutes once training starts (null: a local instance, nothing to reach)."""
+    if address is None:
+        return
+    from dsmop_torchrl.local_ray import check_reachable
+
+    try:
+        check_reachable(address)
+    except (ConnectionError, ValueError) as err:
+        raise ConfigError(f"collector.ray_address: {err}") from None
+
+
 def check_output_dir(path: str | os.PathLike, name: str = "output_dir") -> Path:
     """Create ``path`` if needed and prove it writable now, not after an hour of training (``name``:
     the setting or option the error names)."""

@@ -11,6 +11,7 @@ from dsmop_torchrl.train.spec.resolve import (
     check_batched_simulator,
     check_env_config,
     check_ray_installed,
+    check_ray_reachable,
     resolve_envs_per_worker,
     resolve_workers,
 )
@@ -32,6 +33,7 @@ def check_collector(c: Mapping) -> None:
                           f"got {frames}")
     if collector.get("backend", "local") == "ray":
         check_ray_installed()
+        check_ray_reachable(collector.get("ray_address"))
         if frames % workers:  # the RayCollector splits a batch evenly
             raise ConfigError(f"collector.frames_per_epoch must be a multiple of collector.workers ({workers}) with "
                               f"collector.backend=ray, got {frames}")
