@@ -108,3 +108,37 @@ def test_the_agents_critic_loop_refuses_a_non_finite_batch():
     batch["observation"][3, 0] = float("nan")
     with pytest.raises(ValueError, match=r"MultiHeadValueLoss: the input entry 'observation' holds \d+ non-finite"):
         agent.update(batch)
+
+
+def _sizes_1e12():
+    from torchrl.data import OneHot
+
+    from dsmop_torchrl.modules import MultiHeadValue, SharedStateEncoder, make_actor
+    from dsmop_torchrl.objectives.multihead_sac import make_multihead_qvalue_network
+    from dsmop_torchrl.train.baselines.sac import make_qvalue_module
+
+    huge = 10**12
+    return [
+        ("actor hidden", lambda: make_actor((7, 5), n_actions=5, hidden=[huge])),
+        ("encoder latent_dim", lambda: SharedStateEncoder((7, 5), latent_dim=huge, hidden=(32,))),
+        ("encoder obs_shape", lambda: SharedStateEncoder((huge, 5), latent_dim=16, hidden=(32,))),
+        ("head hidden", lambda: MultiHeadValue(SharedStateEncoder((7, 5), latent_dim=16, hidden=(32,)), num_heads=4,
+                                               head_hidden=[huge])),
+        ("SAC Q hidden", lambda: make_qvalue_module((7, 5), OneHot(5), hidden=[256, huge])),
+        ("multi-head Q hidden", lambda: make_multihead_qvalue_network((7, 5), 5, 4, hidden=[huge])),
+    ]
+
+
+@pytest.mark.parametrize("index", range(6), ids=[n for n, _ in _sizes_1e12()])
+def test_a_size_of_1e12_is_refused_by_name_not_by_the_allocator(index):
+    _, build = _sizes_1e12()[index]
+    with pytest.raises(ValueError, match=r"would hold [\d,]+ weights .* more than 2,147,483,648; widths"):
+        build()
+
+
+@pytest.mark.parametrize("num_heads", [0, 10**12, 2.0, True])
+def test_num_heads_outside_its_range_is_refused(num_heads):
+    from dsmop_torchrl.modules import MultiHeadValue, SharedStateEncoder
+
+    with pytest.raises(ValueError, match=r"num_heads must be an int in \[1, 1024\]"):
+        MultiHeadValue(SharedStateEncoder((7, 5), latent_dim=16, hidden=(32,)), num_heads=num_heads)

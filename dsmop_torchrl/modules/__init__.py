@@ -5,6 +5,7 @@ from dsmop_torchrl.modules.networks import (
     MultiHeadValue,
     ObservationFlatten,
     SharedStateEncoder,
+    check_layer_sizes,
     make_actor,
     make_value_module,
 )
@@ -15,6 +16,7 @@ __all__ = [
     "MultiHeadValue",
     "ObservationFlatten",
     "SharedStateEncoder",
+    "check_layer_sizes",
     "make_actor",
     "make_value_module",
 ]

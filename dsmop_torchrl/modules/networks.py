@@ -18,6 +18,33 @@ from torchrl.modules import IndependentNormal, OneHotCategorical, ProbabilisticA
 from tensordict.nn.distributions import AddStateIndependentNormalScale
 
 
+#: the most weights one layer may hold: 2**31 float32 (8 GiB), far above any network of this package,
+#: so that a width of 1e12 is refused by name instead of failing inside the allocator
+MAX_LAYER_WEIGHTS = 2**31
+
+
+def check_layer_sizes(in_features: int, hidden: Sequence[int], out_features: int, where: str = "network") -> None:
+    """Every width a positive int and every layer ``in x out`` at most :data:`MAX_LAYER_WEIGHTS`
+    weights; ``ValueError`` naming ``where``, the widths and the layer otherwise.
+
+    >>> check_layer_sizes(35, [256, 256], 5)
+    >>> check_layer_sizes(35, [10**12], 5, where="actor")
+    Traceback (most recent call last):
+    ...
+    ValueError: actor: layer 1 (35 -> 1000000000000) would hold 35,000,000,000,000 weights (130385 GiB of float32), more than 2,147,483,648; widths [35, 1000000000000, 5]
+    """
+    if isinstance(hidden, (str, bytes)) or not isinstance(hidden, Sequence):
+        raise ValueError(f"{where}: hidden widths must be a list of ints, got {hidden!r}")
+    widths = [in_features, *hidden, out_features]
+    for w in widths:
+        if isinstance(w, bool) or not isinstance(w, int) or w < 1:
+            raise ValueError(f"{where}: every width must be an int >= 1, got {w!r} in {widths}")
+    for i, (a, b) in enumerate(zip(widths, widths[1:]), start=1):
+        if a * b > MAX_LAYER_WEIGHTS:
+            raise ValueError(f"{where}: layer {i} ({a} -> {b}) would hold {a * b:,} weights "
+                             f"({a * b * 4 / 2**30:.0f} GiB of float32), more than {MAX_LAYER_WEIGHTS:,}; widths {widths}")
+
+
 def _mlp(
     in_features: int,
     out_features: int,
@@ -26,6 +53,7 @@ def _mlp(
     layer_norm: bool = False,
 ) -> nn.Sequential:
     """Linear -> [LayerNorm] -> activation for each hidden width, then a final Linear (no activation)."""
+    check_layer_sizes(in_features, list(hidden), out_features, where=f"MLP {in_features} -> {out_features}")
     layers: list[nn.Module] = []
     width = in_features
     for size in hidden:
@@ -140,8 +168,8 @@ class MultiHeadValue(nn.Module):
         latent_dim = latent_dim if latent_dim is not None else getattr(encoder, "latent_dim", None)
         if latent_dim is None:
             raise ValueError("latent_dim is required when the encoder has no `latent_dim` attribute")
-        if num_heads < 1:
-            raise ValueError(f"num_heads must be >= 1, got {num_heads}")
+        if isinstance(num_heads, bool) or not isinstance(num_heads, int) or not 1 <= num_heads <= 1024:
+            raise ValueError(f"num_heads must be an int in [1, 1024], got {num_heads!r}")
         self.encoder = encoder
         self.heads = nn.ModuleList(_mlp(latent_dim, 1, head_hidden, activation) for _ in range(num_heads))
 

@@ -21,7 +21,7 @@ from torchrl.objectives import LossModule
 
 from dsmop_torchrl.keys import check_key_names as _check_key_names
 from dsmop_torchrl.keys import next_key as _next
-from dsmop_torchrl.modules import ObservationFlatten
+from dsmop_torchrl.modules import ObservationFlatten, check_layer_sizes
 from dsmop_torchrl.modules.networks import StackedMLP
 from dsmop_torchrl.objectives.value import _get_entry
 
@@ -34,6 +34,7 @@ def make_multihead_qvalue_network(obs_shape, num_actions: int, num_heads: int,
     from torchrl.modules import MLP
 
     flatten = ObservationFlatten(tuple(obs_shape))
+    check_layer_sizes(flatten.in_features, list(hidden), num_actions * num_heads, where="multi-head Q network")
     return nn.Sequential(flatten, MLP(in_features=flatten.in_features, out_features=num_actions * num_heads,
                                       num_cells=list(hidden), activation_class=nn.ReLU),
                          nn.Unflatten(-1, (num_actions, num_heads)))

@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from torchrl.data import OneHot, TensorSpec
 
 from dsmop_torchrl.hooks import ConstraintCheck
-from dsmop_torchrl.modules import ObservationFlatten
+from dsmop_torchrl.modules import ObservationFlatten, check_layer_sizes
 from dsmop_torchrl.modules.networks import StackedMLP
 from dsmop_torchrl.objectives.cost_critic import CostQValueLoss
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
@@ -37,6 +37,7 @@ class _StateActionMLP(nn.Module):
 
         super().__init__()
         self.flatten = ObservationFlatten(obs_shape)
+        check_layer_sizes(self.flatten.in_features + action_dim, list(hidden), 1, where="Q network")
         self.mlp = MLP(in_features=self.flatten.in_features + action_dim, out_features=1, num_cells=list(hidden),
                        activation_class=nn.ReLU)
 
@@ -55,6 +56,7 @@ def make_qvalue_module(obs_shape, action_spec: TensorSpec, hidden: Sequence[int]
     prefix = "cost_" if cost else ""
     if isinstance(action_spec, OneHot):
         flatten = ObservationFlatten(obs_shape)
+        check_layer_sizes(flatten.in_features, list(hidden), action_spec.shape[-1], where="Q network")
         net = nn.Sequential(flatten, MLP(in_features=flatten.in_features, out_features=action_spec.shape[-1],
                                          num_cells=list(hidden), activation_class=nn.ReLU))
         return ValueOperator(net, in_keys=["observation"], out_keys=[prefix + "action_value"])
