@@ -67,6 +67,7 @@ class Trial:
     overrides: tuple[str, ...]
     output_dir: str
     collector_workers: int = 1
+    grid: str = ""  # the grid's name: the trial's W&B group is <grid>/<method>
 
     @property
     def name(self) -> str:
@@ -83,7 +84,9 @@ class Trial:
             own.append(f"resume={self.output_dir}")
         elif state == "started":
             own.append("overwrite=true")
-        return [f"collector.workers={workers}", f"eval.workers={workers}", *self.overrides, *own]
+        grid, method = method_dir(self.grid or "grid"), method_dir(self.method)
+        wandb = [f"logger.group={grid}/{method}", f"logger.tags=[{grid},{method}]"]  # the seeds of a method together
+        return [f"collector.workers={workers}", f"eval.workers={workers}", *wandb, *self.overrides, *own]
 
 
 def method_dir(method: str) -> str:
@@ -231,7 +234,8 @@ def plan(spec: Mapping[str, Any], out: str | os.PathLike) -> list[Trial]:
     for method, m in spec["methods"].items():
         for seed in method_seeds(spec, method):
             trials.append(Trial(method, m["recipe"], seed, tuple(m["overrides"]) + tuple(spec["overrides"]),
-                                str(out / method_dir(method) / f"seed{seed}"), spec["trial"]["collector_workers"]))
+                                str(out / method_dir(method) / f"seed{seed}"), spec["trial"]["collector_workers"],
+                                spec["name"]))
     return trials
 
 

@@ -290,8 +290,10 @@ def restore(ckpt: Mapping | None, stateful: Mapping[str, Any]) -> tuple[int, int
 
 
 def make_logger(c: dict, out: Path, ckpt: Mapping | None) -> RunLogger:
-    return RunLogger(out, backend=c["logger"]["backend"], exp_name=f"{c['algo']}-seed{c['seed']}",
-                     project=c["logger"]["project"], wandb_mode=c["logger"]["wandb_mode"],
+    lg = c["logger"]
+    return RunLogger(out, backend=lg["backend"], exp_name=f"{c['algo']}-seed{c['seed']}",
+                     project=lg["project"], wandb_mode=lg["wandb_mode"], group=lg.get("group") or c["algo"],
+                     tags=list(lg.get("tags") or []), job_type=lg.get("job_type") or "train",
                      run_id=ckpt.get("logger_run_id") if ckpt else None, config=c,
                      truncate_after_epoch=ckpt["epoch"] if ckpt else None)
 
@@ -437,6 +439,9 @@ def finish(c: dict, actor, logger: RunLogger, out: Path, ckpt_path: Path, epoch:
         summary = {f"eval/{level}/{k}": v for level, r in results["levels"].items() for k, v in r.items()
                    if isinstance(v, (int, float)) and math.isfinite(v)}
         logger.log({"epoch": epoch, "frames": frames, "algo": c["algo"], "seed": c["seed"], **summary}, step=frames)
+        group = c["logger"].get("group") or c["algo"]
+        logger.log_results(results, [out / "results.json", out / "metrics.jsonl", out / "actor.pt"],
+                           artifact_name=f"{group}-seed{c['seed']}")
     logger.close()
 
 

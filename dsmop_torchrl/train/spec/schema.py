@@ -410,11 +410,20 @@ class Constraint:
     z: float = setting("violated iff J - z * SE > d + tolerance", low=0, high=100)
 
 
+def _check_tags(path: str, value) -> None:
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)) or not all(
+            isinstance(t, str) and 0 < len(t) <= 64 for t in value):
+        raise ConfigError(f"{path} must be a list of W&B tags (strings of 1-64 characters), got {value!r}")
+
+
 @dataclass
 class Logger:
     backend: str = setting("where metrics go", choices=BACKENDS)
     wandb_mode: str = setting("wandb's mode (offline: `wandb sync` later)")
     project: str = setting("the wandb project")
+    group: str | None = setting("the W&B group, so that the seeds of one method group together (null: the algo)")
+    tags: list[str] = setting("the W&B run's tags", text="a list of strings", check=_check_tags)
+    job_type: str = setting("the W&B job type")
     video: bool = setting("a GIF of one evaluation episode at the end")
 
 
