@@ -25,6 +25,7 @@ from dsmop_torchrl.eval import (
     format_table_i,
 )
 from dsmop_torchrl.eval.checkpoint_policy import CheckpointPolicy, policy_from_checkpoint
+from dsmop_torchrl.eval.seeds import seed_intervals
 from dsmop_torchrl.eval.policies import IDLE, LANE_LEFT, ConstantPolicy, ScriptedMergePolicy, make_linear_actor
 from dsmop_torchrl.eval.tables import TABLE_METRICS
 
@@ -271,6 +272,10 @@ def test_markdown_tables_and_aggregation():
     assert "|  | Average Step Reward ↑ | 0.689 | 0.665 |" in beside  # no reference value
     with pytest.raises(ValueError, match="unknown method"):
         format_table_i({"DSMOP": a}, references={"PPO": paper})
+    # a method with no results yet: its cells are pending, with the reference beside them
+    pending = format_table_i([("NPG", None), ("DSMOP", a)], references={"NPG": paper})
+    assert "| Low (0.5–0.7) | Success Rate ↑ | pending (94.50%) | 96.75% |" in pending
+    assert "|  | Average Step Reward ↑ | pending | 0.689 |" in pending and "| High (0.8–1.0) |" in pending
 
     agg = aggregate_runs([a, b])
     sr = agg["levels"]["medium"]["success_rate"]
@@ -545,3 +550,13 @@ def test_lateral_lane_counts_lane_changes_not_edges():
     assert modes.lateral_lane(("a", "b", 1)) == modes.lateral_lane(("b", "c", 1)) == modes.lateral_lane(("c", "d", 1))
     assert modes.lateral_lane(("k", "b", 0)) == modes.lateral_lane(("b", "c", 2)) == "ramp"
     assert modes.lateral_lane(("b", "c", 2)) != modes.lateral_lane(("b", "c", 1)) != modes.lateral_lane(("b", "c", 0))
+
+
+def test_seed_intervals_are_seeded_whatever_the_global_rng_did():
+    runs = [{"high": {"success_rate": s}} for s in (0.81, 0.9, 0.74, 0.95, 0.88)]
+    estimates = []
+    for global_seed in (1, 2):
+        np.random.seed(global_seed)
+        estimates.append(seed_intervals(runs, metrics=("success_rate",), reps=200))
+    assert estimates[0] == estimates[1]
+    assert seed_intervals(runs, metrics=("success_rate",), reps=200, seed=1) != estimates[0]

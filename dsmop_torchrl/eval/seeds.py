@@ -31,6 +31,25 @@ def _levels(results: Mapping[str, Any]) -> Mapping[str, Any]:
     return results["levels"] if "levels" in results else results
 
 
+def interval_estimates(scores: Mapping[str, Any], func, reps: int, confidence: float = 0.95,
+                       seed: int = 0) -> tuple[dict, dict]:
+    """rliable's ``get_interval_estimates`` (stratified bootstrap, percentile intervals), reproducible:
+    rliable's bootstraps draw their indices from numpy's global RNG whatever ``random_state`` says
+    (rliable 1.x: ``StratifiedBootstrap.update_indices``, ``StratifiedIndependentBootstrap._get_indices``),
+    so that RNG is seeded with ``seed`` for the call and the caller's state put back after it."""
+    from rliable import library as rly
+
+    global_state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():  # rliable passes arch a RandomState, which arch deprecates
+            warnings.simplefilter("ignore", FutureWarning)
+            return rly.get_interval_estimates(scores, func, reps=reps, confidence_interval_size=confidence,
+                                              random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(global_state)
+
+
 def seed_intervals(runs: Sequence[Mapping[str, Any]], metrics: Sequence[str] = TABLE_I_METRICS,
                    reps: int = 10_000, confidence: float = 0.95, seed: int = 0,
                    levels: Sequence[str] | None = None) -> dict:
@@ -38,7 +57,6 @@ def seed_intervals(runs: Sequence[Mapping[str, Any]], metrics: Sequence[str] = T
     ``runs`` (one evaluation result per training seed), by rliable's stratified bootstrap
     (``reps`` replications, ``confidence`` coverage, percentile intervals; ``seed`` fixes them).
     ``levels``: the level names to read (default: the density levels every run has)."""
-    from rliable import library as rly
     from rliable import metrics as rly_metrics
 
     runs = list(runs)
@@ -60,11 +78,7 @@ def seed_intervals(runs: Sequence[Mapping[str, Any]], metrics: Sequence[str] = T
             if not all(metric in r[level] for r in runs):
                 raise ValueError(f"a run lacks {level!r}/{metric!r}")
             scores = np.array([[float(r[level][metric])] for r in runs])  # [runs, 1 task]
-            with warnings.catch_warnings():  # rliable passes arch a RandomState, which arch deprecates
-                warnings.simplefilter("ignore", FutureWarning)
-                point, interval = rly.get_interval_estimates(
-                    {"m": scores}, aggregate, reps=reps, confidence_interval_size=confidence,
-                    random_state=np.random.RandomState(seed))
+            point, interval = interval_estimates({"m": scores}, aggregate, reps, confidence, seed)
             (mean, iqm), ci = point["m"], interval["m"]
             out[level][metric] = {"mean": float(mean), "iqm": float(iqm), "mean_ci": [float(ci[0, 0]), float(ci[1, 0])],
                                   "iqm_ci": [float(ci[0, 1]), float(ci[1, 1])], "n_runs": len(runs)}

@@ -134,26 +134,29 @@ def format_table_i(named_results: Mapping[str, Mapping[str, Any]] | Sequence[tup
 
     ``references`` (method name -> results, e.g. the paper's) puts a reference value in brackets
     after each of that method's cells, ``82.50% (94.50%)``, so a wide comparison keeps one column
-    per method; a metric the reference lacks gets no bracket.
+    per method; a metric the reference lacks gets no bracket. A method whose results are None has
+    none yet: its cells read ``pending`` (with the reference in brackets).
     """
     pairs = list(named_results.items()) if isinstance(named_results, Mapping) else list(named_results)
     if not pairs:
         raise ValueError("format_table_i needs at least one method")
-    per_method = [(name, _levels_of(res)) for name, res in pairs]
+    per_method = [(name, None if res is None else _levels_of(res)) for name, res in pairs]
     refs = {name: _levels_of(res) for name, res in (references or {}).items()}
     unknown = [name for name in refs if name not in dict(per_method)]
     if unknown:
         raise ValueError(f"references for unknown method(s) {unknown}; methods: {[n for n, _ in per_method]}")
-    levels = _ordered(per_method[0][1] if levels is None else levels)
+    if levels is None:
+        levels = next((lv for _, lv in per_method if lv is not None), DENSITY_LEVELS)
+    levels = _ordered(levels)
     lines = ["| Density | Metric | " + " | ".join(name for name, _ in per_method) + " |",
              "|---|---|" + "|".join(["---:"] * len(per_method)) + "|"]
     for level in levels:
         for i, (key, title, _) in enumerate(metrics):
             cells = []
             for name, lv in per_method:
-                if level not in lv or key not in lv[level]:
+                if lv is not None and (level not in lv or key not in lv[level]):
                     raise ValueError(f"results for {name!r} lack {level!r}/{key!r}")
-                cell = format_value(key, lv[level][key])
+                cell = "pending" if lv is None else format_value(key, lv[level][key])
                 ref = refs.get(name, {}).get(level, {})
                 if key in ref:
                     cell += f" ({format_value(key, ref[key])})"
