@@ -456,22 +456,81 @@ def _run_grid(spec: Mapping[str, Any], out: Path, recipes_dir: Path, address: st
     return run
 
 
-def summarize(spec: Mapping[str, Any], out: str | os.PathLike, reps: int = 10_000) -> dict:
-    """Per method over its finished seeds: mean ± sample std (``aggregate_runs``) and rliable's 95%
-    stratified-bootstrap CIs of the mean and the IQM (``seed_intervals``) of each Table I metric;
-    writes ``<out>/summary.json`` and ``<out>/table.md`` (the paper's Table I / II layout, the
-    paper's value in brackets where ``table`` names it). Trials not finished, or finished without
-    an evaluation, are listed (``unfinished``, ``not_evaluated``) and left out of the statistics."""
-    from dsmop_torchrl.eval.paper import PAPER_TABLE_I, PAPER_TABLE_II, paper_results
+def load_fixed_row(option: str) -> tuple[str, dict]:
+    """``NAME=PATH`` of ``--fixed-row``: a row that is one evaluation, not a grid method (e.g. the
+    expert's results.json). Returns ``(name, {"path", "cpu", "levels"})`` with the Table I metrics;
+    ``GridError`` naming the option or the file."""
+    from dsmop_torchrl.eval.seeds import TABLE_I_METRICS
+    from dsmop_torchrl.eval.tables import _levels_of
+    from dsmop_torchrl.grid_tables import NO_CPU
+
+    name, sep, path = option.partition("=")
+    if not sep or not name.strip() or not path:
+        raise GridError(f"--fixed-row must be NAME=PATH (a results.json), got {option!r}")
+    results = _read_json(Path(path), f"--fixed-row {name}")
+    try:
+        levels = _levels_of(results)
+        row = {level: {k: float(levels[level][k]) for k in TABLE_I_METRICS} for level in levels}
+    except (KeyError, TypeError, ValueError) as err:
+        raise GridError(f"--fixed-row {name}: {path} is not an evaluation's results.json (levels with "
+                        f"{list(TABLE_I_METRICS)}): {err}") from None
+    return name.strip(), {"path": path, "cpu": (results.get("machine") or {}).get("cpu") or NO_CPU, "levels": row}
+
+
+def load_fixed_rows(spec: Mapping[str, Any], options: Sequence[str]) -> dict[str, dict]:
+    """The ``--fixed-row`` options (:func:`load_fixed_row`) of a checked spec, by name; ``GridError``
+    for a name given twice or one that is a method of the grid."""
+    rows = dict(load_fixed_row(option) for option in options)
+    if len(rows) != len(options):
+        raise GridError(f"--fixed-row names a row twice: {list(options)}")
+    check_fixed_rows(spec, rows)
+    return rows
+
+
+def check_fixed_rows(spec: Mapping[str, Any], rows: Mapping[str, Any]) -> None:
+    clash = [n for n in rows if n in spec["methods"]]
+    if clash:
+        raise GridError(f"--fixed-row {clash} name(s) a method of the grid: give the fixed row another name")
+
+
+def _read_json(path: Path, where: str) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except OSError as err:
+        raise GridError(f"{where}: cannot read {path}: {err.strerror}") from None
+    except ValueError as err:
+        raise GridError(f"{where}: {path} is not valid JSON: {err}") from None
+    if not isinstance(data, dict):
+        raise GridError(f"{where}: {path} must hold a JSON object")
+    return data
+
+
+def summarize(spec: Mapping[str, Any], out: str | os.PathLike, reps: int = 10_000,
+              fixed_rows: Mapping[str, Mapping[str, Any]] | None = None) -> dict:
+    """Per method over its finished seeds: mean ± sample std (``aggregate_runs``), rliable's 95%
+    stratified-bootstrap CIs of the mean and the IQM (``seed_intervals``) of each Table I metric,
+    and the CPU models and commits of its seeds; the spec's ``comparisons``
+    (:func:`dsmop_torchrl.eval.compare.compare_rows`, pending until both rows have every seed);
+    writes ``<out>/summary.json`` and ``<out>/table.md``. With ``tables``, one table per entry
+    (:mod:`dsmop_torchrl.grid_tables`), ``fixed_rows`` (:func:`load_fixed_row`) in the first; else
+    one table of every method (the paper's value in brackets where ``table`` names it). Trials not
+    finished, or finished without an evaluation, are listed (``unfinished``, ``not_evaluated``) and
+    left out of the statistics."""
     from dsmop_torchrl.eval.seeds import TABLE_I_METRICS, seed_intervals
-    from dsmop_torchrl.eval.tables import TABLE_METRICS, aggregate_runs, format_table_i
+    from dsmop_torchrl.eval.tables import aggregate_runs
+    from dsmop_torchrl.grid_tables import NO_CPU, group_seeds, tables_markdown
 
     spec = check_spec(spec)
     out = Path(out)
+    fixed_rows = dict(fixed_rows or {})
+    check_fixed_rows(spec, fixed_rows)
+    summary: dict[str, Any] = {"name": spec["name"], "reps": reps, "methods": {}, "unfinished": {},
+                               "not_evaluated": {}, "planned_seeds": {m: method_seeds(spec, m) for m in spec["methods"]},
+                               "fixed_rows": fixed_rows}
+    results: dict[str, dict[int, dict]] = {}
     trials = plan(spec, out)
-    summary: dict[str, Any] = {"name": spec["name"], "methods": {}, "unfinished": {}, "not_evaluated": {}}
     for method in spec["methods"]:
-        runs, seeds = [], []
+        runs, cpus, commits = {}, {}, {}
         for t in (t for t in trials if t.method == method):
             path = Path(t.output_dir) / "results.json"
             if trial_state(t) != "finished":
@@ -479,21 +538,18 @@ def summarize(spec: Mapping[str, Any], out: str | os.PathLike, reps: int = 10_00
             elif not path.is_file():  # trained with eval.run=false: evaluate it with recipes/evaluate.py
                 summary["not_evaluated"].setdefault(method, []).append(t.seed)
             else:
-                runs.append(json.loads(path.read_text()))
-                seeds.append(t.seed)
+                runs[t.seed] = _read_json(path, f"trial {t.name}")
+                cpus[t.seed] = (runs[t.seed].get("machine") or {}).get("cpu") or NO_CPU
+                code = _read_json(Path(t.output_dir) / TRIAL_FILE, f"trial {t.name}").get("code") or {}
+                commits[t.seed] = str(code.get("commit") or "unknown") + (" (dirty)" if code.get("dirty") else "")
         if runs:
-            summary["methods"][method] = {"seeds": seeds, "aggregate": aggregate_runs(runs),
-                                          "intervals": seed_intervals(runs, TABLE_I_METRICS, reps=reps)}
-    lines = [f"# Grid {spec['name']}: {len(summary['methods'])} methods, seeds {spec['seeds']}", ""]
-    if summary["methods"]:
-        paper = {1: PAPER_TABLE_I, 2: PAPER_TABLE_II}.get(spec["table"], {})
-        refs = {m: paper_results(paper[m]) for m in summary["methods"] if m in paper}
-        agg = [(m, s["aggregate"]) for m, s in summary["methods"].items()]
-        lines += ["Mean ± std over seeds" + (" (the paper's value in brackets)" if refs else "") + ":", "",
-                  format_table_i(agg, metrics=TABLE_METRICS[:3], references=refs), "",
-                  "95% stratified bootstrap CIs over seeds (rliable): mean [CI] / IQM [CI]:", "",
-                  _format_intervals(summary["methods"]), ""]
-        lines += ["Seeds per method: " + ", ".join(f"{m} {s['seeds']}" for m, s in summary["methods"].items()), ""]
+            results[method] = runs
+            summary["methods"][method] = {"seeds": list(runs), "aggregate": aggregate_runs(list(runs.values())),
+                                          "intervals": seed_intervals(list(runs.values()), TABLE_I_METRICS, reps=reps),
+                                          "cpus": group_seeds(cpus), "commits": group_seeds(commits)}
+    summary["comparisons"] = [_comparison(summary, results, c, i, out, reps)
+                              for i, c in enumerate(spec["comparisons"])]
+    lines = tables_markdown(spec, summary) if spec["tables"] is not None else _single_table_markdown(spec, summary)
     for key, text in (("unfinished", "Not finished"), ("not_evaluated", "Finished without an evaluation (eval.run=false)")):
         if summary[key]:
             lines += [f"{text}: " + ", ".join(f"{m} seeds {s}" for m, s in summary[key].items()), ""]
@@ -502,24 +558,42 @@ def summarize(spec: Mapping[str, Any], out: str | os.PathLike, reps: int = 10_00
     return summary
 
 
-def _format_intervals(methods: Mapping[str, Mapping[str, Any]]) -> str:
-    from dsmop_torchrl.eval.tables import DENSITY_LEVELS, TABLE_METRICS, _level_title, format_value
+def _comparison(summary: Mapping[str, Any], results: Mapping[str, Mapping[int, dict]], c: Mapping[str, str], i: int,
+                out: Path, reps: int) -> dict:
+    """Comparison ``i`` of the spec, decided, or pending while a row has seeds to finish."""
+    from dsmop_torchrl.eval.compare import compare_rows
 
-    titles = {k: t for k, t, _ in TABLE_METRICS}
-    names = list(methods)
-    rows = ["| Density | Metric | " + " | ".join(names) + " |", "|---|---|" + "|".join(["---:"] * len(names)) + "|"]
-    first = methods[names[0]]["intervals"]
-    for level in (lv for lv in DENSITY_LEVELS if lv in first):
-        for i, metric in enumerate(first[level]):
-            cells = []
-            for name in names:
-                e = methods[name]["intervals"].get(level, {}).get(metric)
-                if e is None:
-                    cells.append("–")
-                    continue
-                f = lambda v: format_value(metric, v)  # noqa: E731
-                cells.append(f"{f(e['mean'])} [{f(e['mean_ci'][0])}, {f(e['mean_ci'][1])}] / "
-                             f"{f(e['iqm'])} [{f(e['iqm_ci'][0])}, {f(e['iqm_ci'][1])}]")
-            rows.append(f"| {_level_title(level) if i == 0 else ''} | {titles.get(metric, metric)} | "
-                        + " | ".join(cells) + " |")
-    return "\n".join(rows)
+    planned = summary["planned_seeds"]
+    done = {row: list(results.get(c[row], {})) for row in ("a", "b")}
+    if any(len(done[row]) < len(planned[c[row]]) for row in ("a", "b")):
+        return {**c, "status": "pending",
+                "waiting_for": {c[row]: f"{len(done[row])}/{len(planned[c[row]])}" for row in ("a", "b")}}
+    try:
+        return {**c, "status": "decided", **compare_rows(results[c["a"]], results[c["b"]], reps=reps,
+                                                         names=(c["a"], c["b"]))}
+    except ValueError as err:
+        raise GridError(f"comparisons[{i}] ({c['a']} against {c['b']}): {err} "
+                        f"(the files: {out}/<method>/seed<seed>/results.json)") from None
+
+
+def _single_table_markdown(spec: Mapping[str, Any], summary: Mapping[str, Any]) -> list[str]:
+    """The lines of ``table.md`` for a spec without ``tables``: every method in one table."""
+    from dsmop_torchrl.eval.paper import PAPER_TABLE_I, PAPER_TABLE_II, paper_results
+    from dsmop_torchrl.eval.tables import TABLE_METRICS, format_table_i
+    from dsmop_torchrl.grid_tables import format_comparisons, format_intervals
+
+    lines = [f"# Grid {spec['name']}: {len(summary['methods'])} methods, seeds {spec['seeds']}", ""]
+    if summary["methods"]:
+        paper = {1: PAPER_TABLE_I, 2: PAPER_TABLE_II}.get(spec["table"], {})
+        refs = {m: paper_results(paper[m]) for m in summary["methods"] if m in paper}
+        agg = [(m, s["aggregate"]) for m, s in summary["methods"].items()]
+        agg += [(n, {"levels": f["levels"]}) for n, f in summary["fixed_rows"].items()]
+        lines += ["Mean ± std over seeds" + (" (the paper's value in brackets)" if refs else "") + ":", "",
+                  format_table_i(agg, metrics=TABLE_METRICS[:3], references=refs), "",
+                  "95% stratified bootstrap CIs over seeds (rliable): mean [CI] / IQM [CI]:", "",
+                  format_intervals(summary["methods"]), ""]
+        lines += ["Seeds per method: " + ", ".join(f"{m} {s['seeds']}" for m, s in summary["methods"].items()), ""]
+    if summary["comparisons"]:
+        lines += ["Comparisons (docs/protocol.md's rule, high-density success):", "",
+                  format_comparisons(summary["comparisons"])]
+    return lines

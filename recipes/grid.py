@@ -4,13 +4,16 @@
     python recipes/grid.py recipes/grids/table1.yaml --address auto      # the Ray cluster this node belongs to
     python recipes/grid.py recipes/grids/smoke.yaml --seeds 0 1 --override epochs=2 --out outputs/grid/try
     python recipes/grid.py recipes/grids/table1.yaml --summary-only      # tables and figure of what finished
+    python recipes/grid.py recipes/grids/v1_tables.yaml --out reference/v1/table --summary-only \
+        --fixed-row Expert=reference/v1/expert/results.json                # docs/protocol.md's tables
 
 Each trial is a normal recipe run, called as a function (``train`` of recipes/merge_dsmop.py or
 merge_baselines.py) in a Ray task with its own directory ``<out>/<method>/seed<seed>/``. Running the
 same command again skips finished trials and resumes interrupted ones from their checkpoints
 (dsmop_torchrl/grid.py has the rules; docs/distributed.md the cluster setup). At the end:
 ``<out>/table.md`` and ``summary.json`` (per method over seeds: mean ± std, rliable's 95% CIs of
-the mean and the IQM), ``<out>/fig2.png`` (the Fig. 2 panels, mean ± std band over seeds) and
+the mean and the IQM, the CPU models; one table per entry of the spec's ``tables``, and its
+``comparisons`` decided by docs/protocol.md's rule), ``<out>/fig2.png`` (the Fig. 2 panels, mean ± std band over seeds) and
 ``<out>/grid.json`` (every trial's status). Exit status: 0 when every trial finished, 1 when one
 failed, 2 for an invalid spec or trial config (nothing ran).
 """
@@ -22,7 +25,8 @@ import sys
 from pathlib import Path
 
 from dsmop_torchrl import run_lock
-from dsmop_torchrl.grid import GridError, check_spec, load_spec, lock_grid_dir, plan, run_grid, summarize, trial_state
+from dsmop_torchrl.grid import (GridError, check_spec, load_fixed_rows, load_spec, lock_grid_dir, plan, run_grid, summarize,
+                                trial_state)
 
 RECIPES_DIR = Path(__file__).resolve().parent
 #: the most bootstrap replications --reps takes (each holds one resample of the seeds per metric)
@@ -56,6 +60,9 @@ def main(argv=None) -> int:
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance (default: all)")
     parser.add_argument("--summary-only", action="store_true", help="run nothing: tables and figure of what finished")
     parser.add_argument("--reps", type=int, default=10_000, help="bootstrap replications of the CIs")
+    parser.add_argument("--fixed-row", action="append", default=[], metavar="NAME=PATH",
+                        help="a row that is one evaluation, not a grid method (a results.json, e.g. the expert's "
+                             "reference/v1/expert/results.json), shown in the first table; repeatable")
     args = parser.parse_args(argv)
     try:
         spec = load_spec(args.spec)
@@ -70,6 +77,7 @@ def main(argv=None) -> int:
             raise GridError(f"--num-cpus must be >= 1, got {args.num_cpus}")
         if not 1 <= args.reps <= MAX_REPS:  # checked now, not after the trials have run
             raise GridError(f"--reps must be in [1, {MAX_REPS}] (bootstrap replications), got {args.reps}")
+        fixed_rows = load_fixed_rows(spec, args.fixed_row)  # checked now, not after the trials have run
         lock = lock_grid_dir(out)  # for the trials and the summary: a second grid on --out is refused
     except GridError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -78,7 +86,7 @@ def main(argv=None) -> int:
         failed = []
         if not args.summary_only:
             failed = run_grid(spec, out, RECIPES_DIR, address=args.address, num_cpus=args.num_cpus).failed
-        summary = summarize(spec, out, reps=args.reps)
+        summary = summarize(spec, out, reps=args.reps, fixed_rows=fixed_rows)
         figure = plot_grid(spec, out)
     except GridError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -2,6 +2,8 @@
 
 >>> paper_results(PAPER_TABLE_I["DSMOP-Drive"])["levels"]["high"]["success_rate"]
 0.9625
+>>> paper_row("Table II", "DSMOP-Drive") is PAPER_TABLE_II["Full"], paper_row("Table I", "Expert")
+(True, None)
 """
 from __future__ import annotations
 
@@ -25,3 +27,24 @@ PAPER_TABLE_II = {
 def paper_results(values: dict) -> dict:
     keys = ("success_rate", "avg_cost", "avg_step_reward")
     return {"levels": {level: dict(zip(keys, v)) for level, v in values.items()}}
+
+
+#: a grid row's name -> the paper's row it reproduces, per paper table (both DSMOP-Drive rows of
+#: Table I reproduce the paper's method; Table II calls it "Full")
+PAPER_ROW_NAMES = {
+    "Table I": {"DSMOP-Drive (paper)": "DSMOP-Drive"},
+    "Table II": {"DSMOP-Drive": "Full", "DSMOP-Drive (paper)": "Full"},
+}
+PAPER_TABLES = {"Table I": PAPER_TABLE_I, "Table II": PAPER_TABLE_II}
+
+
+def paper_row(table: str, row: str) -> dict | None:
+    """The paper's values for a grid ``row`` of the table titled ``table`` (None if the paper has no
+    such row): that paper table's if the title is ``Table I`` or ``Table II``, else Table I's row,
+    then Table II's."""
+    titles = [table] if table in PAPER_TABLES else list(PAPER_TABLES)
+    for title in titles:
+        name = PAPER_ROW_NAMES[title].get(row, row)
+        if name in PAPER_TABLES[title]:
+            return PAPER_TABLES[title][name]
+    return None
