@@ -114,8 +114,9 @@ def format_grid_table(title: str, names: Sequence[str], summary: Mapping[str, An
     lines = [format_table_i(columns, metrics=TABLE_METRICS[:3], references=references).rstrip("\n")]
     lines += [f"| | {key} | " + " | ".join(cells) + " |" for key, cells in extra.items()]
     legend = "CPUs: " + ", ".join(f"[{i}] {cpu}" for cpu, i in numbers.items()) if numbers else "CPUs: none yet"
-    if len(numbers) > 1:
-        legend += f". This table mixes {len(numbers)} CPU types."
+    recorded = [cpu for cpu in numbers if cpu != NO_CPU]
+    if len(recorded) > 1:
+        legend += f". This table mixes {len(recorded)} CPU types."
     return "\n".join(lines) + "\n\n" + legend + "\n"
 
 

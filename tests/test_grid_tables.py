@@ -216,7 +216,7 @@ def test_tables_comparisons_pending_and_cpus(shipped):
     assert "| | Seeds | 3/3 | 3/3 | 3/3 | 3/3 | 1 evaluation |" in t1
     # the CPU of each row; SAC-Lag's seeds ran on two CPU types, and the expert recorded none
     assert "| | CPU | [1] | mixed: [1] 100, 102; [2] 101 | [1] | [1] | [3] |" in t1
-    assert f"CPUs: [1] {CPU_A}, [2] {CPU_B}, [3] not recorded. This table mixes 3 CPU types." in t1
+    assert f"CPUs: [1] {CPU_A}, [2] {CPU_B}, [3] not recorded. This table mixes 2 CPU types." in t1
     assert "| | Code | aaaaaaa | bbbbbbb | aaaaaaa | aaaaaaa | – |" in t1
     # Table II: DSMOP-Drive is the paper's Full; a row with one of two seeds; a row with none pending
     assert "| Density | Metric | DSMOP-Drive | w/o DC-JEPA | NPG |" in t2 and "Expert" not in t2
