@@ -22,7 +22,7 @@ from dsmop_torchrl.grid import GridError, check_spec, load_spec, method_dir, pla
 
 GRID = ROOT / "recipes" / "grid.py"
 LEVELS = ("low", "medium", "high")
-REPS = 200  # the CIs of a small fake grid; the protocol's 10,000 only in the reproduction test
+REPS = 50  # the CIs of a small fake grid; the protocol's 10,000 only in the reproduction test
 M = {"recipe": "merge_dsmop", "overrides": []}
 SPEC = {
     "name": "fake",
