@@ -15,12 +15,15 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from dsmop_torchrl.envs import DENSITY_LEVELS
-from dsmop_torchrl.eval.compare import PRIMARY_LEVEL, format_numbers, format_outcome
+from dsmop_torchrl.eval.compare import PRIMARY_LEVEL, deviation_verdicts, format_numbers, format_outcome
 from dsmop_torchrl.eval.paper import paper_results, paper_row
 from dsmop_torchrl.eval.tables import TABLE_METRICS, _level_title, format_table_i, format_value
 
 #: a results.json without a ``machine`` record (evaluated before it was recorded)
 NO_CPU = "not recorded"
+#: the table whose rows are the default, the paper's configuration, then the default with one of its
+#: deviations off each (docs/protocol.md, "Adopted deviations")
+DEVIATIONS_TABLE = "Deviations"
 
 
 def format_intervals(methods: Mapping[str, Mapping[str, Any]]) -> str:
@@ -138,6 +141,34 @@ def format_comparisons(comparisons: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(rows) + "\n"
 
 
+def deviations_markdown(rows: Sequence[str], comparisons: Sequence[Mapping[str, Any]]) -> list[str]:
+    """docs/protocol.md's verdict on each deviation (:func:`~dsmop_torchrl.eval.compare.deviation_verdicts`):
+    ``rows`` are the default, the paper's row, then one row per deviation turned off; the verdict
+    needs the comparisons of the default against each of them (none: no section), and waits while
+    one of those is pending."""
+    if len(rows) < 3:
+        return []
+    default, paper, off = rows[0], rows[1], list(rows[2:])
+    by_pair = {(c["a"], c["b"]): c for c in comparisons}
+    pairs = [(default, r) for r in (paper, *off)]
+    if any(p not in by_pair for p in pairs):
+        return []
+    lines = [f"## {DEVIATIONS_TABLE}: kept or reverted", "",
+             f"By docs/protocol.md's rule: if {default} against {paper} is a better, each deviation stays unless "
+             f"turning it off is better (b better); otherwise a deviation stays only if {default} against the row "
+             "with it off is a better.", ""]
+    waiting = [b for a, b in pairs if by_pair[a, b]["status"] == "pending"]
+    if waiting:
+        return lines + [f"Pending: the comparisons with {', '.join(waiting)} wait for seeds.", ""]
+    joint = by_pair[default, paper]["outcome"]
+    verdicts = deviation_verdicts(joint, {r: by_pair[default, r]["outcome"] for r in off})
+    lines += [f"{default} against {paper}: **{format_outcome(by_pair[default, paper])}**.", "",
+              "| the default with the deviation off | outcome of the default against it | deviation |",
+              "|---|---|---|"]
+    lines += [f"| {r} | {format_outcome(by_pair[default, r])} | **{verdicts[r]}** |" for r in off]
+    return lines + [""]
+
+
 def tables_markdown(spec: Mapping[str, Any], summary: Mapping[str, Any]) -> list[str]:
     """The lines of ``table.md`` for a spec with ``tables``."""
     fixed = list(summary["fixed_rows"])
@@ -161,4 +192,6 @@ def tables_markdown(spec: Mapping[str, Any], summary: Mapping[str, Any]) -> list
                   "trade-off: the same but the cost CI wholly above 0; b better / trade-off the other way "
                   "round; else not separated. A comparison waits for every seed of both rows.", "",
                   format_comparisons(summary["comparisons"])]
+    if DEVIATIONS_TABLE in spec["tables"]:
+        lines += deviations_markdown(spec["tables"][DEVIATIONS_TABLE], summary["comparisons"])
     return lines

@@ -14,11 +14,13 @@ from dsmop_torchrl.eval.compare import (
     binomial_two_sided_p,
     compare_rows,
     decide,
+    deviation_verdicts,
     mcnemar_exact,
     paired_cost_bootstrap,
     probability_of_improvement,
 )
 from dsmop_torchrl.grid import GridError, check_spec, load_spec, method_dir, plan
+from dsmop_torchrl.grid_tables import deviations_markdown
 
 GRID = ROOT / "recipes" / "grid.py"
 LEVELS = ("low", "medium", "high")
@@ -30,10 +32,12 @@ SPEC = {
                 "w/o DC-JEPA": {**M, "seeds": [100, 101]}, "NPG": {**M, "seeds": [100]}},
     "seeds": [100, 101, 102],
     "tables": {"Table I": ["PPO", "SAC-Lag", "DSMOP-Drive (paper)", "DSMOP-Drive"],
-               "Table II": ["DSMOP-Drive", "w/o DC-JEPA", "NPG"]},
+               "Table II": ["DSMOP-Drive", "w/o DC-JEPA", "NPG"],
+               "Deviations": ["DSMOP-Drive", "DSMOP-Drive (paper)", "PPO", "SAC-Lag"]},
     "comparisons": [{"a": "DSMOP-Drive", "b": "PPO"}, {"a": "PPO", "b": "DSMOP-Drive"},
                     {"a": "DSMOP-Drive", "b": "DSMOP-Drive (paper)"}, {"a": "SAC-Lag", "b": "PPO"},
-                    {"a": "DSMOP-Drive", "b": "w/o DC-JEPA"}, {"a": "DSMOP-Drive", "b": "NPG"}],
+                    {"a": "DSMOP-Drive", "b": "w/o DC-JEPA"}, {"a": "DSMOP-Drive", "b": "NPG"},
+                    {"a": "DSMOP-Drive", "b": "SAC-Lag"}],
 }
 CPU_A, CPU_B = "AMD EPYC 7B13", "Intel(R) Xeon(R) CPU @ 2.20GHz"
 
@@ -173,6 +177,21 @@ def test_decision_rule(poi_ci, a_only, b_only, p, cost_ci, outcome):
     assert decide(poi_ci, a_only, b_only, p, cost_ci) == outcome
 
 
+def test_deviation_verdicts_follow_the_protocol():
+    assert deviation_verdicts("a better", {"x": "a better", "y": "not separated", "z": "b better",
+                                           "t": "trade-off"}) == {"x": "kept", "y": "kept", "z": "reverted", "t": "kept"}
+    for joint in ("not separated", "b better", "trade-off"):
+        assert deviation_verdicts(joint, {"x": "a better", "y": "not separated", "t": "trade-off"}) == {
+            "x": "kept", "y": "reverted", "t": "reverted"}
+    with pytest.raises(ValueError, match="unknown comparison outcome 'better'"):
+        deviation_verdicts("better", {})
+    decided = [{"a": "D", "b": r, "status": "decided", "outcome": "a better", "ahead": "a"} for r in ("P", "X")]
+    assert "| X | a better | **kept** |" in "\n".join(deviations_markdown(["D", "P", "X"], decided))
+    waiting = [decided[0], {"a": "D", "b": "X", "status": "pending"}]
+    assert "Pending: the comparisons with X wait for seeds." in deviations_markdown(["D", "P", "X"], waiting)
+    assert deviations_markdown(["D", "P", "X"], decided[:1]) == []  # the spec does not compare D with X
+
+
 def test_compare_rows_on_constructed_rows():
     win = {s: fake_results(winner(s), [0.2] * 40) for s in (100, 101, 102)}
     lose = {s: fake_results(loser(s), [0.2] * 40) for s in (100, 101, 102)}
@@ -206,8 +225,9 @@ def test_tables_comparisons_pending_and_cpus(shipped):
     table = (out / "table.md").read_text()
     summary = json.loads((out / "summary.json").read_text())
     sections = table.split("\n## ")
-    assert [s.splitlines()[0] for s in sections[1:]] == ["Table I", "Table II", "Comparisons"]
-    t1, t2, comparisons = sections[1:]
+    assert [s.splitlines()[0] for s in sections[1:]] == ["Table I", "Table II", "Deviations", "Comparisons",
+                                                         "Deviations: kept or reverted"]
+    t1, t2, _, comparisons, verdicts = sections[1:]
     # Table I: the spec's method order, then the expert; the paper's values in brackets
     assert "| Density | Metric | PPO | SAC-Lag | DSMOP-Drive (paper) | DSMOP-Drive | Expert |" in t1
     high = next(line for line in t1.splitlines() if line.startswith("| High"))
@@ -235,7 +255,11 @@ def test_tables_comparisons_pending_and_cpus(shipped):
     assert "pending (seeds finished: DSMOP-Drive 3/3, w/o DC-JEPA 1/2)" in rows["| DSMOP-Drive", "w/o DC-JEPA"]
     assert "pending (seeds finished: DSMOP-Drive 3/3, NPG 0/1)" in rows["| DSMOP-Drive", "NPG"]
     assert [c.get("outcome", c["status"]) for c in summary["comparisons"]] == [
-        "a better", "b better", "not separated", "trade-off", "pending", "pending"]
+        "a better", "b better", "not separated", "trade-off", "pending", "pending", "not separated"]
+    # the deviations' verdict: jointly not separated from the paper row, so only the row the default
+    # beats (PPO standing in for "a deviation off") keeps its deviation
+    assert "DSMOP-Drive against DSMOP-Drive (paper): **not separated**." in verdicts
+    assert "| PPO | a better | **kept** |" in verdicts and "| SAC-Lag | not separated | **reverted** |" in verdicts
     assert summary["comparisons"][0]["mcnemar"]["p"] == pytest.approx(
         2 * sum(math.comb(58, k) for k in range(3)) / 2 ** 58, rel=1e-9)
     assert summary["methods"]["SAC-Lag"]["cpus"] == {CPU_A: [100, 102], CPU_B: [101]}

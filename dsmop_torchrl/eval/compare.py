@@ -113,6 +113,26 @@ def decide(poi_ci: Sequence[float], a_only: int, b_only: int, p: float, cost_ci:
     return "not separated", None
 
 
+def deviation_verdicts(joint: str, own: Mapping[str, str]) -> dict[str, str]:
+    """docs/protocol.md's "Adopted deviations": ``kept`` or ``reverted`` for each deviation, from the
+    outcome of the joint comparison (the default against the paper's configuration) and of each
+    deviation's own (``own``: deviation -> outcome of the default against the default with it off).
+    Jointly ``a better``: a deviation stays unless turning it off is better (``b better``); else a
+    deviation stays only if its own comparison is ``a better``.
+
+    >>> deviation_verdicts("a better", {"x": "not separated", "y": "b better"})
+    {'x': 'kept', 'y': 'reverted'}
+    >>> deviation_verdicts("not separated", {"x": "not separated", "y": "a better"})
+    {'x': 'reverted', 'y': 'kept'}
+    """
+    for outcome in (joint, *own.values()):
+        if outcome not in OUTCOMES:
+            raise ValueError(f"unknown comparison outcome {outcome!r}; valid: {list(OUTCOMES)}")
+    if joint == "a better":
+        return {d: "reverted" if o == "b better" else "kept" for d, o in own.items()}
+    return {d: "kept" if o == "a better" else "reverted" for d, o in own.items()}
+
+
 def paired_episodes(runs_a: Mapping[int, Mapping[str, Any]], runs_b: Mapping[int, Mapping[str, Any]],
                     level: str = PRIMARY_LEVEL, names: tuple[str, str] = ("a", "b")) -> dict:
     """The episode pairs of the seeds both rows have (sorted), from each results.json's
@@ -186,6 +206,7 @@ __all__ = [
     "binomial_two_sided_p",
     "compare_rows",
     "decide",
+    "deviation_verdicts",
     "format_numbers",
     "format_outcome",
     "mcnemar_exact",
