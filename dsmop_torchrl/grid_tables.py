@@ -123,11 +123,6 @@ def format_grid_table(title: str, names: Sequence[str], summary: Mapping[str, An
     return "\n".join(lines) + "\n\n" + legend + "\n"
 
 
-def comparison_waiting(done: Sequence[int], planned: Sequence[int]) -> bool:
-    """Whether a row still has seeds to finish (a comparison waits for every seed of both rows)."""
-    return len(done) < len(planned)
-
-
 def format_comparisons(comparisons: Sequence[Mapping[str, Any]]) -> str:
     """The spec's comparisons, each its outcome and numbers, or what it waits for."""
     rows = ["| a | b | outcome | P(a > b) [95% CI] | McNemar: discordant pairs, exact p | "
