@@ -195,8 +195,17 @@ def format_numbers(comparison: Mapping[str, Any]) -> str:
     """The numbers the outcome rests on, one markdown cell each: PoI [CI] | McNemar | cost diff [CI]."""
     poi, mc, cost = comparison["poi"], comparison["mcnemar"], comparison["cost_diff"]
     return (f"{poi['poi']:.2f} [{poi['ci'][0]:.2f}, {poi['ci'][1]:.2f}] ({poi['n_a']} vs {poi['n_b']} seeds) | "
-            f"{mc['a_only']} a only / {mc['b_only']} b only of {mc['n_pairs']}, p = {mc['p']:.2g} | "
+            f"{mc['a_only']} a only / {mc['b_only']} b only of {mc['n_pairs']}, {_format_p(mc['p'])} | "
             f"{cost['diff']:+.3f} [{cost['ci'][0]:+.3f}, {cost['ci'][1]:+.3f}]")
+
+
+def _format_p(p: float) -> str:
+    """``p = 0.0021``; an exact p below the smallest float (thousands of discordant pairs one way) as a bound.
+
+    >>> _format_p(0.00213), _format_p(1.0), _format_p(0.0)
+    ('p = 0.0021', 'p = 1', 'p < 1e-300')
+    """
+    return f"p = {p:.2g}" if p > 0 else "p < 1e-300"
 
 
 __all__ = [
