@@ -31,13 +31,13 @@ from dsmop_torchrl.objectives.crpo import CRPOUpdater
 from dsmop_torchrl.objectives.lagrangian import LagrangeMultiplier
 from dsmop_torchrl.objectives.multihead_sac import make_multihead_qvalue_network
 from dsmop_torchrl.train import ConfigError
-from dsmop_torchrl.train.baselines import PPOAgent, SACAgent, TrustRegionAgent, ValueCritics, make_qvalue_module
+from dsmop_torchrl.train.baselines import (NCRSACAgent, PPOAgent, SACAgent, TrustRegionAgent, ValueCritics,
+                                           make_qvalue_module)
 from dsmop_torchrl.train.baselines.common import absorbing_success_utility
 from dsmop_torchrl.train.spec.compose import recipe_reference
 from dsmop_torchrl.train.spec.resolve import resolve_crash_penalty
 from dsmop_torchrl.train.spec.rules import check_run_config
 from dsmop_torchrl.train.spec.schema import BaselineRun
-from dsmop_torchrl.train.baselines.ncr_sac import NCRSACAgent
 from dsmop_torchrl.objectives.shaping import HeadRewards
 from dsmop_torchrl.train.dsmop import ALGOS as DSMOP_ALGOS, episode_horizon
 from dsmop_torchrl.train.loop import TrainingRun, check_command_line, env_factory, prepare

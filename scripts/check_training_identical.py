@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -47,6 +48,13 @@ def records(path: Path) -> list[dict]:
     return [{k: v for k, v in row.items() if not k.startswith("time/")} for row in rows]
 
 
+def same(a, b) -> bool:
+    """Equal, or both NaN (a metric logged as NaN on purpose, e.g. lambda* on a rectification epoch)."""
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return type(a) is type(b) and a == b
+
+
 def first_difference(base: list[dict], head: list[dict]) -> str | None:
     if len(base) != len(head):
         return f"{len(base)} rows vs {len(head)}"
@@ -54,7 +62,7 @@ def first_difference(base: list[dict], head: list[dict]) -> str | None:
         if b.keys() != h.keys():
             return f"row {i}: keys only in base {sorted(b.keys() - h.keys())}, only in head {sorted(h.keys() - b.keys())}"
         for key in b:
-            if b[key] != h[key]:
+            if not same(b[key], h[key]):
                 return f"row {i}: {key} = {b[key]!r} (base) vs {h[key]!r} (head)"
     return None
 

@@ -81,7 +81,11 @@ class MultiHeadDiscreteSACLoss(LossModule):
             one stacked ensemble ``qvalue_network`` (``[J, *, n, H]``, one batched forward for the
             twins) with its lagged copy ``target_qvalue_network``, which follows :meth:`soft_update`.
         target_entropy: :math:`\bar{\mathcal{H}}` in nats. alpha_init: the initial temperature (> 0).
-        gamma: the discount. observation_key: the networks' input.
+        gamma: the discount. The Q networks' input is the ``observation`` key (:meth:`set_keys`).
+
+    :meth:`parameters` are the trainable ones (the twins, ``log_alpha`` and the actor's): the lagged
+    copies are left out, as TorchRL's losses leave out their target parameters, so that
+    ``torch.optim.Adam(loss.parameters())`` or ``autograd.grad(..., loss.parameters())`` work.
 
     Example:
         >>> import torch
@@ -136,6 +140,12 @@ class MultiHeadDiscreteSACLoss(LossModule):
         self.target_qvalue_network = copy.deepcopy(self.qvalue_network).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
         self.target_entropy, self.gamma = float(target_entropy), float(gamma)
+
+    def named_parameters(self, prefix: str = "", recurse: bool = True):
+        # the lagged copies follow soft_update, never a gradient (state_dict keeps them)
+        for name, param in super().named_parameters(prefix=prefix, recurse=recurse):
+            if not name[len(prefix):].lstrip(".").startswith("target_qvalue_network."):
+                yield name, param
 
     def set_keys(self, **kwargs) -> None:
         """Renames tensordict keys (see ``_AcceptedKeys``); ``None`` restores a default."""

@@ -65,7 +65,9 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         cg_iters, cg_tol, cg_damping: CG per solve on ``M``; ``F`` is damped, ``F + cg_damping I``
             (needed when ``psi2 = 0``).
         line_search_steps, line_search_decay, accept_ratio: backtracking parameters.
-        objective_heads, cost_heads: columns of the ``[*, H]`` advantage (heads eff, flow, comf, cost).
+        objective_heads, cost_heads: columns of the ``[*, H]`` advantage; the defaults are the merge
+            ramp's (eff, flow, comf; cost). For K objectives and k costs pass ``tuple(range(K))`` and
+            ``tuple(range(K, K + k))`` (:meth:`check_heads` checks them against H).
         normalize_advantage: standardise each advantage head over the batch (mean 0, std 1).
         closed_form, cg_space: how the Fisher's products and solves run
             (:class:`~dsmop_torchrl.objectives.trpo.FisherOperator`); the same iterates.
@@ -154,6 +156,18 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
         self.psi1 = float(psi1)
         self.psi2 = float(psi2)
         self.num_rectified = 0
+
+    def check_heads(self, num_heads: int) -> None:
+        """Refuses (``ValueError`` naming the argument) an ``objective_heads`` or ``cost_heads`` index that
+        is no column of a ``[*, num_heads]`` advantage: a caller that knows the value heads (e.g.
+        :class:`~dsmop_torchrl.train.dsmop.DSMOPAgent`) fails at construction, not at the first update."""
+        for name, heads in (("objective_heads", self.objective_heads), ("cost_heads", self.cost_heads)):
+            bad = [h for h in heads if h >= num_heads]
+            if bad:
+                raise ValueError(
+                    f"NCRPGUpdater({name}={heads}): indices {bad} are no columns of the {num_heads}-head advantage; "
+                    f"e.g. objective_heads={tuple(range(num_heads - 1))}, cost_heads=({num_heads - 1},) for "
+                    f"{num_heads - 1} objectives and 1 cost")
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "num_rectified": self.num_rectified}

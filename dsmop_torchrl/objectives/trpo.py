@@ -395,7 +395,8 @@ class TrustRegionUpdaterBase:
         width = advantage.shape[1]
         bad = [h for h in heads if not -width <= h < width]
         if bad:
-            raise ValueError(f"advantage at key {key!r} has {width} heads; head indices {bad} are out of range")
+            raise ValueError(f"advantage at key {key!r} has {width} heads; head indices {bad} are out of range "
+                             "(the updater's objective_heads / cost_heads / advantage_head name its columns)")
         return advantage[:, list(heads)]
 
     def _prepare(self, batch: TensorDictBase, heads: Sequence[int] | None) -> _BatchContext:

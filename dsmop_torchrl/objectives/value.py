@@ -83,7 +83,8 @@ def _network_heads(value_network: TensorDictModuleBase) -> int | None:
 class MultiHeadValueLoss(LossModule):
     r"""Regression of a multi-head value network on per-head GAE targets (paper Eq. 1-2).
 
-    The per-head reward is ``cat([("next","objectives"), ("next","cost")], -1) * reward_scale`` (H = 3 + k).
+    The per-head reward is ``cat([("next","objectives"), ("next","cost")], -1) * reward_scale`` (H = K + k:
+    K objectives, k costs; on the merge ramp K = 3, k = 1).
     :meth:`compute_advantage` runs TorchRL's :class:`~torchrl.objectives.value.GAE` on it with the
     *lagged target* parameters φ_targ and writes ``"advantage"`` Â and ``"value_target"``
     :math:`\hat R^i_t = \hat A^i_t + V_i(s_t; \phi_{targ})` ``[*, H]``. :meth:`forward` then returns
@@ -152,7 +153,8 @@ class MultiHeadValueLoss(LossModule):
             advantage: per-head advantage written by :meth:`compute_advantage`. Defaults to ``"advantage"``.
             value_target: per-head regression target R̂, written by :meth:`compute_advantage` and read
                 by :meth:`forward`. Defaults to ``"value_target"``.
-            objectives: raw (r_eff, r_flow, r_comf) ``[*, 3]``, read under ``"next"``. Defaults to ``"objectives"``.
+            objectives: the K objectives ``[*, K]`` (the merge ramp's raw r_eff, r_flow, r_comf), read under
+                ``"next"``. Defaults to ``"objectives"``.
             cost: safety costs ``[*, k]``, read under ``"next"``. Defaults to ``"cost"``.
             done: end of trajectory (termination or truncation) ``[*, 1]``, read under ``"next"``.
                 Defaults to ``"done"``.
@@ -288,7 +290,8 @@ class MultiHeadValueLoss(LossModule):
         if objectives.ndim == 0 or objectives.shape[:-1] != cost.shape[:-1]:
             raise ValueError(
                 f"{objectives_key!r} {tuple(objectives.shape)} and {cost_key!r} "
-                f"{tuple(cost.shape)} must be [*, 3] and [*, k] with the same leading dims"
+                f"{tuple(cost.shape)} must be [*, K] and [*, k] with the same leading dims "
+                f"(K + k = {self.num_heads} heads: {self.head_names})"
             )
         reward = torch.cat([objectives, cost], dim=-1)
         if reward.shape[-1] != self.num_heads:

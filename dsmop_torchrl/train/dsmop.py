@@ -54,21 +54,25 @@ class DSMOPAgent:
 
     Args:
         actor: the ``ProbabilisticActor`` the updater steps (the batch holds its actions and log-probs).
-        value_loss: :class:`~dsmop_torchrl.objectives.MultiHeadValueLoss` over 4 heads (3 objectives,
-            the cost) with its GAE estimator made (``make_value_estimator``); its target parameters are
-            the lagged critic.
+        value_loss: :class:`~dsmop_torchrl.objectives.MultiHeadValueLoss` over ``H = K + k`` heads (K >= 1
+            objectives, then the k >= 1 costs, ``k = check.num_constraints``; on the merge ramp eff, flow,
+            comf, cost) with its GAE estimator made (``make_value_estimator``); its target parameters
+            are the lagged critic. Its ``head_names`` name the logged metrics (``policy/lambda_<name>``).
         jepa_loss: :class:`~dsmop_torchrl.objectives.JEPALoss` sharing the value network's encoder;
             ``jepa_coeff = 0`` leaves it out (the ablation w/o DC-JEPA).
         updater: :class:`~dsmop_torchrl.objectives.NCRPGUpdater` (DSR-MOPO: NCR-PG or rectification),
             or :class:`~dsmop_torchrl.objectives.NaturalGradientUpdater` (the ablation w/o DSR-MOPO;
-            its advantage key is set to :data:`SCALARIZED_ADVANTAGE`).
-        check: the :class:`~dsmop_torchrl.hooks.ConstraintCheck` that picks the branch.
+            its advantage key is set to :data:`SCALARIZED_ADVANTAGE`). An NCR-PG updater's
+            ``objective_heads`` / ``cost_heads`` are checked against the H heads here, and it needs one
+            cost head per constraint of ``check``.
+        check: the :class:`~dsmop_torchrl.hooks.ConstraintCheck` that picks the branch (k constraints).
         head_rewards: :class:`~dsmop_torchrl.objectives.shaping.HeadRewards` (default ``raw``); the value
             loss is set to read its key.
         lr, k_v, minibatch, max_grad_norm: stage A's Adam, passes, minibatch size and gradient clipping.
         target_keep: the lagged critic's ``phi_targ <- target_keep phi_targ + (1 - target_keep) phi``, per pass.
         jepa_tau: Eq. 16's EMA of the target encoder, per minibatch step.
-        xi, scalarized_cost_weight: the ablation w/o DSR-MOPO's scalarization ``sum_i xi_i A_i - w A_cost``.
+        xi, scalarized_cost_weight: the ablation w/o DSR-MOPO's scalarization ``sum_i xi_i A_i - w sum_j A_cost_j``
+            over the first K and the last k heads; ``xi`` defaults to K ones.
         reuse_batches: how many batches the policy step learns from: this epoch's and up to
             ``reuse_batches - 1`` earlier ones (:meth:`policy_batch`; a deviation when > 1). 1 (default):
             the paper, this epoch's batch only. Stage A and the constraint check use this epoch's batch only.
@@ -90,13 +94,29 @@ class DSMOPAgent:
                  updater: NCRPGUpdater | NaturalGradientUpdater, check: ConstraintCheck, *,
                  head_rewards: HeadRewards | None = None, lr: float = 1e-3, k_v: int = 10, minibatch: int = 256,
                  max_grad_norm: float = 1.0, target_keep: float = 0.8, jepa_tau: float = 0.99,
-                 xi: Sequence[float] = (1.0, 1.0, 1.0), scalarized_cost_weight: float = 1.0,
+                 xi: Sequence[float] | None = None, scalarized_cost_weight: float = 1.0,
                  reuse_batches: int = 1) -> None:
         if isinstance(reuse_batches, bool) or not isinstance(reuse_batches, int) or reuse_batches < 1:
             raise ValueError(f"reuse_batches must be an integer >= 1, got {reuse_batches!r}")
-
-        if value_loss.num_heads != 4:
-            raise ValueError(f"DSMOPAgent needs 4 value heads (3 objectives, the cost), got {value_loss.num_heads}")
+        num_heads, num_costs = value_loss.num_heads, check.num_constraints
+        self.num_objectives = num_heads - num_costs
+        if self.num_objectives < 1:
+            raise ValueError(f"DSMOPAgent needs K >= 1 objective heads before the check's {num_costs} cost head(s); "
+                             f"the value loss has {num_heads} heads {value_loss.head_names}")
+        if isinstance(updater, NCRPGUpdater):
+            updater.check_heads(num_heads)
+            if len(updater.cost_heads) != num_costs:
+                raise ValueError(f"NCRPGUpdater(cost_heads={updater.cost_heads}) names {len(updater.cost_heads)} cost "
+                                 f"heads, the check has {num_costs} constraints: one cost head per constraint")
+            objective_heads = updater.objective_heads
+        else:
+            objective_heads = tuple(range(self.num_objectives))
+        #: the objective heads' names, in the updater's order (policy/lambda_<name>)
+        self.objective_names = tuple(value_loss.head_names[h] for h in objective_heads)
+        xi = (1.0,) * self.num_objectives if xi is None else xi
+        if len(xi) != self.num_objectives:
+            raise ValueError(f"xi needs {self.num_objectives} weights (one per objective head "
+                             f"{value_loss.head_names[:self.num_objectives]}), got {list(xi)}")
         self.actor, self.value_loss, self.jepa_loss, self.updater, self.check = actor, value_loss, jepa_loss, updater, check
         self.head_rewards = HeadRewards() if head_rewards is None else head_rewards
         if value_loss.tensor_keys.objectives != self.head_rewards.key:
@@ -249,14 +269,15 @@ class DSMOPAgent:
         if not self.ncrpg:
             adv = standardize(batch[self.value_loss.tensor_keys.advantage], correction=1, eps=1e-8)
             xi = torch.tensor(self.xi, dtype=adv.dtype)
-            batch[SCALARIZED_ADVANTAGE] = (adv[..., :3] * xi).sum(-1) - self.scalarized_cost_weight * adv[..., 3]
+            objectives, costs = adv[..., :self.num_objectives], adv[..., self.num_objectives:]
+            batch[SCALARIZED_ADVANTAGE] = (objectives * xi).sum(-1) - self.scalarized_cost_weight * costs.sum(-1)
             metrics["policy/entropy"] = policy_entropy(self.actor, batch)
             diag = self.updater.update(batch)
             metrics.update(diagnostics_metrics(diag, "policy/"))
         else:
             diag = self.updater.update(batch, rectify=report.most_violated if rectify == "check" else rectify)
             metrics.update(diagnostics_metrics(diag, "policy/"))  # policy/entropy: the updater's, before the step
-            metrics.update(ncrpg_metrics(diag, self.check.history))
+            metrics.update(ncrpg_metrics(diag, self.check.history, names=self.objective_names))
         return metrics
 
     @property

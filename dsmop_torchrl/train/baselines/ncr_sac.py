@@ -44,10 +44,15 @@ class NCRSACAgent:
     Args:
         actor: the ``ProbabilisticActor`` (categorical over the meta-actions).
         qvalue_networks: the twin multi-head Q networks (``observation -> [*, n, H]``).
-        cost_qvalue: the cost Q network (``make_qvalue_module(..., cost=True)``), one constraint.
-        check: the ConstraintCheck (one constraint).
+        cost_qvalue: the cost Q network (``make_qvalue_module(..., cost=True)``) of the one constraint, or
+            a sequence of k >= 1 of them, network j learning column j of ``("next", "cost")``.
+        check: the ConstraintCheck, one constraint per cost Q network; a rectification epoch descends
+            the most violated one.
         head_rewards: a :class:`~dsmop_torchrl.objectives.shaping.HeadRewards`; the heads learn its key.
-        xi: the objectives' weights ``[H]`` in NCR-PG's minimax (Eq. 6). psi2: the consensus pull (> 0).
+        xi: the objectives' weights ``[K]`` in NCR-PG's minimax (Eq. 6), one per head of the Q networks
+            (K >= 1; the merge ramp's 3 by default). psi2: the consensus pull (> 0).
+        head_names: K names of the objective heads for the logged ``policy/lambda_<name>``; ``None``
+            (default, the recipes' metric names) logs ``policy/lambda_<i>``.
         gamma, lr, batch_size, buffer_size, utd_ratio, tau, target_entropy_weight (target entropy =
         weight * log n), alpha_init, max_grad_norm (the actor's direction and the critics' gradient
         are clipped apart), warmup_frames: as :class:`~dsmop_torchrl.train.baselines.SACAgent`.
@@ -58,46 +63,55 @@ class NCRSACAgent:
                  gamma: float = 0.99, lr: float = 1e-3, batch_size: int = 256, buffer_size: int = 100_000,
                  utd_ratio: float = 0.25, tau: float = 0.005, alpha_init: float = 0.2,
                  target_entropy_weight: float = 0.5, max_grad_norm: float | None = 10.0,
-                 warmup_frames: int = 0) -> None:
+                 warmup_frames: int = 0, head_names: Sequence[str] | None = None) -> None:
         from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-        if check.num_constraints != 1:
-            raise ValueError(f"NCR-SAC has one cost critic; the check has {check.num_constraints} constraints")
+        cost_qvalues = [cost_qvalue] if isinstance(cost_qvalue, nn.Module) else list(cost_qvalue)
+        if check.num_constraints != len(cost_qvalues):
+            raise ValueError(f"NCR-SAC has one cost critic per constraint: got {len(cost_qvalues)} cost Q networks "
+                             f"(cost_qvalue), the check has {check.num_constraints} constraints")
         if not (psi2 > 0 and math.isfinite(psi2)):
             raise ValueError(f"psi2 must be a finite number > 0 (psi1 = 0 here), got {psi2!r}")
         self.actor, self.check, self.head_rewards = actor, check, head_rewards
         self.xi = torch.as_tensor(xi, dtype=torch.float32)
         if self.xi.ndim != 1 or not bool((self.xi > 0).all()):
             raise ValueError(f"xi must be positive weights, one per objective head, got {list(xi)!r}")
+        names = tuple(range(len(self.xi))) if head_names is None else tuple(head_names)
+        if len(names) != len(self.xi) or len(set(names)) != len(names):
+            raise ValueError(f"head_names must be {len(self.xi)} distinct names (one per weight of xi), got {head_names!r}")
+        self._lambda_keys = [f"policy/lambda_{name}" for name in names]
         self.loss = MultiHeadDiscreteSACLoss(actor, qvalue_networks, target_entropy=target_entropy_weight * math.log(num_actions),
                                              alpha_init=alpha_init, gamma=gamma)
         self.loss.set_keys(reward=head_rewards.key)
-        self.cost_loss = CostQValueLoss(actor, cost_qvalue, discrete=True, gamma=gamma)
+        self.cost_losses = [CostQValueLoss(actor, q, discrete=True, gamma=gamma, cost_index=j)
+                            for j, q in enumerate(cost_qvalues)]
+        self.cost_loss = self.cost_losses[0]
         self.actor_params = [p for p in actor.parameters() if p.requires_grad]
         self.critic_params = [*self.loss.qvalue_network.parameters(), self.loss.log_alpha,
-                              *self.cost_loss.cost_qvalue_network_params.values(True, True)]
+                              *(p for c in self.cost_losses for p in c.cost_qvalue_network_params.values(True, True))]
         self.optimizer = torch.optim.Adam([*self.actor_params, *self.critic_params], lr=lr, fused=True)
         # the target networks' soft update, both in one in-place lerp
-        (q_targets, q_sources), (c_targets, c_sources) = self.loss.target_pairs(), self.cost_loss.target_pairs()
-        self._targets, self._sources = [*q_targets, *c_targets], [*q_sources, *c_sources]
+        pairs = [self.loss.target_pairs(), *(c.target_pairs() for c in self.cost_losses)]
+        self._targets = [t for targets, _ in pairs for t in targets]
+        self._sources = [p for _, sources in pairs for p in sources]
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size)
         self.batch_size, self.utd_ratio, self.tau, self.psi2 = int(batch_size), float(utd_ratio), float(tau), float(psi2)
         self.max_grad_norm, self.warmup_frames = max_grad_norm, int(warmup_frames)
         self._keys = (*BUFFER_KEYS, ("next", head_rewards.key))
         self._eye = torch.eye(len(self.xi))
 
-    def _step_losses(self, sample: TensorDictBase) -> tuple[TensorDict, TensorDict, tuple[Tensor, Tensor]]:
-        """``(critic entries, cost critic entries, the actor's (probs, log_probs) at the states)``: the
-        actor evaluated once at the states (differentiable) and once at the next states, shared."""
+    def _step_losses(self, sample: TensorDictBase) -> tuple[TensorDict, list[TensorDict], tuple[Tensor, Tensor]]:
+        """``(critic entries, each cost critic's entries, the actor's (probs, log_probs) at the states)``:
+        the actor evaluated once at the states (differentiable) and once at the next states, shared."""
         policy = self.loss.policy(sample)
         with torch.no_grad():
             next_policy = self.loss.policy(sample.get("next"))
-        return (self.loss.losses(sample, policy, next_policy), self.cost_loss.losses(sample, policy[0], next_policy[0]),
-                policy)
+        return (self.loss.losses(sample, policy, next_policy),
+                [c.losses(sample, policy[0], next_policy[0]) for c in self.cost_losses], policy)
 
-    def _direction(self, out: TensorDict, cost_out: TensorDict, policy, rectify: bool):
-        if rectify:
-            objective = self.loss.entropy_objective(None, policy) - cost_out["penalty"]
+    def _direction(self, out: TensorDict, cost_outs: list[TensorDict], policy, rectify: int | None):
+        if rectify is not None:
+            objective = self.loss.entropy_objective(None, policy) - cost_outs[rectify]["penalty"]
             grads = torch.autograd.grad(objective, self.actor_params, allow_unused=True)
             return torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1)
                               for g, p in zip(grads, self.actor_params)]), None
@@ -114,11 +128,14 @@ class NCRSACAgent:
         # 10x larger direction after a rectification epoch would take 10x larger steps
         return d * (self.psi2 / (1.0 + self.psi2)), lam
 
-    def actor_direction(self, sample: TensorDictBase, rectify: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def actor_direction(self, sample: TensorDictBase, rectify: bool | int | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(d, lambda*)``: the ascent direction of the actor's flat parameters on ``sample``
-        (``lambda*`` is ``None`` for a rectification)."""
-        out, cost_out, policy = self._step_losses(sample)
-        return self._direction(out, cost_out, policy, rectify)
+        (``lambda*`` is ``None`` for a rectification). ``rectify``: ``False``/``None`` NCR-PG, ``True`` the
+        rectification of constraint 0, an int ``j`` that of constraint ``j``."""
+        if isinstance(rectify, bool):
+            rectify = 0 if rectify else None
+        out, cost_outs, policy = self._step_losses(sample)
+        return self._direction(out, cost_outs, policy, rectify)
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         self.head_rewards(batch)
@@ -128,15 +145,18 @@ class NCRSACAgent:
         self.buffer.extend(batch.reshape(-1).select(*self._keys))
         report = self.check(batch)
         metrics = report.to_dict()
-        rectify = report.any_violated
+        rectify = report.most_violated  # None: every constraint holds
         steps = replay_gradient_steps(len(self.buffer), batch.numel(), batch_size=self.batch_size,
                                       warmup_frames=self.warmup_frames, utd_ratio=self.utd_ratio)
         sums = None
         for _ in range(steps):
-            out, cost_out, policy = self._step_losses(sample_minibatch(self.buffer, self.batch_size))
-            direction, lam = self._direction(out, cost_out, policy, rectify)
+            out, cost_outs, policy = self._step_losses(sample_minibatch(self.buffer, self.batch_size))
+            direction, lam = self._direction(out, cost_outs, policy, rectify)
             self.optimizer.zero_grad(set_to_none=True)
-            (out["loss_qvalue"] + out["loss_alpha"] + cost_out["loss_cost_qvalue"]).backward()
+            loss = out["loss_qvalue"] + out["loss_alpha"]
+            for cost_out in cost_outs:
+                loss = loss + cost_out["loss_cost_qvalue"]
+            loss.backward()
             offset = 0
             for p in self.actor_params:  # the step descends -d, i.e. ascends the direction
                 p.grad = -direction[offset: offset + p.numel()].view_as(p).to(p.dtype)
@@ -147,28 +167,37 @@ class NCRSACAgent:
             self.optimizer.step()
             with torch.no_grad():
                 torch._foreach_lerp_(self._targets, self._sources, self.tau)
-            values = {"critic/loss_qvalue": out["loss_qvalue"], "critic/loss_cost_qvalue": cost_out["loss_cost_qvalue"],
-                      "critic/cost_qvalue": cost_out["cost_qvalue"], "policy/alpha": out["alpha"],
-                      "policy/entropy": out["entropy"], "policy/direction_norm": direction.norm()}
+            values = {"critic/loss_qvalue": out["loss_qvalue"]}
+            for j, cost_out in enumerate(cost_outs):  # one constraint (the recipes'): no suffix
+                suffix = "" if len(cost_outs) == 1 else f"_{j}"
+                values[f"critic/loss_cost_qvalue{suffix}"] = cost_out["loss_cost_qvalue"]
+                values[f"critic/cost_qvalue{suffix}"] = cost_out["cost_qvalue"]
+            values.update({"policy/alpha": out["alpha"], "policy/entropy": out["entropy"],
+                           "policy/direction_norm": direction.norm()})
             if lam is not None:
-                values.update({f"policy/lambda_{i}": v for i, v in enumerate(lam)})
+                values.update(dict(zip(self._lambda_keys, lam)))
             with torch.no_grad():
                 step_values = torch.stack([v.detach().to(torch.float64) for v in values.values()])
             sums = step_values if sums is None else sums + step_values
         if steps:
             metrics.update({k: float(v) / steps for k, v in zip(values, sums)})
-        metrics.update({"policy/branch": float(rectify), "sac/gradient_steps": float(steps),
+        metrics.update({"policy/branch": float(rectify is not None), "sac/gradient_steps": float(steps),
                         "sac/buffer_frames": float(len(self.buffer))})
         return metrics
 
     def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "cost_loss": self.cost_loss.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "buffer": self.buffer.state_dict(),
-                "check": self.check.state_dict()}
+        costs = ({"cost_loss": self.cost_loss.state_dict()} if len(self.cost_losses) == 1  # the recipes' checkpoints
+                 else {"cost_losses": [c.state_dict() for c in self.cost_losses]})
+        return {"loss": self.loss.state_dict(), **costs, "optimizer": self.optimizer.state_dict(),
+                "buffer": self.buffer.state_dict(), "check": self.check.state_dict()}
 
     def load_state_dict(self, state: Mapping) -> None:
         self.loss.load_state_dict(state["loss"])
-        self.cost_loss.load_state_dict(state["cost_loss"])
+        costs = [state["cost_loss"]] if "cost_loss" in state else state["cost_losses"]
+        if len(costs) != len(self.cost_losses):
+            raise ValueError(f"the state has {len(costs)} cost critics, this agent {len(self.cost_losses)}")
+        for cost_loss, cost_state in zip(self.cost_losses, costs):
+            cost_loss.load_state_dict(cost_state)
         self.optimizer.load_state_dict(state["optimizer"])
         self.buffer.load_state_dict(state["buffer"])
         self.check.load_state_dict(state["check"])
