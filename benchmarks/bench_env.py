@@ -133,7 +133,7 @@ def bench_split_and_torchrl(steps: int) -> None:
     raw_split = {key: value / steps for key, value in timers.items()}
 
     # The TorchRL env (GymEnv + transforms), same stepping: random discrete actions.
-    env = make_merge_env("high", config=fast, seed=1)
+    env = make_merge_env("high", config=fast, seed=1, env_id="dsmop/MergeRamp-v0")  # the raw env's scenario
 
     def policy(td: TensorDict) -> TensorDict:
         td.set("action", env.full_action_spec["action"].rand())

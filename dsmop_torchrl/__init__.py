@@ -1,6 +1,7 @@
 """dsmop-torchrl: DSMOP-Drive (safe multi-objective RL for autonomous driving) as TorchRL components.
 
-Importing the package registers the gymnasium environment ``dsmop/MergeRamp-v0``.
+Importing the package registers the gymnasium environments ``dsmop/MergeRamp-v1`` (the recipes' and
+``make_merge_env``'s default) and ``dsmop/MergeRamp-v0``.
 """
 from dsmop_torchrl.envs import DENSITY_LEVELS, register_envs
 

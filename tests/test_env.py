@@ -6,13 +6,13 @@ from highway_env.envs.common.observation import KinematicObservation
 from highway_env.vehicle.behavior import IDMVehicle
 
 import dsmop_torchrl  # noqa: F401
-from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID, MergeRampEnv
+from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V0, MergeRampEnv
 
 LEFT, IDLE, RIGHT, FASTER, SLOWER = range(5)
 
 
 def make(**config):
-    return gym.make(ENV_ID, config=config).unwrapped
+    return gym.make(ENV_ID_V0, config=config).unwrapped
 
 
 def merge_policy(env):
@@ -254,7 +254,7 @@ def test_same_seed_same_episode():
 )
 def test_bad_config_names_the_field(config, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
-        env = gym.make(ENV_ID, config=config)
+        env = gym.make(ENV_ID_V0, config=config)
         env.reset(seed=0)
 
 

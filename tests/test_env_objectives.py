@@ -54,6 +54,19 @@ def test_vector_reward_and_info_cost_with_scale_and_shift():
     assert td["next", "reward"].shape == (4, 2)  # the env's vector reward, untouched
 
 
+def test_a_collector_runs_the_env_and_the_reset_carries_no_info_cost():
+    """The info reader reads reset's info too; "cost" named like the output stays out of the root."""
+    from torchrl.collectors import Collector
+
+    env = make_env(EnvObjectives([("reward", 0), ("reward", 1)], ["cost"]))
+    assert "cost" not in env.reset().keys()
+    collector = Collector(env, lambda td: td.set("action", torch.tensor(1)), frames_per_batch=6, total_frames=12)
+    batches = list(collector)
+    collector.shutdown()
+    assert [b["next", "cost"].shape for b in batches] == [(6, 1), (6, 1)]
+    torch.testing.assert_close(batches[1]["next", "cost"], torch.ones(6, 1))
+
+
 def test_info_objectives_with_a_utility_and_episode_sums():
     t = EnvObjectives(["hazard", ("reward", 0)], ["cost"], utility_weights=[1.0, 0.1])
     env = make_env(t).append_transform(RewardSum(in_keys=["reward", "objectives", "cost"]))

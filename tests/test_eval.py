@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import dsmop_torchrl  # noqa: F401
-from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID
+from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V0
 from dsmop_torchrl.checkpoint import ACTOR_FORMAT, payload_sha256, save_checkpoint
 from dsmop_torchrl.eval import (
     EVAL_SEED_BASE,
@@ -103,7 +103,7 @@ def test_metrics_match_a_manual_rollout_per_episode_mean():
     pooled over all steps; the seeds are the documented ones."""
     cfg = {"time_limit": 6.0}  # with traffic; some episodes time out, so lengths differ
     r = evaluate(ConstantPolicy(IDLE), cfg, levels=("high",), episodes=3, return_episodes=True)
-    env = gym.make(ENV_ID, config={**cfg, "density_range": DENSITY_LEVELS["high"]})
+    env = gym.make(ENV_ID_V0, config={**cfg, "density_range": DENSITY_LEVELS["high"]})
     eps = [_manual_episode(env, EVAL_SEED_BASE + 200_000 + i, IDLE) for i in range(3)]
     m = r["levels"]["high"]
     assert m["avg_step_reward"] == pytest.approx(np.mean([np.mean(e[0]) for e in eps]), rel=1e-12)

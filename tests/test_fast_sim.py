@@ -20,7 +20,7 @@ from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.objects import Landmark, Obstacle
 
 import dsmop_torchrl  # noqa: F401  (registers the env id)
-from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID
+from dsmop_torchrl.envs import DENSITY_LEVELS, ENV_ID_V0
 from dsmop_torchrl.envs.fast_road import FastRoad
 from dsmop_torchrl.envs.fast_sim.collisions import _surely_apart
 from dsmop_torchrl.envs.fast_sim.frame import _Frame
@@ -29,6 +29,9 @@ from dsmop_torchrl.envs.sim import numerics
 from dsmop_torchrl.envs.sim.lanes import LaneTable
 
 ATOL = 1e-9
+
+#: the scenario these tests run on (tests/test_scenario_v1.py reruns some of them on v1)
+ENV_ID = ENV_ID_V0
 
 
 # --------------------------------------------------------------------------------- helpers

@@ -33,8 +33,8 @@ def make_merge_env(
         reward: ``MultiObjectiveReward`` keyword arguments (w_steer, lambda_c, xi, crash_penalty, ...).
         seed: seeds the env when given.
         render_mode: ``"rgb_array"`` to render frames offscreen.
-        env_id: ``"dsmop/MergeRamp-v0"`` (the default, unchanged since the first results) or
-            ``"dsmop/MergeRamp-v1"`` (the calibrated scenario the recipes train on).
+        env_id: ``"dsmop/MergeRamp-v1"`` (the default: the calibrated scenario the recipes train on) or
+            ``"dsmop/MergeRamp-v0"`` (the first scenario, unchanged since the first results).
         num_envs: None for the ``GymEnv`` path (batch ``[]``, rendering supported); a positive int
             for the native batched env (``render_mode`` must then be None).
         simulator: how the native batched env simulates its episodes (``MergeRampBatchEnv``): ``"auto"``

@@ -15,9 +15,10 @@ ENV_IDS = {
     ENV_ID_V0: "dsmop_torchrl.envs.merge_ramp:MergeRampEnv",
     ENV_ID_V1: "dsmop_torchrl.envs.merge_ramp:MergeRampV1Env",
 }
-#: the library functions' default id (v0, so that code and checkpoints written before v1 keep their
-#: meaning); the recipes default to ENV_ID_V1 (recipes/config/*.yaml, env.id)
-ENV_ID = ENV_ID_V0
+#: the default id of make_merge_env and MergeRampBatchEnv: v1, the scenario every recipe trains on
+#: (recipes/config/env/merge_ramp.yaml, env.id). A checkpoint's or config's id is read from it
+#: (env_id_of_config: none written means v0), and the evaluation protocol takes it from the checkpoint
+ENV_ID = ENV_ID_V1
 
 #: main-road traffic density ranges ``(lo, hi)``: each episode draws ``rho ~ U(lo, hi)``
 DENSITY_LEVELS: dict[str, tuple[float, float]] = {

@@ -153,7 +153,10 @@ class EnvObjectives(Transform):
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return tensordict_reset
+        # an info reader also reads the reset's info: a source named like an output (info "cost") is
+        # no observation (transform_observation_spec), so it leaves the reset's output too
+        present = [key for key in self.out_keys if key in tensordict_reset.keys()]
+        return tensordict_reset.exclude(*present) if present else tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         # a source named like an output (Safety-Gymnasium's info "cost") is replaced by the output,
