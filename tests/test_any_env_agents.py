@@ -91,6 +91,9 @@ def test_head_indices_are_checked_at_construction_naming_the_argument():
         DSMOPAgent(actor, value_loss, jepa, NCRPGUpdater(actor), check)
     with pytest.raises(ValueError, match=r"cost_heads=\(1, 2\)\) names 2 cost heads, the check has 1"):
         DSMOPAgent(actor, value_loss, jepa, NCRPGUpdater(actor, objective_heads=(0,), cost_heads=(1, 2)), check)
+    with pytest.raises(ValueError, match="head_rewards='absorbing' normalizes the merge ramp's 3 objectives"):
+        DSMOPAgent(actor, value_loss, jepa, NCRPGUpdater(actor, objective_heads=(0, 1), cost_heads=(2,)), check,
+                   head_rewards=HeadRewards("absorbing"))
     with pytest.raises(ValueError, match="K >= 1 objective heads"):
         DSMOPAgent(actor, value_loss, jepa, NCRPGUpdater(actor, objective_heads=(0,), cost_heads=(1,)),
                    ConstraintCheck(cost_limits=[1.0, 1.0, 1.0]))
@@ -140,7 +143,7 @@ def test_ncr_sac_with_two_costs_keeps_one_cost_critic_per_constraint():
         for x, y in zip(a.parameters(), b.parameters()):
             assert torch.equal(x, y)
     with pytest.raises(ValueError, match=r"2 cost Q networks \(cost_qvalue\), the check has 1"):
-        NCRSACAgent(agent.actor, [make_multihead_qvalue_network((OBS,), ACTIONS, 2, (8,))], agent.cost_losses and
+        NCRSACAgent(agent.actor, [make_multihead_qvalue_network((OBS,), ACTIONS, 2, (8,))],
                     [make_qvalue_module(OBS, OneHot(ACTIONS), (8,), cost=True) for _ in range(2)], ACTIONS,
                     ConstraintCheck(cost_limits=1.0), HeadRewards("raw"), xi=(1.0, 1.0))
 

@@ -119,6 +119,9 @@ class DSMOPAgent:
                              f"{value_loss.head_names[:self.num_objectives]}), got {list(xi)}")
         self.actor, self.value_loss, self.jepa_loss, self.updater, self.check = actor, value_loss, jepa_loss, updater, check
         self.head_rewards = HeadRewards() if head_rewards is None else head_rewards
+        if self.head_rewards.mode != "raw" and self.num_objectives != 3:
+            raise ValueError(f"head_rewards={self.head_rewards.mode!r} normalizes the merge ramp's 3 objectives "
+                             f"(eff, flow, comf); with {self.num_objectives} objectives use HeadRewards('raw')")
         if value_loss.tensor_keys.objectives != self.head_rewards.key:
             value_loss.set_keys(objectives=self.head_rewards.key)
         self.ncrpg = isinstance(updater, NCRPGUpdater)
