@@ -136,7 +136,7 @@ class MergeRewardWrapper(gymnasium.Wrapper):
         from dsmop_torchrl.train.baselines.common import absorbing_success_utility
 
         _, _, reward = self.transform.step_rewards(lambda key: torch.as_tensor(info[key]).reshape(1))
-        if self.success_end == "absorbing":
+        if self.success_end == "absorbing" and terminated:  # it leaves every other step as it is
             batch = TensorDict({"next": {"reward": reward.reshape(1, 1),
                                          "terminated": torch.tensor([[bool(terminated)]]),
                                          "is_success": torch.tensor([[bool(info[SUCCESS_KEY])]]),
@@ -277,6 +277,51 @@ def level_summary(results_path: Path) -> dict:
             for level, m in data["levels"].items()}
 
 
+def discordant(a: Sequence[bool], b: Sequence[bool]) -> tuple[int, int, float]:
+    """McNemar's exact test on paired episode outcomes (episode i of ``a`` with episode i of ``b``: the
+    same evaluation seed): ``(a only, b only, two-sided p)``."""
+    if len(a) != len(b):
+        raise ValueError(f"paired outcomes need the same episodes, got {len(a)} and {len(b)}")
+    only_a = sum(1 for x, y in zip(a, b) if x and not y)
+    only_b = sum(1 for x, y in zip(a, b) if y and not x)
+    n = only_a + only_b
+    if n == 0:
+        return 0, 0, 1.0
+    from math import comb
+
+    tail = sum(comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2**n
+    return only_a, only_b, min(1.0, 2 * tail)
+
+
+def summary_table(pair_dir: str | os.PathLike) -> str:
+    """A markdown table of a pair's two results.json (per level: success, crash, time-out, cost, step
+    utility, each +- its standard error), McNemar's test on the paired successes, and the wall times."""
+    pair_dir = Path(pair_dir)
+    runs = {impl: json.loads((pair_dir / impl / "results.json").read_text()) for impl in ("sb3", "ours")
+            if (pair_dir / impl / "results.json").is_file()}
+    names = {"sb3": "SB3 PPO", "ours": "our PPO"}
+    lines = ["| level | run | success | crash | time-out | cost | step utility |", "|---|---|---:|---:|---:|---:|---:|"]
+    levels = next(iter(runs.values()))["levels"] if runs else {}
+    for level in levels:
+        for impl, r in runs.items():
+            m, se = r["levels"][level], r["levels"][level]["se"]
+            cells = [f"{100 * m[k]:.2f}% ± {100 * se[k]:.2f}" for k in ("success_rate", "crash_rate", "timeout_rate")]
+            cells += [f"{m[k]:.3f} ± {se[k]:.3f}" for k in ("avg_cost", "avg_step_reward")]
+            lines.append(f"| {level} | {names[impl]} | " + " | ".join(cells) + " |")
+    if len(runs) == 2:
+        lines.append("")
+        lines.append("| level | successes only SB3's / only ours | McNemar p (two-sided) |")
+        lines.append("|---|---:|---:|")
+        for level in levels:
+            a, b, p = discordant(runs["sb3"]["per_episode"][level]["success"], runs["ours"]["per_episode"][level]["success"])
+            lines.append(f"| {level} | {a} / {b} | {p:.3g} |")
+    lines.append("")
+    for impl, r in runs.items():
+        lines.append(f"- {names[impl]}: train {r.get('train_wall_s')} s, evaluation {r.get('eval_wall_s')} s wall, "
+                     f"{r['frames']} frames, CPU {r['machine']['cpu']} ({r['machine']['cores']} cores)")
+    return "\n".join(lines) + "\n"
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--impl", choices=IMPLS, default="both", help="sb3, ours, or both one after the other")
@@ -292,11 +337,15 @@ def parse_args(argv=None):
     p.add_argument("--override", action="append", default=[], help="a Hydra override of our recipe only")
     p.add_argument("--sb3-kwargs", default="{}", help="JSON keyword arguments of SB3's PPO(...) only")
     p.add_argument("--tag", default="", help="a suffix of the pair's folder (e.g. for a targeted experiment)")
+    p.add_argument("--summary", metavar="PAIR_DIR", help="print the markdown table of a finished pair and exit")
     return p.parse_args(argv)
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if args.summary:
+        print(summary_table(args.summary), end="")
+        return {}
     sb3_kwargs = json.loads(args.sb3_kwargs)
     if not isinstance(sb3_kwargs, dict):
         raise SystemExit(f"error: --sb3-kwargs must be a JSON object, got {args.sb3_kwargs!r}")

@@ -163,6 +163,15 @@ def test_training_env_is_the_recipes_mdp_step_for_step(peer, config, action, out
         assert rewards[-1] < 0.0  # the penalty is there
 
 
+def test_mcnemar_exact_by_hand(peer):
+    # 3 discordant pairs, all one way: p = 2 * (1/2)^3; 1 each way: p = 1; none: p = 1
+    assert peer.discordant([True, True, True, False, True], [False, False, False, False, True]) == (3, 0, 0.25)
+    assert peer.discordant([True, False], [False, True]) == (1, 1, 1.0)
+    assert peer.discordant([False], [False]) == (0, 0, 1.0)
+    with pytest.raises(ValueError, match="same episodes"):
+        peer.discordant([True], [True, False])
+
+
 def test_frames_must_be_whole_epochs(peer, tmp_path):
     with pytest.raises(ValueError, match="multiple of --frames-per-epoch"):
         peer.recipe_config("ppo", 3000, 0, "terminal", tmp_path, 2, 1)
@@ -187,3 +196,5 @@ def test_tiny_pair_trains_and_evaluates_both(peer, tmp_path):
     sb3 = json.loads((folder / "sb3" / "results.json").read_text())
     assert sb3["impl"] == "stable-baselines3" and sb3["sb3_hyperparameters"]["n_steps"] == 128
     assert sb3["policy"].startswith("SB3Policy(")
+    table = peer.summary_table(folder)
+    assert table.count("| SB3 PPO |") == 3 and table.count("| our PPO |") == 3 and "McNemar" in table
