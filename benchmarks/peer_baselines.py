@@ -279,18 +279,57 @@ def level_summary(results_path: Path) -> dict:
 
 def discordant(a: Sequence[bool], b: Sequence[bool]) -> tuple[int, int, float]:
     """McNemar's exact test on paired episode outcomes (episode i of ``a`` with episode i of ``b``: the
-    same evaluation seed): ``(a only, b only, two-sided p)``."""
+    same evaluation seed): ``(a only, b only, two-sided p)``, by :func:`dsmop_torchrl.eval.compare.mcnemar_exact`."""
+    from dsmop_torchrl.eval.compare import mcnemar_exact
+
     if len(a) != len(b):
         raise ValueError(f"paired outcomes need the same episodes, got {len(a)} and {len(b)}")
-    only_a = sum(1 for x, y in zip(a, b) if x and not y)
-    only_b = sum(1 for x, y in zip(a, b) if y and not x)
-    n = only_a + only_b
-    if n == 0:
-        return 0, 0, 1.0
-    from math import comb
+    m = mcnemar_exact(list(a), list(b))
+    return m["a_only"], m["b_only"], m["p"]
 
-    tail = sum(comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2**n
-    return only_a, only_b, min(1.0, 2 * tail)
+
+def seeds_summary(parent: str | os.PathLike, reps: int = 10_000) -> dict:
+    """The matched pairs of a folder ``<parent>/seed<s>/{sb3,ours}/results.json`` over their seeds, by
+    docs/protocol.md's rule (issue 44's check, a = ours, b = SB3): per level each side's mean success
+    and cost with rliable's 95% stratified-bootstrap CI over the seeds
+    (:func:`dsmop_torchrl.eval.seeds.seed_intervals`), and the high-density comparison
+    (:func:`dsmop_torchrl.eval.compare.compare_rows`). Only seeds with both results count."""
+    from dsmop_torchrl.eval.compare import compare_rows
+    from dsmop_torchrl.eval.seeds import seed_intervals
+
+    runs: dict[str, dict[int, dict]] = {"sb3": {}, "ours": {}}
+    for seed_dir in sorted(Path(parent).glob("seed*")):
+        files = {impl: seed_dir / impl / "results.json" for impl in runs}
+        if all(f.is_file() for f in files.values()):
+            for impl, f in files.items():
+                runs[impl][int(seed_dir.name[4:])] = json.loads(f.read_text())
+    if not runs["ours"]:
+        raise ValueError(f"{parent}: no seed<s>/ folder holds both sb3/results.json and ours/results.json")
+    intervals = {impl: seed_intervals(list(r.values()), metrics=("success_rate", "avg_cost"), reps=reps)
+                 for impl, r in runs.items()}
+    comparison = compare_rows(runs["ours"], runs["sb3"], reps=reps, names=("ours", "SB3"))
+    return {"seeds": sorted(runs["ours"]), "intervals": intervals, "comparison": comparison,
+            "cpus": sorted({r["machine"]["cpu"] for rs in runs.values() for r in rs.values()})}
+
+
+def seeds_table(summary: dict) -> str:
+    """:func:`seeds_summary` as markdown: mean [95% CI] per level and side, then the comparison."""
+    from dsmop_torchrl.eval.compare import format_numbers, format_outcome
+
+    names = {"sb3": "SB3 PPO", "ours": "our PPO"}
+    lines = [f"Seeds {', '.join(map(str, summary['seeds']))}; CPU {', '.join(summary['cpus'])}.", "",
+             "| level | run | success [95% CI] | cost [95% CI] |", "|---|---|---:|---:|"]
+    for level in summary["intervals"]["ours"]:
+        for impl in ("sb3", "ours"):
+            m = summary["intervals"][impl][level]
+            sr, cost = m["success_rate"], m["avg_cost"]
+            lines.append(f"| {level} | {names[impl]} | {100 * sr['mean']:.2f}% [{100 * sr['mean_ci'][0]:.2f}, "
+                         f"{100 * sr['mean_ci'][1]:.2f}] | {cost['mean']:.3f} [{cost['mean_ci'][0]:.3f}, "
+                         f"{cost['mean_ci'][1]:.3f}] |")
+    c = summary["comparison"]
+    lines += ["", "| a = ours, b = SB3 ({} density) | PoI [CI] | McNemar | cost diff [CI] |".format(c["level"]),
+              "|---|---|---|---|", f"| {format_outcome(c)} | {format_numbers(c)} |"]
+    return "\n".join(lines) + "\n"
 
 
 def summary_table(pair_dir: str | os.PathLike) -> str:
@@ -338,6 +377,8 @@ def parse_args(argv=None):
     p.add_argument("--sb3-kwargs", default="{}", help="JSON keyword arguments of SB3's PPO(...) only")
     p.add_argument("--tag", default="", help="a suffix of the pair's folder (e.g. for a targeted experiment)")
     p.add_argument("--summary", metavar="PAIR_DIR", help="print the markdown table of a finished pair and exit")
+    p.add_argument("--summary-seeds", metavar="PARENT",
+                   help="print the pairs of PARENT/seed<s>/ over their seeds (CIs, the protocol's comparison) and exit")
     return p.parse_args(argv)
 
 
@@ -345,6 +386,9 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     if args.summary:
         print(summary_table(args.summary), end="")
+        return {}
+    if args.summary_seeds:
+        print(seeds_table(seeds_summary(args.summary_seeds)), end="")
         return {}
     sb3_kwargs = json.loads(args.sb3_kwargs)
     if not isinstance(sb3_kwargs, dict):

@@ -198,3 +198,38 @@ def test_tiny_pair_trains_and_evaluates_both(peer, tmp_path):
     assert sb3["policy"].startswith("SB3Policy(")
     table = peer.summary_table(folder)
     assert table.count("| SB3 PPO |") == 3 and table.count("| our PPO |") == 3 and "McNemar" in table
+
+
+# ------------------------------------------------------------------------------ pairs over seeds
+def _fake_results(success: str, cost: float) -> dict:
+    levels = {lv: {"n_episodes": len(success), "success_rate": success.count("1") / len(success), "avg_cost": cost}
+              for lv in ("low", "medium", "high")}
+    per_episode = {lv: {"first_seed": 1000 * i, "success": success, "cost": [cost] * len(success)}
+                   for i, lv in enumerate(levels)}
+    return {"protocol": {"deterministic": True}, "levels": levels, "per_episode": per_episode,
+            "machine": {"cpu": "AMD EPYC", "cores": 2}}
+
+
+def test_seeds_summary_decides_by_the_protocols_rule(peer, tmp_path):
+    # ours succeeds in its first 36-38 of 40 episodes at cost 0.1, SB3 in the even ones at cost 0.5:
+    # every resample of the seeds puts ours ahead (PoI 1); ours alone succeeds in the odd episodes
+    # before its first failure (18, 18, 19), SB3 alone in the even ones after it (2, 1, 1)
+    for i, seed in enumerate((100, 101, 102)):
+        for impl, results in (("ours", _fake_results("1" * (36 + i) + "0" * (4 - i), 0.1)),
+                              ("sb3", _fake_results("10" * 20, 0.5))):
+            (tmp_path / f"seed{seed}" / impl).mkdir(parents=True)
+            (tmp_path / f"seed{seed}" / impl / "results.json").write_text(json.dumps(results))
+    (tmp_path / "seed103" / "ours").mkdir(parents=True)  # a pair whose SB3 side has not finished: left out
+    (tmp_path / "seed103" / "ours" / "results.json").write_text(json.dumps(_fake_results("1" * 40, 0.0)))
+    summary = peer.seeds_summary(tmp_path, reps=200)
+    assert summary["seeds"] == [100, 101, 102] and summary["cpus"] == ["AMD EPYC"]
+    c = summary["comparison"]
+    assert c["outcome"] == "a better" and c["poi"]["poi"] == 1.0
+    assert (c["mcnemar"]["a_only"], c["mcnemar"]["b_only"]) == (18 + 18 + 19, 2 + 1 + 1)
+    assert c["cost_diff"]["diff"] == pytest.approx(-0.4)
+    high = summary["intervals"]["ours"]["high"]["success_rate"]
+    assert high["mean"] == pytest.approx(37 / 40) and high["mean_ci"][0] <= 37 / 40 <= high["mean_ci"][1]
+    table = peer.seeds_table(summary)
+    assert "| high | our PPO | 92.50%" in table and "| a better |" in table
+    with pytest.raises(ValueError, match="no seed<s>/ folder holds both"):
+        peer.seeds_summary(tmp_path / "seed103")
