@@ -202,7 +202,7 @@ class MergeRampEnv(MergeEnv):
                 "neighbour_range": 50.0,  # [m] longitudinal window defining "neighbours"
                 "invalid_steering": 0.25,  # normalized steering towards a barrier that is prohibited
                 "offroad_terminal": True,
-                "fast_simulation": True,  # FastRoad: identical trajectories, ~7-9x faster (docs/performance.md)
+                "fast_simulation": True,  # FastRoad: identical trajectories, ~7-8x stock (docs/performance.md, "The simulator")
                 # Eq. 11-14 parameters used for the env's own scalar reward (the TorchRL transform
                 # has its own copy of these settings).
                 "w_steer": 0.5,
