@@ -61,13 +61,15 @@ class NCRPGUpdater(TrustRegionUpdaterBase):
             step is rescaled to ``max_kl`` afterwards only ratios matter: ``psi2 / psi1`` against the
             Fisher spectrum (the preconditioner) and ``psi2`` against the gradients (the pull to
             ``v0``, the xi-weighted mean objective gradient). The paper gives no values.
+        objective_heads, cost_heads: columns of the ``[*, H]`` advantage; the defaults are the merge
+            ramp's (eff, flow, comf; cost). For K objectives and k costs pass ``tuple(range(K))`` and
+            ``tuple(range(K, K + k))`` (:meth:`check_heads` checks them against H).
+
+    Keyword Args:
         max_kl: ``eps0`` of Eq. 3, the bound of both branches.
         cg_iters, cg_tol, cg_damping: CG per solve on ``M``; ``F`` is damped, ``F + cg_damping I``
             (needed when ``psi2 = 0``).
         line_search_steps, line_search_decay, accept_ratio: backtracking parameters.
-        objective_heads, cost_heads: columns of the ``[*, H]`` advantage; the defaults are the merge
-            ramp's (eff, flow, comf; cost). For K objectives and k costs pass ``tuple(range(K))`` and
-            ``tuple(range(K, K + k))`` (:meth:`check_heads` checks them against H).
         normalize_advantage: standardise each advantage head over the batch (mean 0, std 1).
         closed_form, cg_space: how the Fisher's products and solves run
             (:class:`~dsmop_torchrl.objectives.trpo.FisherOperator`); the same iterates.

@@ -674,7 +674,10 @@ class NaturalGradientUpdater(TrustRegionUpdaterBase):
             with ``return_log_prob=True`` when collecting).
         advantage_head: column of a ``[*, H]`` advantage; ``None`` for a scalar advantage ``[*]``/``[*, 1]``.
         maximize: ascend (reward) or descend (cost) the surrogate.
-        max_kl: ``eps0``. cg_iters, cg_tol, cg_damping: CG on ``F + damping I``.
+
+    Keyword Args:
+        max_kl: ``eps0``.
+        cg_iters, cg_tol, cg_damping: CG on ``F + damping I``.
         line_search_steps, line_search_decay, accept_ratio: see
             :func:`~dsmop_torchrl.objectives.functional.backtracking_line_search`.
         normalize_advantage: standardise the advantage over the batch (mean 0, std 1).

@@ -50,12 +50,15 @@ class NCRSACAgent:
             the most violated one.
         head_rewards: a :class:`~dsmop_torchrl.objectives.shaping.HeadRewards`; the heads learn its key.
         xi: the objectives' weights ``[K]`` in NCR-PG's minimax (Eq. 6), one per head of the Q networks
-            (K >= 1; the merge ramp's 3 by default). psi2: the consensus pull (> 0).
+            (K >= 1; the merge ramp's 3 by default).
+        psi2: the consensus pull (> 0).
         head_names: K names of the objective heads for the logged ``policy/lambda_<name>``; ``None``
             (default, the recipes' metric names) logs ``policy/lambda_<i>``.
-        gamma, lr, batch_size, buffer_size, utd_ratio, tau, target_entropy_weight (target entropy =
-        weight * log n), alpha_init, max_grad_norm (the actor's direction and the critics' gradient
-        are clipped apart), warmup_frames: as :class:`~dsmop_torchrl.train.baselines.SACAgent`.
+        gamma, lr, batch_size, buffer_size, utd_ratio, tau, alpha_init, warmup_frames: as
+            :class:`~dsmop_torchrl.train.baselines.SACAgent`.
+        target_entropy_weight: target entropy = weight * log n; as :class:`~dsmop_torchrl.train.baselines.SACAgent`.
+        max_grad_norm: as :class:`~dsmop_torchrl.train.baselines.SACAgent`; the actor's direction and the
+            critics' gradient are clipped apart.
     """
 
     def __init__(self, actor, qvalue_networks: Sequence[nn.Module], cost_qvalue, num_actions: int,

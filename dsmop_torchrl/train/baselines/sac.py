@@ -112,9 +112,9 @@ class SACAgent:
         action_spec: the env's action spec.
         check: the ConstraintCheck (J_cost of each collected batch; logged for plain SAC too).
         lagrange, cost_qvalues: the multiplier and one cost Q network per constraint (SAC-Lag), or ``None``.
-        gamma, lr, batch_size, buffer_size, utd_ratio, tau, num_qvalue_nets, alpha_init,
-        target_entropy_weight (discrete: target entropy = weight * log n), max_grad_norm,
-        warmup_frames (no gradient step before the buffer holds this many frames, and at least a batch).
+        gamma, lr, batch_size, buffer_size, utd_ratio, tau, num_qvalue_nets, alpha_init, max_grad_norm: SAC's.
+        target_entropy_weight: discrete: target entropy = weight * log n.
+        warmup_frames: no gradient step before the buffer holds this many frames, and at least a batch.
     """
 
     def __init__(self, actor, qvalue, action_spec: TensorSpec, check: ConstraintCheck, *,
