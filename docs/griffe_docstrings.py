@@ -3,7 +3,8 @@
 Two conventions of the docstrings that griffe's Google-style parser does not know:
 
 * one ``Args:`` entry for several parameters, ``lr, betas: ...``: the entry is split into one entry
-  per name with the same description, so that each name is checked against the signature (a
+  per name (with the same description, or, when that takes more than a line, one that points to
+  the first name), so that each name is checked against the signature (a
   renamed parameter still fails ``mkdocs build --strict``) and gets its own row and type;
 * ``Example:`` (singular) before a doctest, and doctests outside any such section (a module's): read
   as an ``Examples:`` section, and fenced as Python console code, so that ``x["a"][0]`` is code, not a
@@ -65,9 +66,11 @@ def split_joined_entries(text: str) -> str:
                 break  # a blank line followed by a dedent ends the entry
             block.append(lines[i])
             i += 1
-        for name in names:
-            out.append(f"{indent}{name}:{block[0]}")
-            out.extend(block[1:])
+        out.append(f"{indent}{names[0]}:{block[0]}")
+        out.extend(block[1:])
+        # a one-line description is repeated; a longer one is said once, under the first name
+        again = block[0] if len(block) == 1 else f" As `{names[0]}`."
+        out.extend(f"{indent}{name}:{again}" for name in names[1:])
     return "\n".join(out)
 
 

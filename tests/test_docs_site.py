@@ -74,9 +74,9 @@ def test_the_site_renders_the_tutorial_and_the_readme_recipes(site):
 
 def test_joined_argument_entries_split_into_one_per_name():
     ext = _load("griffe_docstrings")
-    doc = "Summary.\n\nArgs:\n    a, b: the pair,\n        two lines.\n    c: one.\n\nNot args, b: kept.\n"
-    assert ext.split_joined_entries(doc) == ("Summary.\n\nArgs:\n    a: the pair,\n        two lines.\n"
-                                             "    b: the pair,\n        two lines.\n    c: one.\n\nNot args, b: kept.\n")
+    doc = "Summary.\n\nArgs:\n    a, b: the pair,\n        two lines.\n    c, d, e: one.\n\nNot args, b: kept.\n"
+    assert ext.split_joined_entries(doc) == ("Summary.\n\nArgs:\n    a: the pair,\n        two lines.\n    b: As `a`.\n"
+                                             "    c: one.\n    d: one.\n    e: one.\n\nNot args, b: kept.\n")
 
 
 def test_doctests_and_roles_become_markdown():
