@@ -39,6 +39,7 @@ def site(tmp_path_factory):
 
 def _section(page: str, anchor: str) -> str:
     """The text of the object whose heading has id ``anchor``, up to the next object's heading."""
+    assert f'id="{anchor}"' in page, f"the page has no entry {anchor}"
     start = page.index(f'id="{anchor}"')
     end = page.find('class="doc doc-heading"', start + len(anchor) + 10)
     return html.unescape(re.sub(r"<[^>]+>", " ", page[start:end if end > 0 else None]))
@@ -61,6 +62,9 @@ def test_the_api_reference_lists_every_accepted_key(site):
         for field in dataclasses.fields(cls._AcceptedKeys):
             if not re.search(rf"\b{field.name}\b", text):
                 missing.append(f"{path}: {field.name}")
+    from dsmop_torchrl.hooks.constraint import ConstraintKeys
+    hooks = _section((site / "api" / "hooks" / "index.html").read_text(), "dsmop_torchrl.hooks.constraint.ConstraintKeys")
+    missing += [f"ConstraintKeys: {f.name}" for f in dataclasses.fields(ConstraintKeys) if not re.search(rf"\b{f.name}\b", hooks)]
     assert not missing, "accepted keys missing from the API reference:\n" + "\n".join(missing)
     assert "MultiHeadValueLoss" in (site / "components" / "losses" / "index.html").read_text()
 
