@@ -164,13 +164,44 @@ def deviations_markdown(rows: Sequence[str], comparisons: Sequence[Mapping[str, 
     return lines + [""]
 
 
+#: the markers around :func:`headline_markdown`'s block, which README.md carries verbatim
+#: (tests/test_docs_links.py checks the copy against reference/v1/table/table.md)
+HEADLINE_BEGIN, HEADLINE_END = "<!-- headline: begin -->", "<!-- headline: end -->"
+
+
+def headline_markdown(spec: Mapping[str, Any], summary: Mapping[str, Any]) -> str:
+    """The first table's rows at high density in a few lines, between :data:`HEADLINE_BEGIN` and
+    :data:`HEADLINE_END`: success and cost as mean ± std over the evaluated seeds (``pending`` for a
+    row with none), the seeds evaluated of those planned, and the paper's values."""
+    title, names = next(iter(spec["tables"].items()))
+    methods, fixed_rows, planned = summary["methods"], summary["fixed_rows"], summary["planned_seeds"]
+    lines = [HEADLINE_BEGIN, f"| {title}, {_level_title(PRIMARY_LEVEL)} | success | cost | seeds | paper: success / cost |",
+             "|---|---:|---:|---:|---:|"]
+    for name in [*names, *fixed_rows]:
+        paper = paper_row(title, name)
+        paper_cell = "–" if paper is None else (f"{format_value('success_rate', paper[PRIMARY_LEVEL][0])} / "
+                                                f"{format_value('avg_cost', paper[PRIMARY_LEVEL][1])}")
+        if name in fixed_rows:
+            level = fixed_rows[name]["levels"][PRIMARY_LEVEL]
+            cells = [format_value(k, level[k]) for k in ("success_rate", "avg_cost")] + ["1 evaluation"]
+        elif name in methods:
+            level = methods[name]["aggregate"]["levels"][PRIMARY_LEVEL]
+            cells = [format_value(k, level[k]) for k in ("success_rate", "avg_cost")]
+            cells.append(seeds_cell(methods[name]["seeds"], planned[name]))
+        else:
+            cells = ["pending", "pending", seeds_cell([], planned[name])]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {paper_cell} |")
+    return "\n".join([*lines, HEADLINE_END]) + "\n"
+
+
 def tables_markdown(spec: Mapping[str, Any], summary: Mapping[str, Any]) -> list[str]:
     """The lines of ``table.md`` for a spec with ``tables``."""
     fixed = list(summary["fixed_rows"])
     lines = [f"# Grid {spec['name']}", "",
              "Mean ± sample std over the evaluated training seeds (the paper's value in brackets; a fixed row "
              "is one evaluation). Seeds: evaluated of those the spec lists; CPU: the CPU model of the "
-             "row's seeds (results.json's machine); Code: the commit its trials ran on (trial.json).", ""]
+             "row's seeds (results.json's machine); Code: the commit its trials ran on (trial.json).", "",
+             headline_markdown(spec, summary)]
     for i, (title, names) in enumerate(spec["tables"].items()):
         lines += [f"## {title}", "", format_grid_table(title, names, summary, fixed if i == 0 else ())]
         done = {n: summary["methods"][n] for n in names if n in summary["methods"]}

@@ -45,3 +45,19 @@ def test_quoted_sections_occur_in_the_file_they_name():
             elif m.group(2) not in _flat(target.read_text()):
                 missing.append(f'{source.relative_to(ROOT)}: "{m.group(2)}" is not in {m.group(1)}')
     assert not missing, "quoted sections not found where they are said to be:\n" + "\n".join(missing)
+
+
+def test_readme_and_results_page_carry_the_shipped_headline():
+    """README's and docs/results.md's headline of Table I is the block that the shipped table.md holds
+    (``recipes/grid.py ... --summary-only`` regenerates it): a new trial that changes a cell fails this
+    until the pages carry the new numbers."""
+    from dsmop_torchrl.grid_tables import HEADLINE_BEGIN, HEADLINE_END
+
+    def block(path):
+        text = path.read_text()
+        assert HEADLINE_BEGIN in text and HEADLINE_END in text, f"{path.relative_to(ROOT)} has no headline block"
+        return text.split(HEADLINE_BEGIN)[1].split(HEADLINE_END)[0]
+
+    shipped = block(ROOT / "reference" / "v1" / "table" / "table.md")
+    for page in (ROOT / "README.md", ROOT / "docs" / "results.md"):
+        assert block(page) == shipped, f"{page.relative_to(ROOT)}'s headline differs from reference/v1/table/table.md's"

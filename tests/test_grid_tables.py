@@ -20,7 +20,7 @@ from dsmop_torchrl.eval.compare import (
     probability_of_improvement,
 )
 from dsmop_torchrl.grid import GridError, check_spec, load_spec, method_dir, plan
-from dsmop_torchrl.grid_tables import deviations_markdown
+from dsmop_torchrl.grid_tables import HEADLINE_BEGIN, HEADLINE_END, deviations_markdown
 
 GRID = ROOT / "recipes" / "grid.py"
 LEVELS = ("low", "medium", "high")
@@ -228,6 +228,12 @@ def test_tables_comparisons_pending_and_cpus(shipped):
     assert [s.splitlines()[0] for s in sections[1:]] == ["Table I", "Table II", "Deviations", "Comparisons",
                                                          "Deviations: kept or reverted"]
     t1, t2, _, comparisons, verdicts = sections[1:]
+    # the headline (README's copy): the first table's rows at high density, then the fixed rows
+    headline = sections[0].split(HEADLINE_BEGIN + "\n")[1].split(HEADLINE_END)[0].splitlines()
+    assert [line.split(" | ")[0] for line in headline[2:]] == [
+        "| PPO", "| SAC-Lag", "| DSMOP-Drive (paper)", "| DSMOP-Drive", "| Expert"]
+    assert headline[2].startswith("| PPO | 50.00 ± 2.50% | ") and headline[2].endswith(" | 3/3 | 56.25% / 1.637 |")
+    assert headline[-1].startswith("| Expert | 100.00% | ") and headline[-1].endswith(" | 1 evaluation | – |")
     # Table I: the spec's method order, then the expert; the paper's values in brackets
     assert "| Density | Metric | PPO | SAC-Lag | DSMOP-Drive (paper) | DSMOP-Drive | Expert |" in t1
     high = next(line for line in t1.splitlines() if line.startswith("| High"))
