@@ -352,7 +352,8 @@ def summary_table(pair_dir: str | os.PathLike) -> str:
         lines.append("| level | successes only SB3's / only ours | McNemar p (two-sided) |")
         lines.append("|---|---:|---:|")
         for level in levels:
-            a, b, p = discordant(runs["sb3"]["per_episode"][level]["success"], runs["ours"]["per_episode"][level]["success"])
+            # per_episode's outcomes are a string of "0" / "1" (eval.protocol.episode_outcomes): "0" is truthy
+            a, b, p = discordant(*([c == "1" for c in runs[impl]["per_episode"][level]["success"]] for impl in ("sb3", "ours")))
             lines.append(f"| {level} | {a} / {b} | {p:.3g} |")
     lines.append("")
     for impl, r in runs.items():

@@ -233,3 +233,18 @@ def test_seeds_summary_decides_by_the_protocols_rule(peer, tmp_path):
     assert "| high | our PPO | 92.50%" in table and "| a better |" in table
     with pytest.raises(ValueError, match="no seed<s>/ folder holds both"):
         peer.seeds_summary(tmp_path / "seed103")
+
+
+def test_summary_table_counts_the_discordant_episodes(peer, tmp_path):
+    # per_episode holds "0" / "1" characters: SB3 alone succeeds in episodes 36 and 38, ours alone in
+    # the odd episodes before 36; a reading that took "0" as a success would count no pair
+    for impl, results in (("ours", _fake_results("1" * 36 + "0" * 4, 0.1)), ("sb3", _fake_results("10" * 20, 0.5))):
+        (tmp_path / impl).mkdir()
+        keys = ("success_rate", "crash_rate", "timeout_rate", "avg_cost", "avg_step_reward")
+        for m in results["levels"].values():
+            m.update({"crash_rate": 1 - m["success_rate"], "timeout_rate": 0.0, "avg_step_reward": 0.5})
+            m["se"] = dict.fromkeys(keys, 0.0)
+        (tmp_path / impl / "results.json").write_text(json.dumps({**results, "frames": 40}))
+    table = peer.summary_table(tmp_path)
+    p = 2 * sum(math.comb(20, k) for k in range(3)) / 2**20
+    assert f"| high | 2 / 18 | {p:.3g} |" in table
