@@ -4,7 +4,9 @@ valid checksum and the env they were trained on, agree with their results.json, 
 The full check (each actor's 400 x 3 evaluation against its results.json) takes 1-5 min per run:
 ``python scripts/check_references.py`` (reference/README.md has its latest outcome). Here, each actor replays the first evaluation episode of every density level
 and must match tests/data/reference_episodes.json exactly: records of those episodes played by the
-runs' training checkpoints, before they left git.
+runs' training checkpoints, before they left git. A grid trial or a matched pair (reference/v1/table,
+reference/v1/peer) has no entry there: its results.json's ``per_episode`` record, written by the
+training run's own evaluation, gives that episode's outcome, cost and step utility instead.
 """
 import json
 from pathlib import Path
@@ -27,6 +29,8 @@ REFERENCE = ROOT / "reference"
 EPISODES = json.loads((ROOT / "tests" / "data" / "reference_episodes.json").read_text())
 RUNS = sorted(str(p.parent.relative_to(REFERENCE)) for p in REFERENCE.rglob("actor.pt"))
 NOT_EVALUATED = {"archive/dsmop_limit0.5_stocksim_seed0"}  # run A: stopped at epoch 102, never evaluated
+#: the folders of shipped grid trials and matched pairs, whose results.json records every episode
+PER_EPISODE_FOLDERS = ("v1/table/", "v1/peer/")
 
 
 def _env_id(run: str) -> str:
@@ -50,7 +54,8 @@ def _same_record(record: dict, recorded: dict) -> bool:
 
 
 def test_every_reference_is_listed():
-    assert len(RUNS) >= 12 and set(RUNS) == set(EPISODES)
+    trials = {run for run in RUNS if run.startswith(PER_EPISODE_FOLDERS)}
+    assert len(RUNS) - len(trials) >= 12 and set(RUNS) - trials == set(EPISODES)
     assert not list(REFERENCE.rglob("checkpoint.pt"))  # actors only
     for run in RUNS:
         assert (REFERENCE / run / "metrics.jsonl").is_file(), run
@@ -89,4 +94,12 @@ def test_reference_actor_replays_its_recorded_episodes(run):
             record = run_episode(env, policy, eval_seed(level, 0))
         finally:
             env.close()
-        assert _same_record(json.loads(json.dumps(record)), EPISODES[run][level]), (run, level)
+        if run.startswith(PER_EPISODE_FOLDERS):
+            recorded = json.loads((REFERENCE / run / "results.json").read_text())["per_episode"][level]
+            assert recorded["first_seed"] == eval_seed(level, 0), (run, level)
+            assert record["success"] == (recorded["success"][0] == "1"), (run, level)
+            assert record["crashed"] == (recorded["crashed"][0] == "1"), (run, level)
+            assert record["cost"] == pytest.approx(recorded["cost"][0], rel=1e-9, abs=1e-12), (run, level)
+            assert record["step_reward"] == pytest.approx(recorded["step_reward"][0], rel=1e-9, abs=1e-12), (run, level)
+        else:
+            assert _same_record(json.loads(json.dumps(record)), EPISODES[run][level]), (run, level)
