@@ -12,7 +12,9 @@ from torchrl.data import Composite, OneHot, Unbounded
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.modules import make_actor
 from dsmop_torchrl.objectives.functional import ncr_direction
+from dsmop_torchrl.objectives import NCRSACUpdater
 from dsmop_torchrl.objectives.multihead_sac import MultiHeadDiscreteSACLoss, make_multihead_qvalue_network
+from dsmop_torchrl.objectives.ncr_sac import ncr_sac_direction
 from dsmop_torchrl.train.baselines import make_qvalue_module
 from dsmop_torchrl.train.baselines.ncr_sac import NCRSACAgent
 from dsmop_torchrl.objectives.shaping import HeadRewards
@@ -100,19 +102,39 @@ def random_batch(n=64):
     return TensorDict(observation=torch.randn(n, 2), action=eye[torch.randint(3, (n,))], next=nxt, batch_size=[n])
 
 
+def reference_head_gradients(agent, sample, heads=(0, 1, 2)):
+    """Each head's gradient by its own backward pass (the reference of the batched one)."""
+    grads = []
+    for h in heads:
+        agent.actor.zero_grad()
+        agent.loss.actor_objectives(sample)[h].backward()
+        grads.append(torch.cat([p.grad.reshape(-1) for p in agent.actor_params]))
+    return torch.stack(grads)
+
+
+def reference_ncr_direction(agent, sample, heads=(0, 1, 2), xi=None, psi2=0.1):
+    """Eq. 6-9 with psi1 = 0 of the per-head gradients, scaled by psi2 / (1 + psi2) (a convex combination)."""
+    grads = reference_head_gradients(agent, sample, heads)
+    d, lam, _ = ncr_direction(grads, None, xi=xi, psi1=0.0, psi2=psi2)
+    return d * psi2 / (1 + psi2), lam, grads
+
+
+def reference_rectification(agent, sample):
+    """grad alpha H - grad E_pi[Q_c], each by its own backward pass."""
+    agent.actor.zero_grad()
+    agent.cost_loss.penalty(sample).backward()
+    g_cost = torch.cat([p.grad.reshape(-1) for p in agent.actor_params])
+    agent.actor.zero_grad()
+    agent.loss.entropy_objective(sample).backward()
+    g_ent = torch.cat([p.grad.reshape(-1) for p in agent.actor_params])
+    return g_ent - g_cost
+
+
 def test_ncr_branch_direction_is_ncr_pg_of_the_heads_gradients_and_rectification_descends_the_cost():
     agent = make_agent()
     sample = random_batch()
     d, lam = agent.actor_direction(sample, rectify=False)
-    # reference: each head's gradient by its own backward pass, then Eq. 6-9 with psi1 = 0
-    grads = []
-    for h in range(3):
-        agent.actor.zero_grad()
-        agent.loss.actor_objectives(sample)[h].backward()
-        grads.append(torch.cat([p.grad.reshape(-1) for p in agent.actor_params]))
-    grads = torch.stack(grads)
-    d_ref, lam_ref, _ = ncr_direction(grads, None, psi1=0.0, psi2=0.1)
-    d_ref = d_ref * 0.1 / 1.1  # the agent's scale: a convex combination of gradients
+    d_ref, lam_ref, grads = reference_ncr_direction(agent, sample)
     assert torch.allclose(d, d_ref, atol=1e-6) and torch.allclose(lam, lam_ref, atol=1e-6)
     gains = grads @ d  # Eq. 6's equal-gain property: the active heads gain alike, the others no less
     active = lam > 1e-6
@@ -120,13 +142,55 @@ def test_ncr_branch_direction_is_ncr_pg_of_the_heads_gradients_and_rectification
     assert (gains[~active] >= gains[active].min() - 1e-6).all()
     d_rect, none = agent.actor_direction(sample, rectify=True)
     assert none is None
-    agent.actor.zero_grad()
-    agent.cost_loss.penalty(sample).backward()
-    g_cost = torch.cat([p.grad.reshape(-1) for p in agent.actor_params])
-    agent.actor.zero_grad()
-    agent.loss.entropy_objective(sample).backward()
-    g_ent = torch.cat([p.grad.reshape(-1) for p in agent.actor_params])
-    assert torch.allclose(d_rect, g_ent - g_cost, atol=1e-6)
+    assert torch.allclose(d_rect, reference_rectification(agent, sample), atol=1e-6)
+
+
+def test_public_updater_gives_both_directions_of_the_references():
+    """NCRSACUpdater on its own (the agent's losses only supply the objectives): the same references."""
+    agent = make_agent()
+    sample = random_batch()
+    updater = NCRSACUpdater(agent.actor, xi=[1.0, 1.0, 1.0], psi2=0.1)
+    assert updater.num_params == sum(p.numel() for p in agent.actor.parameters())
+    d, lam = updater.ncr_direction(agent.loss.actor_objectives(sample))
+    d_ref, lam_ref, _ = reference_ncr_direction(agent, sample)
+    assert torch.allclose(d, d_ref, atol=1e-6) and torch.allclose(lam, lam_ref, atol=1e-6)
+    # other weights and pull, and two of the three heads, picked by objective_heads
+    xi = torch.tensor([2.0, 0.5])
+    two = NCRSACUpdater(agent.actor, xi=xi, psi2=0.5, objective_heads=(2, 0))
+    d2, lam2 = two.ncr_direction(agent.loss.actor_objectives(sample))
+    d2_ref, lam2_ref, _ = reference_ncr_direction(agent, sample, heads=(2, 0), xi=xi, psi2=0.5)
+    assert torch.allclose(d2, d2_ref, atol=1e-6) and torch.allclose(lam2, lam2_ref, atol=1e-6)
+    # the rectification, through direction(rectify=j) as the agent calls it
+    d_rect, none = updater.direction(agent.loss.actor_objectives(sample), [agent.cost_loss.penalty(sample)],
+                                     agent.loss.entropy_objective(sample), rectify=0)
+    assert none is None and torch.allclose(d_rect, reference_rectification(agent, sample), atol=1e-6)
+    # the step's gradients: -d in each parameter's .grad, in order
+    updater.set_ascent_gradients(d)
+    assert torch.equal(torch.cat([p.grad.reshape(-1) for p in agent.actor_params]), -d)
+
+
+def test_public_updater_refuses_a_bad_head_index_and_a_bad_psi2_by_name():
+    agent = make_agent()
+    sample = random_batch()
+    for psi2 in (-0.1, 0.0, math.inf):
+        with pytest.raises(ValueError, match=r"psi2 must be a finite number > 0.*got"):
+            NCRSACUpdater(agent.actor, xi=[1.0, 1.0, 1.0], psi2=psi2)
+    with pytest.raises(ValueError, match="psi2 must be a finite number > 0"):
+        ncr_sac_direction(torch.randn(2, 5), torch.ones(2), psi2=-1.0)
+    objectives = agent.loss.actor_objectives(sample)
+    with pytest.raises(ValueError, match=r"objective_heads \[0, 5\] name head\(s\) \[5\].*3 heads"):
+        NCRSACUpdater(agent.actor, xi=[1.0, 1.0], objective_heads=(0, 5)).ncr_direction(objectives)
+    with pytest.raises(ValueError, match="objective_heads must be 2 distinct indices"):
+        NCRSACUpdater(agent.actor, xi=[1.0, 1.0], objective_heads=(1, -1))
+    with pytest.raises(ValueError, match="objectives has 3 heads, xi has 2"):
+        NCRSACUpdater(agent.actor, xi=[1.0, 1.0]).ncr_direction(objectives)
+    updater = NCRSACUpdater(agent.actor, xi=[1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match=r"rectify must be None \(NCR-PG\) or the index of a cost.*got 1"):
+        updater.direction(objectives, [agent.cost_loss.penalty(sample)], rectify=1)
+    with pytest.raises(ValueError, match="xi must be positive"):
+        NCRSACUpdater(agent.actor, xi=[1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match=r"direction must be flat \["):
+        updater.set_ascent_gradients(torch.zeros(3))
 
 
 def test_agent_refuses_non_positive_weights_and_several_constraints():

@@ -17,6 +17,7 @@ because its policy takes one trust-region step per batch, where SAC takes 512 gr
      place of the Fisher's scaling) with the consensus pull ``psi2``, when the constraint holds;
    * the rectification direction (Eq. 10's: descend the violated cost, here
      ``-grad E_pi[Q_c] + grad alpha H``), when the check found it violated: every step of that epoch.
+   Both directions are :class:`~dsmop_torchrl.objectives.NCRSACUpdater`'s (``agent.updater``).
 """
 from __future__ import annotations
 
@@ -29,8 +30,8 @@ from torch import Tensor, nn
 
 from dsmop_torchrl.hooks import ConstraintCheck
 from dsmop_torchrl.objectives.cost_critic import CostQValueLoss
-from dsmop_torchrl.objectives.functional import ncr_direction
 from dsmop_torchrl.objectives.multihead_sac import MultiHeadDiscreteSACLoss
+from dsmop_torchrl.objectives.ncr_sac import NCRSACUpdater
 from dsmop_torchrl.train.baselines.sac import replay_gradient_steps, sample_minibatch
 
 #: the entries the replay buffer keeps (the objectives' key is the head rewards')
@@ -70,12 +71,10 @@ class NCRSACAgent:
         if check.num_constraints != len(cost_qvalues):
             raise ValueError(f"NCR-SAC has one cost critic per constraint: got {len(cost_qvalues)} cost Q networks "
                              f"(cost_qvalue), the check has {check.num_constraints} constraints")
-        if not (psi2 > 0 and math.isfinite(psi2)):
-            raise ValueError(f"psi2 must be a finite number > 0 (psi1 = 0 here), got {psi2!r}")
         self.actor, self.check, self.head_rewards = actor, check, head_rewards
-        self.xi = torch.as_tensor(xi, dtype=torch.float32)
-        if self.xi.ndim != 1 or not bool((self.xi > 0).all()):
-            raise ValueError(f"xi must be positive weights, one per objective head, got {list(xi)!r}")
+        # the actor's step directions (NCR-PG and the rectification); it checks xi and psi2
+        self.updater = NCRSACUpdater(actor, xi=xi, psi2=psi2)
+        self.xi = self.updater.xi
         names = tuple(range(len(self.xi))) if head_names is None else tuple(head_names)
         if len(names) != len(self.xi) or len(set(names)) != len(names):
             raise ValueError(f"head_names must be {len(self.xi)} distinct names (one per weight of xi), got {head_names!r}")
@@ -86,7 +85,6 @@ class NCRSACAgent:
         self.cost_losses = [CostQValueLoss(actor, q, discrete=True, gamma=gamma, cost_index=j)
                             for j, q in enumerate(cost_qvalues)]
         self.cost_loss = self.cost_losses[0]
-        self.actor_params = [p for p in actor.parameters() if p.requires_grad]
         self.critic_params = [*self.loss.qvalue_network.parameters(), self.loss.log_alpha,
                               *(p for c in self.cost_losses for p in c.cost_qvalue_network_params.values(True, True))]
         self.optimizer = torch.optim.Adam([*self.actor_params, *self.critic_params], lr=lr, fused=True)
@@ -95,10 +93,18 @@ class NCRSACAgent:
         self._targets = [t for targets, _ in pairs for t in targets]
         self._sources = [p for _, sources in pairs for p in sources]
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size)
-        self.batch_size, self.utd_ratio, self.tau, self.psi2 = int(batch_size), float(utd_ratio), float(tau), float(psi2)
+        self.batch_size, self.utd_ratio, self.tau, self.psi2 = int(batch_size), float(utd_ratio), float(tau), self.updater.psi2
         self.max_grad_norm, self.warmup_frames = max_grad_norm, int(warmup_frames)
         self._keys = (*BUFFER_KEYS, ("next", head_rewards.key))
-        self._eye = torch.eye(len(self.xi))
+
+    @property
+    def actor_params(self) -> list[Tensor]:
+        """The actor's parameters the updater moves (those that require grad)."""
+        return self.updater.params
+
+    @actor_params.setter
+    def actor_params(self, params) -> None:
+        self.updater.params = list(params)
 
     def _step_losses(self, sample: TensorDictBase) -> tuple[TensorDict, list[TensorDict], tuple[Tensor, Tensor]]:
         """``(critic entries, each cost critic's entries, the actor's (probs, log_probs) at the states)``:
@@ -110,23 +116,9 @@ class NCRSACAgent:
                 [c.losses(sample, policy[0], next_policy[0]) for c in self.cost_losses], policy)
 
     def _direction(self, out: TensorDict, cost_outs: list[TensorDict], policy, rectify: int | None):
-        if rectify is not None:
-            objective = self.loss.entropy_objective(None, policy) - cost_outs[rectify]["penalty"]
-            grads = torch.autograd.grad(objective, self.actor_params, allow_unused=True)
-            return torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1)
-                              for g, p in zip(grads, self.actor_params)]), None
-        objectives = out["actor_objectives"]
-        # the H heads' gradients by one batched backward (a vmap over the basis vectors' VJPs)
-        grads = torch.autograd.grad(objectives, self.actor_params, grad_outputs=self._eye.to(objectives.dtype),
-                                    is_grads_batched=True, allow_unused=True)
-        grads = torch.cat([(p.new_zeros(len(objectives), p.numel()) if g is None else g.reshape(len(objectives), -1))
-                           for g, p in zip(grads, self.actor_params)], 1)
-        d, lam, _ = ncr_direction(grads, None, xi=self.xi.to(grads.dtype), psi1=0.0, psi2=self.psi2)
-        # with psi1 = 0, d = (g_lambda + psi2 v0) / psi2: 1 / psi2 times a gradient. Scaled by
-        # psi2 / (1 + psi2) it is the convex combination (g_lambda + psi2 v0) / (1 + psi2), of the
-        # rectification gradient's size: the two branches share Adam's moment estimates, and a
-        # 10x larger direction after a rectification epoch would take 10x larger steps
-        return d * (self.psi2 / (1.0 + self.psi2)), lam
+        return self.updater.direction(out["actor_objectives"], [c["penalty"] for c in cost_outs],
+                                      self.loss.entropy_objective(None, policy) if rectify is not None else None,
+                                      rectify=rectify)
 
     def actor_direction(self, sample: TensorDictBase, rectify: bool | int | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(d, lambda*)``: the ascent direction of the actor's flat parameters on ``sample``
@@ -157,10 +149,7 @@ class NCRSACAgent:
             for cost_out in cost_outs:
                 loss = loss + cost_out["loss_cost_qvalue"]
             loss.backward()
-            offset = 0
-            for p in self.actor_params:  # the step descends -d, i.e. ascends the direction
-                p.grad = -direction[offset: offset + p.numel()].view_as(p).to(p.dtype)
-                offset += p.numel()
+            self.updater.set_ascent_gradients(direction)  # the step descends -d, i.e. ascends the direction
             if self.max_grad_norm:
                 torch.nn.utils.clip_grad_norm_(self.actor_params, self.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(self.critic_params, self.max_grad_norm)
