@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,8 @@ TUTORIALS = Path(__file__).resolve().parents[1] / "docs" / "tutorials"
 
 
 def load(name: str):
+    if str(TUTORIALS) not in sys.path:  # trainer_hooks.py imports any_env.py's env, as `python docs/tutorials/x.py` would
+        sys.path.insert(0, str(TUTORIALS))
     spec = importlib.util.spec_from_file_location(f"tutorial_{name}", TUTORIALS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)  # definitions only: the loop runs under __main__
@@ -53,3 +56,81 @@ def test_the_tutorial_env_follows_both_conventions():
     assert td["next", "objectives"].shape == (25, 2) and td["next", "cost"].shape == (25, 1)
     assert td["next", "reward"].shape == (25, 2)
     assert bool(td["next", "truncated"][-1]) and td.shape == (25,)
+
+
+@pytest.mark.slow
+def test_trainer_hooks_tutorial_learns_both_objectives_under_the_cost_limit():
+    """any_env.py's parts and env through torchrl's Trainer: 15 epochs of 1000 frames (23-27 s of
+    one core). Seeds 0, 1, 2 gave: progress 12.2-12.9 at epoch 0 -> 18.6-20.0 (mean of the last 5),
+    smoothness -22.4..-23.2 -> -4.9..-6.2, the stochastic policy's J_c 3.65-3.95 -> 0.71-1.24
+    (limit 1; it hovers about the limit, switching between the branches, each epoch's branch the
+    one its J_c calls for), the critic's mean loss 18-22 -> 1.5-1.6, and the greedy policy
+    19.0 / -4.0 / cost 0 each time: what any_env.py's loop learns."""
+    tutorial = load("trainer_hooks")
+    args = tutorial.parse_args(["--epochs", "15", "--seed", "0"])
+    out = tutorial.train(args, log=lambda line: None)
+    history, final = out["history"], out["final"]
+    assert [h["epoch"] for h in history] == list(range(15))  # the trainer stopped at total_frames
+
+    def last(key):
+        return sum(h[key] for h in history[-5:]) / 5
+
+    first = history[0]
+    # learning moved: both objectives' returns rose, and the critic (the trainer's optimization loop) fit
+    assert last("return_progress") > first["return_progress"] + 5.0
+    assert last("return_smoothness") > first["return_smoothness"] + 10.0
+    assert last("loss_value") < 0.25 * first["loss_value"]
+    # the constraint: the check ran at batch_process and the policy step at post_steps took its branch
+    assert first["j_cost"] > 2 * args.cost_limit and first["branch"] == "rectify"
+    assert all((h["branch"] == "rectify") == (h["j_cost"] > args.cost_limit) for h in history)
+    assert last("j_cost") < 1.5 * args.cost_limit
+    assert {h["branch"] for h in history} == {"NCR-PG", "rectify"}
+    assert final["cost"] <= args.cost_limit
+    assert final["return_progress"] > first["return_progress"] + 5.0
+
+
+def test_policy_step_hook_steps_once_per_kept_batch():
+    """PolicyStep's two ops: the batch_process one keeps the batch, the post_steps one steps on it once."""
+    tutorial = load("trainer_hooks")
+    any_env = load("any_env")
+
+    class Recorder:
+        def __init__(self):
+            self.calls = []
+
+        def update(self, batch, rectify=None):
+            self.calls.append((batch, rectify))
+            return {"kl": 0.0, "accepted": True}
+
+    class Trainer:
+        def __init__(self):
+            self.ops, self.modules = [], {}
+
+        def register_op(self, dest, op):
+            self.ops.append((dest, op))
+
+        def register_module(self, name, module):
+            self.modules[name] = module
+
+    env = any_env.make_env(seed=0)
+    batch = env.rollout(25)
+    from dsmop_torchrl.hooks import ConstraintCheck
+    from dsmop_torchrl.modules import make_value_module
+    from dsmop_torchrl.objectives import MultiHeadValueLoss
+
+    value_loss = MultiHeadValueLoss(make_value_module(3, num_heads=3, latent_dim=8, encoder_hidden=(8,)),
+                                    head_names=("progress", "smoothness", "hazard"))
+    value_loss.make_value_estimator(gamma=0.99, lmbda=0.95)
+    check, updater, trainer = ConstraintCheck(cost_limits=100.0), Recorder(), Trainer()
+    step = tutorial.PolicyStep(updater, value_loss, check)
+    step.register(trainer)
+    assert [dest for dest, _ in trainer.ops] == ["batch_process", "post_steps"]
+    with pytest.raises(RuntimeError, match="before any batch"):
+        step.step()
+    check(batch)
+    assert trainer.ops[0][1](batch) is batch
+    trainer.ops[1][1]()
+    assert len(updater.calls) == 1 and updater.calls[0][0] is batch and updater.calls[0][1] is None
+    assert "advantage" in batch.keys()  # from the refined critic, for the step
+    with pytest.raises(RuntimeError, match="before any batch"):  # one step per batch
+        step.step()
