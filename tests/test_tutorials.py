@@ -134,3 +134,51 @@ def test_policy_step_hook_steps_once_per_kept_batch():
     assert "advantage" in batch.keys()  # from the refined critic, for the step
     with pytest.raises(RuntimeError, match="before any batch"):  # one step per batch
         step.step()
+
+
+@pytest.mark.slow
+def test_merge_ramp_loop_tutorial_fits_its_critic_and_rectifies_on_a_tight_limit():
+    """The merge ramp, v1, with the recipe's parts: 10 epochs of 1,024 frames, 8 episodes at a time
+    (~23 s of one core). What that budget learns, seeds 0, 1, 2: the critic's loss on each batch falls
+    1.4-4.3x over stage A's passes (seed 0: 1.7-4.2x), DC-JEPA's loss from 0.24-0.27 to 0.009-0.014
+    (the last 3 epochs' mean: 4-5% of epoch 0's); J_c is 2.0-3.3 at epoch 0 against d = 0.2, every
+    epoch rectifies, every step accepted at KL 0.003-0.007 (limit 0.01).
+
+    The policy does not measurably improve on this budget, and this test does not claim it: J_c ends
+    at 1.7-2.4 within its noise, and the critic's explained variance of a fresh batch's Monte Carlo
+    returns stays in [-0.13, 0.24] (the recipe trains 250 epochs of 2,048 frames)."""
+    tutorial = load("merge_ramp_loop")
+    args = tutorial.parse_args(["--epochs", "10", "--frames-per-epoch", "1024", "--num-envs", "8", "--seed", "0"])
+    out = tutorial.train(args, log=lambda line: None)
+    history = out["history"]
+    assert [h["epoch"] for h in history] == list(range(10))
+    # (A) learned: every epoch's passes fit the critic to the batch's targets, and DC-JEPA's predictor
+    # learned to predict the next latent
+    assert all(h["loss_value_after"] < h["loss_value_before"] / 1.3 for h in history)
+    first_jepa = history[0]["loss_jepa"]
+    assert sum(h["loss_jepa"] for h in history[-3:]) / 3 < 0.25 * first_jepa
+    # the check: J is the mean episodic cost of the batch's finished episodes (window 1), the random start
+    # violates the tight limit d = 0.2, and each epoch's branch is the one its J calls for
+    for h in history:
+        assert h["j_cost"] == pytest.approx(h["episode_cost"], rel=1e-5)
+        assert (h["branch"] == "rectify") == (h["j_cost"] > args.cost_limit)
+    assert history[0]["j_cost"] > 2 * args.cost_limit and history[0]["branch"] == "rectify"
+    # every policy step stayed in its trust region
+    assert all(h["accepted"] and 0 < h["kl"] <= args.max_kl for h in history)
+
+
+def test_finished_returns_against_a_hand_computation():
+    """The Monte Carlo returns the merge-ramp tutorial scores its critic with: one row, two episodes,
+    the first terminated (kept), the second cut by the batch's end (masked out)."""
+    import torch
+
+    tutorial = load("merge_ramp_loop")
+    reward = torch.tensor([[[1.0], [2.0], [3.0], [4.0], [5.0]]])
+    done = torch.tensor([[False, False, True, False, False]])
+    terminated = done.clone()
+    returns, mask = tutorial.finished_returns(reward, done, terminated, gamma=0.5)
+    assert returns[0, :3, 0].tolist() == [1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3.0]
+    assert mask.tolist() == [[True, True, True, False, False]]
+    # a truncation (done, not terminated) ends the return but is no exact target: masked out
+    returns, mask = tutorial.finished_returns(reward, done, torch.zeros_like(done), gamma=0.5)
+    assert not mask.any()
