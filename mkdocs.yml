@@ -67,7 +67,9 @@ nav:
   - Home: index.md
   - Getting started: getting_started.md
   - Tutorials:
+      - A plain loop on the merge ramp: tutorials/merge_ramp_loop.md
       - Any env: tutorials/any_env.md
+      - TorchRL's Trainer and hooks: tutorials/trainer_hooks.md
   - Components:
       - Environment: environment.md
       - Transforms: components/transforms.md

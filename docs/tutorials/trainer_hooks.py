@@ -8,24 +8,20 @@ objectives, one cost: ``HazardRoad``, imported from there). This file trains the
 same env with :class:`torchrl.trainers.Trainer` (TorchRL 0.15), which owns the loop and calls the
 parts at its hook stages (``register_op``). One collected batch goes through:
 
-=================== ==================================================================================
-stage               what runs there
-=================== ==================================================================================
-``batch_process``   the :class:`~dsmop_torchrl.hooks.ConstraintCheck` (``check.register(trainer)``: J_c of
-                    the batch's episodes against the limit; the report is ``check.last``); GAE targets
-                    from the lagged target critic (:meth:`MultiHeadValueLoss.compute_advantage`); the
-                    policy step's hook keeps the batch (:class:`PolicyStep`)
-optimization loop   (A) ``num_epochs = K_v`` passes of ``optim_steps_per_batch`` steps of
-                    :class:`~dsmop_torchrl.objectives.MultiHeadValueLoss` on random minibatches
-                    (``process_optim_batch``: TorchRL's ``BatchSubSampler``; the step:
-                    ``DefaultOptimizationStepper``), the lagged target's ``SoftUpdate`` after each
-                    pass (``post_epoch``)
-``post_steps``      (B) one NCR-PG step of :class:`~dsmop_torchrl.objectives.NCRPGUpdater` if the check
-                    found the constraint holds, else (C) the rectification step, on the kept batch with
-                    advantages from the refined critic (:class:`PolicyStep`); then the collector's
-                    weights (``UpdateWeights``)
-``post_steps_log``  the epoch's returns, J_c and branch, for the trainer's logger and the returned history
-=================== ==================================================================================
+- ``batch_process``: the :class:`~dsmop_torchrl.hooks.ConstraintCheck` (``check.register(trainer)``:
+  J_c of the batch's episodes against the limit; the report is ``check.last``); GAE targets from the
+  lagged target critic (:meth:`MultiHeadValueLoss.compute_advantage`); the policy step's hook keeps
+  the batch (:class:`PolicyStep`).
+- the optimization loop: (A) ``num_epochs = K_v`` passes of ``optim_steps_per_batch`` steps of
+  :class:`~dsmop_torchrl.objectives.MultiHeadValueLoss` on random minibatches
+  (``process_optim_batch``: TorchRL's ``BatchSubSampler``; the step: ``DefaultOptimizationStepper``),
+  the lagged target's ``SoftUpdate`` after each pass (``post_epoch``).
+- ``post_steps``: (B) one NCR-PG step of :class:`~dsmop_torchrl.objectives.NCRPGUpdater` if the
+  check found the constraint holds, else (C) the rectification step, on the kept batch with
+  advantages from the refined critic (:class:`PolicyStep`); then the collector's weights
+  (``UpdateWeights``).
+- ``post_steps_log``: the epoch's returns, J_c and branch, for the trainer's logger and the returned
+  history.
 
 The policy step needs the batch, and the ``post_steps`` stage is given none (it runs after the
 optimization loop, which sees only minibatches): so :class:`PolicyStep` registers two ops, one at
