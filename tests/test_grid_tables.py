@@ -247,7 +247,7 @@ def test_tables_comparisons_pending_and_cpus(shipped):
     # Table II: DSMOP-Drive is the paper's Full; a row with one of two seeds; a row with none pending
     assert "| Density | Metric | DSMOP-Drive | w/o DC-JEPA | NPG |" in t2 and "Expert" not in t2
     high = next(line for line in t2.splitlines() if line.startswith("| High"))
-    assert high.split(" | ")[2:] == ["95.00 ± 2.50% (96.25%)", "92.50 ± 0.00% (95.25%)", "pending (83.00%) |"]
+    assert high.split(" | ")[2:] == ["95.00 ± 2.50% (96.25%)", "92.50% (95.25%)", "pending (83.00%) |"]
     assert "| | Seeds | 3/3 | 1/2 | pending (0/1) |" in t2 and "| | CPU | [1] | [1] | – |" in t2
     assert f"CPUs: [1] {CPU_A}\n" in t2 and "mixes" not in t2
     # the comparisons: each its outcome and numbers, or what it waits for

@@ -59,10 +59,13 @@ def _ordered(levels: Sequence[str]) -> list[str]:
 
 
 def format_value(metric: str, value: Any) -> str:
-    """One cell: ``96.75%`` / ``0.232`` / ``96.75 ± 1.20%`` (an aggregated ``{"mean", "std"}``)."""
+    """One cell: ``96.75%`` / ``0.232`` / ``96.75 ± 1.20%`` (an aggregated ``{"mean", "std"}``; one run,
+    ``"n": 1``, has no spread to show, so no ``± 0.00``)."""
     kind = _KINDS.get(metric, "float3")
     if isinstance(value, Mapping):
         mean, std = float(value["mean"]), float(value["std"])
+        if value.get("n") == 1:
+            std = None
     else:
         mean, std = float(value), None
     if kind == "percent":
