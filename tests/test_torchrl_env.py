@@ -21,8 +21,12 @@ def test_specs(action):
 
 def test_transform_matches_equations_computed_from_info():
     w_steer, lambda_c, xi, v_max, flow_scale = 0.3, 2.0, (1.0, 2.0, 0.5), 30.0, 10.0
+    # v0: its random-action episodes reach the invalid-action cost in 60 steps on every torch seed
+    # tried (v1's, since the library default moved to it, on 3 of 5), which the last assert needs;
+    # the random actions come from torch's global RNG, so it is seeded here
+    torch.manual_seed(0)
     env = make_merge_env("high", reward=dict(w_steer=w_steer, lambda_c=lambda_c, xi=xi,
-                                             v_max=v_max, flow_scale=flow_scale), seed=0)
+                                             v_max=v_max, flow_scale=flow_scale), seed=0, env_id="dsmop/MergeRamp-v0")
     td = env.rollout(60, break_when_any_done=False)
     nxt = td["next"]
     dt = 0.2
