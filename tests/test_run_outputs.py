@@ -89,7 +89,7 @@ def test_resume_with_a_changed_cost_limit_is_refused(tmp_path, recipe):
                cwd=tmp_path, check=False)
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "constraint.cost_limit: checkpoint 0.2 vs now 0.5" in proc.stderr
-    assert "constraint.tolerance: checkpoint 0.05 vs now 0.2" in proc.stderr
+    assert "constraint.tolerance: checkpoint 0.0 vs now 0.2" in proc.stderr
     assert (out / "checkpoint.pt").read_bytes() == before and len(metrics(out)) == 1
     # settings that do not shape the learned state may change
     run(recipe, ["epochs=2", f"resume={out}", "checkpoint.every=5", "progress=false"], cwd=tmp_path)
