@@ -166,7 +166,9 @@ def test_two_trainings_and_a_resume_on_one_directory_one_runs(tmp_path):
     the winner's PID named). A resume= of the directory while the winner lives is refused too. The
     winner killed (SIGKILL: the kernel drops its lock), a resume takes its lock over with a note and
     completes the run; metrics.jsonl holds each epoch once, in order."""
-    out, epochs = tmp_path / "run", 6
+    # 40 tiny epochs (~0.3 s each idle): the winner must still hold the lock when it is stopped; with 6
+    # it could finish while the loser's refusal was awaited, and the resume then found it free
+    out, epochs = tmp_path / "run", 40
     args = [f"epochs={epochs}", "checkpoint.every=1", f"output_dir={out}"]
     first, second = _start(DSMOP, args, tmp_path), _start(DSMOP, args, tmp_path)
     procs = {first.pid: first, second.pid: second}
